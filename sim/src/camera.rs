@@ -1,0 +1,389 @@
+//! A simulated Kinect-like depth camera, rendered by ray casting the rapier scene through its
+//! query pipeline, and the fingertip-relative observation image built from it.
+//!
+//! Pixel (row `v`, column `u`) looks along the ray through the pixel's centre of a pinhole
+//! camera at [`DepthCamera::eye`] looking at [`DepthCamera::target`]; `u` grows to the image's
+//! right, `v` downward. A ray sees the first thing it meets (table, cuboid or fingertip), so the
+//! fingertip occludes the cuboid as it would a real sensor. Tabletop segmentation then keeps the
+//! points that belong to the cuboid, using the simulator's object identity as the mask (as
+//! V-REP's segmentation does), so no table or fingertip point survives.
+//!
+//! Only the pixels inside the projection of the cuboid's bounding box can see it, so only those
+//! rays are cast: every other pixel is empty (zero) by construction.
+
+use crate::world::{CuboidParams, FINGERTIP_RADIUS, FINGERTIP_TABLE_GAP, SceneState, yaw_rotation};
+use rand::Rng;
+use rapier3d::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Side of the square observation image, pixels (the paper's 100 x 100).
+pub const OBSERVATION_SIDE: usize = 100;
+
+/// Intrinsics, pose and noise of the depth camera. All lengths in metres.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DepthCamera {
+    /// Image width, pixels.
+    pub width: usize,
+    /// Image height, pixels.
+    pub height: usize,
+    /// Field of view across the width, degrees (square pixels).
+    pub fov_x_deg: f64,
+    /// Optical centre (camera position) in the world.
+    pub eye: [f64; 3],
+    /// Point the optical axis passes through.
+    pub target: [f64; 3],
+    /// Standard deviation of the depth noise 1 m from the camera, m; it grows with the square
+    /// of the depth, as a Kinect's does. 0 turns noise off (the default).
+    pub depth_noise_at_1m: f64,
+    /// Rays longer than this see nothing, m.
+    pub max_range: f64,
+}
+
+impl Default for DepthCamera {
+    /// A Kinect-like view from behind the robot's side of the table: 0.75 m up, 0.45 m toward
+    /// the robot, looking at a point 5 cm beyond the origin; 45 degrees across 100 pixels, so a
+    /// pixel spans about 7.6 mm at the origin.
+    fn default() -> Self {
+        Self {
+            width: OBSERVATION_SIDE,
+            height: OBSERVATION_SIDE,
+            fov_x_deg: 45.0,
+            eye: [0.0, -0.45, 0.75],
+            target: [0.0, 0.05, 0.0],
+            depth_noise_at_1m: 0.0,
+            max_range: 4.0,
+        }
+    }
+}
+
+impl DepthCamera {
+    fn frame(&self) -> CameraFrame {
+        let eye = Vector::new(self.eye[0] as f32, self.eye[1] as f32, self.eye[2] as f32);
+        let target = Vector::new(
+            self.target[0] as f32,
+            self.target[1] as f32,
+            self.target[2] as f32,
+        );
+        let forward = (target - eye).normalize();
+        let right = forward.cross(Vector::Z).normalize();
+        let up = right.cross(forward);
+        let focal = (self.width as f64 / 2.0) / libm::tan(self.fov_x_deg.to_radians() / 2.0);
+        CameraFrame {
+            eye,
+            forward,
+            right,
+            up,
+            focal: focal as f32,
+            cx: self.width as f32 / 2.0,
+            cy: self.height as f32 / 2.0,
+        }
+    }
+
+    /// The unit ray direction through the centre of pixel (`row`, `col`), world frame.
+    pub fn pixel_ray(&self, row: usize, col: usize) -> [f32; 3] {
+        let d = self.frame().ray(row, col);
+        [d.x, d.y, d.z]
+    }
+
+    /// Where a world point lands in the image, as fractional (row, col), or None behind the camera.
+    pub fn project(&self, p: [f64; 3]) -> Option<(f64, f64)> {
+        self.frame()
+            .project(Vector::new(p[0] as f32, p[1] as f32, p[2] as f32))
+            .map(|(r, c)| (r as f64, c as f64))
+    }
+}
+
+#[derive(Clone, Copy)]
+struct CameraFrame {
+    eye: Vector,
+    forward: Vector,
+    right: Vector,
+    up: Vector,
+    focal: f32,
+    cx: f32,
+    cy: f32,
+}
+
+impl CameraFrame {
+    fn ray(&self, row: usize, col: usize) -> Vector {
+        let u = (col as f32 + 0.5 - self.cx) / self.focal;
+        let v = (row as f32 + 0.5 - self.cy) / self.focal;
+        (self.forward + self.right * u - self.up * v).normalize()
+    }
+
+    fn project(&self, p: Vector) -> Option<(f32, f32)> {
+        let rel = p - self.eye;
+        let z = rel.dot(self.forward);
+        if z <= 1e-6 {
+            return None;
+        }
+        let col = rel.dot(self.right) / z * self.focal + self.cx - 0.5;
+        let row = -rel.dot(self.up) / z * self.focal + self.cy - 0.5;
+        Some((row, col))
+    }
+}
+
+/// What a pixel's ray met first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SurfaceKind {
+    /// The pushed cuboid.
+    Cuboid,
+    /// The fingertip.
+    Fingertip,
+    /// The table.
+    Table,
+}
+
+/// One pixel's return: the surface met and the (possibly noisy) point, world frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelHit {
+    /// Image row.
+    pub row: usize,
+    /// Image column.
+    pub col: usize,
+    /// What the ray met first.
+    pub kind: SurfaceKind,
+    /// The measured point.
+    pub point: [f32; 3],
+}
+
+/// The policy's input: two channels (x then y) of cuboid points relative to the fingertip,
+/// each `height x width`, row-major, zero where no cuboid point was seen.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// Image width, pixels.
+    pub width: usize,
+    /// Image height, pixels.
+    pub height: usize,
+    /// `[channel][row][col]`, channel 0 = x, channel 1 = y, metres.
+    pub data: Vec<f32>,
+}
+
+impl Observation {
+    /// An all-zero image.
+    pub fn empty(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![0.0; 2 * width * height],
+        }
+    }
+    /// The (x, y) stored at a pixel.
+    pub fn at(&self, row: usize, col: usize) -> (f32, f32) {
+        let i = row * self.width + col;
+        (self.data[i], self.data[self.width * self.height + i])
+    }
+    /// Whether a pixel holds a cuboid point.
+    pub fn is_set(&self, row: usize, col: usize) -> bool {
+        self.at(row, col) != (0.0, 0.0)
+    }
+    /// Number of pixels holding a cuboid point.
+    pub fn point_count(&self) -> usize {
+        (0..self.height)
+            .flat_map(|r| (0..self.width).map(move |c| (r, c)))
+            .filter(|&(r, c)| self.is_set(r, c))
+            .count()
+    }
+}
+
+/// Renders observations of one cuboid. Keeps a rapier scene of parentless colliders (table,
+/// cuboid, fingertip) that is moved to each scene state, so rendering allocates nothing.
+pub struct Renderer {
+    camera: DepthCamera,
+    frame: CameraFrame,
+    cuboid: CuboidParams,
+    world: PhysicsWorld,
+    table: ColliderHandle,
+    cuboid_collider: ColliderHandle,
+    fingertip: ColliderHandle,
+    hits: Vec<PixelHit>,
+}
+
+impl Renderer {
+    /// A renderer for `cuboid` seen by `camera`.
+    pub fn new(camera: DepthCamera, cuboid: CuboidParams) -> Self {
+        let mut world = PhysicsWorld::default();
+        let t = crate::world::TABLE_HALF_EXTENT;
+        let table = world.colliders.insert(
+            ColliderBuilder::cuboid(t, t, 0.025).translation(Vector::new(0.0, 0.0, -0.025)),
+        );
+        let h = cuboid.size.half_extents();
+        let cuboid_collider = world.colliders.insert(ColliderBuilder::cuboid(
+            h.x as f32,
+            h.y as f32,
+            (cuboid.height / 2.0) as f32,
+        ));
+        let fingertip = world
+            .colliders
+            .insert(ColliderBuilder::ball(FINGERTIP_RADIUS as f32));
+        Self {
+            frame: camera.frame(),
+            camera,
+            cuboid,
+            world,
+            table,
+            cuboid_collider,
+            fingertip,
+            hits: Vec::new(),
+        }
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &DepthCamera {
+        &self.camera
+    }
+
+    /// Casts the rays that can see the cuboid in `scene` and returns what each met. With
+    /// noise on, `rng` draws it (and must be given).
+    pub fn cast(&mut self, scene: &SceneState, rng: Option<&mut dyn rand::RngCore>) -> &[PixelHit] {
+        self.place(scene);
+        self.hits.clear();
+        let Some((r0, r1, c0, c1)) = self.cuboid_pixel_window(scene) else {
+            return &self.hits;
+        };
+        let mut noise = NoiseSource::new(self.camera.depth_noise_at_1m, rng);
+        let qp = self.world.query_pipeline();
+        let max = self.camera.max_range as f32;
+        for row in r0..=r1 {
+            for col in c0..=c1 {
+                let dir = self.frame.ray(row, col);
+                let ray = Ray::new(self.frame.eye, dir);
+                let Some((handle, toi)) = qp.cast_ray(&ray, max, true) else {
+                    continue;
+                };
+                let kind = if handle == self.cuboid_collider {
+                    SurfaceKind::Cuboid
+                } else if handle == self.fingertip {
+                    SurfaceKind::Fingertip
+                } else {
+                    debug_assert_eq!(handle, self.table);
+                    SurfaceKind::Table
+                };
+                let depth = toi * dir.dot(self.frame.forward);
+                let toi = toi + noise.sample(depth);
+                let p = ray.point_at(toi);
+                self.hits.push(PixelHit {
+                    row,
+                    col,
+                    kind,
+                    point: [p.x, p.y, p.z],
+                });
+            }
+        }
+        &self.hits
+    }
+
+    /// Renders the observation of `scene` into `out` (resized and cleared as needed).
+    pub fn observe_into(
+        &mut self,
+        scene: &SceneState,
+        rng: Option<&mut dyn rand::RngCore>,
+        out: &mut Observation,
+    ) {
+        let (w, h) = (self.camera.width, self.camera.height);
+        if out.width != w || out.height != h || out.data.len() != 2 * w * h {
+            *out = Observation::empty(w, h);
+        } else {
+            out.data.fill(0.0);
+        }
+        let f = scene.fingertip;
+        self.cast(scene, rng);
+        for hit in &self.hits {
+            if hit.kind != SurfaceKind::Cuboid {
+                continue;
+            }
+            let i = hit.row * w + hit.col;
+            out.data[i] = hit.point[0] - f.x as f32;
+            out.data[w * h + i] = hit.point[1] - f.y as f32;
+        }
+    }
+
+    /// Renders the observation of `scene`.
+    pub fn observe(
+        &mut self,
+        scene: &SceneState,
+        rng: Option<&mut dyn rand::RngCore>,
+    ) -> Observation {
+        let mut out = Observation::empty(self.camera.width, self.camera.height);
+        self.observe_into(scene, rng, &mut out);
+        out
+    }
+
+    fn place(&mut self, scene: &SceneState) {
+        let c = scene.cuboid;
+        self.world.colliders[self.cuboid_collider].set_position(Pose::from_parts(
+            Vector::new(c.x as f32, c.y as f32, (self.cuboid.height / 2.0) as f32),
+            yaw_rotation(c.theta),
+        ));
+        self.world.colliders[self.fingertip].set_translation(Vector::new(
+            scene.fingertip.x as f32,
+            scene.fingertip.y as f32,
+            (FINGERTIP_RADIUS + FINGERTIP_TABLE_GAP) as f32,
+        ));
+        // The query pipeline reads the broad phase's tree, which only a collision pass refreshes.
+        self.world.detect_collisions(&(), &());
+    }
+
+    /// Inclusive pixel window (rows, cols) covering the cuboid's projected bounding box, or
+    /// None when it lies wholly outside the image.
+    fn cuboid_pixel_window(&self, scene: &SceneState) -> Option<(usize, usize, usize, usize)> {
+        let fp = crate::geometry::Footprint::new(scene.cuboid, self.cuboid.size);
+        let (mut rmin, mut rmax, mut cmin, mut cmax) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+        for corner in fp.corners() {
+            for z in [0.0, self.cuboid.height] {
+                let p = Vector::new(corner.x as f32, corner.y as f32, z as f32);
+                // A corner behind the camera: the cuboid may cover any part of the image.
+                let Some((r, c)) = self.frame.project(p) else {
+                    return Some((0, self.camera.height - 1, 0, self.camera.width - 1));
+                };
+                rmin = rmin.min(r);
+                rmax = rmax.max(r);
+                cmin = cmin.min(c);
+                cmax = cmax.max(c);
+            }
+        }
+        // One pixel of padding covers rays that graze the box's silhouette.
+        let (h, w) = (self.camera.height as f32, self.camera.width as f32);
+        let (r0, r1) = (
+            (rmin - 1.0).floor().max(0.0),
+            (rmax + 1.0).ceil().min(h - 1.0),
+        );
+        let (c0, c1) = (
+            (cmin - 1.0).floor().max(0.0),
+            (cmax + 1.0).ceil().min(w - 1.0),
+        );
+        if r0 > r1 || c0 > c1 {
+            return None;
+        }
+        Some((r0 as usize, r1 as usize, c0 as usize, c1 as usize))
+    }
+}
+
+/// Gaussian depth noise (Box-Muller over the given generator), sigma = k * depth^2.
+struct NoiseSource<'a> {
+    k: f64,
+    rng: Option<&'a mut dyn rand::RngCore>,
+}
+
+impl<'a> NoiseSource<'a> {
+    fn new(k: f64, rng: Option<&'a mut dyn rand::RngCore>) -> Self {
+        assert!(
+            k == 0.0 || rng.is_some(),
+            "depth noise is on: pass a seeded generator to draw it"
+        );
+        Self { k, rng }
+    }
+
+    fn sample(&mut self, depth: f32) -> f32 {
+        let (k, Some(rng)) = (self.k, self.rng.as_deref_mut()) else {
+            return 0.0;
+        };
+        if k == 0.0 {
+            return 0.0;
+        }
+        let u1: f64 = 1.0 - rng.random::<f64>();
+        let u2: f64 = rng.random::<f64>();
+        let g = (-2.0 * libm::log(u1)).sqrt() * libm::cos(2.0 * std::f64::consts::PI * u2);
+        (g * k * (depth as f64) * (depth as f64)) as f32
+    }
+}

@@ -1,0 +1,19 @@
+//! The pushing world of pushgen: a fingertip pushing a cuboid on a table (rapier3d), the
+//! paper's push actions, collision-free fingertip navigation, a simulated depth camera, and a
+//! quasi-static reference model to check the physics against.
+//!
+//! A pure library: no async, no files, no network. Every result is a deterministic function of
+//! its inputs (and of an explicit seed where randomness is involved).
+
+pub mod actions;
+pub mod camera;
+pub mod geometry;
+pub mod navigation;
+pub mod quasi_static;
+pub mod world;
+
+pub use actions::PushAction;
+pub use camera::{DepthCamera, Observation, Renderer};
+pub use geometry::{CuboidSize, Footprint, Pose2, Vec2};
+pub use navigation::{Navigator, Path};
+pub use world::{CuboidParams, PhysicsParams, PushOutcome, PushWorld, SceneState, SimError};

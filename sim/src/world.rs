@@ -1,0 +1,503 @@
+//! The physics world: a cuboid on a table pushed by a kinematic spherical fingertip, in rapier3d.
+//!
+//! Every push builds a fresh rapier world from the planar scene state, so a push is a pure
+//! function of (parameters, scene, displacement): no history, no hidden state, and the same
+//! bits on every machine (rapier's `enhanced-determinism`). The cuboid starts asleep, so a
+//! fingertip that never touches it leaves it exactly where it was; a swept-disc test decides
+//! such misses before any stepping (the analytic fast path).
+//!
+//! Settings that matter, all measured (see BENCHMARKS.md and the tests):
+//! - Coulomb friction per contact point: rapier's default "simplified" model barely turns a
+//!   cuboid pushed off-centre.
+//! - No contact recycling and a 2 mm prediction distance: with the defaults a contact computed
+//!   for a near miss was kept and moved the cuboid.
+//! - Zero contact skin: a skin floats the cuboid and changes the rotation.
+
+use crate::geometry::{CuboidSize, Footprint, Pose2, Vec2};
+use rapier3d::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Radius of the fingertip sphere (2 cm diameter, as in the paper), m.
+pub const FINGERTIP_RADIUS: f64 = 0.01;
+/// Gap between the fingertip sphere and the table, m: it moves "just above" the table.
+pub const FINGERTIP_TABLE_GAP: f64 = 0.001;
+
+/// Physical properties of the pushed cuboid.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CuboidParams {
+    /// Footprint.
+    pub size: CuboidSize,
+    /// Height, m (default 0.05; at least the fingertip's diameter plus its table gap).
+    pub height: f64,
+    /// Mass, kg (default 0.2).
+    pub mass: f64,
+    /// Coulomb friction coefficient between table and cuboid (default 0.5).
+    pub mu_table: f64,
+    /// Coulomb friction coefficient between fingertip and cuboid (default 0.3).
+    pub mu_finger: f64,
+}
+
+/// Default cuboid height, m.
+pub const DEFAULT_HEIGHT: f64 = 0.05;
+/// Default cuboid mass, kg.
+pub const DEFAULT_MASS: f64 = 0.2;
+/// Default table-cuboid friction coefficient.
+pub const DEFAULT_MU_TABLE: f64 = 0.5;
+/// Default fingertip-cuboid friction coefficient.
+pub const DEFAULT_MU_FINGER: f64 = 0.3;
+
+impl CuboidParams {
+    /// A cuboid of the given footprint with the documented defaults.
+    pub fn new(size: CuboidSize) -> Self {
+        Self {
+            size,
+            height: DEFAULT_HEIGHT,
+            mass: DEFAULT_MASS,
+            mu_table: DEFAULT_MU_TABLE,
+            mu_finger: DEFAULT_MU_FINGER,
+        }
+    }
+
+    /// Checks every field against its supported range.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let min_h = 2.0 * FINGERTIP_RADIUS + FINGERTIP_TABLE_GAP;
+        check_range("height", self.height, min_h, 0.5)?;
+        check_range("mass", self.mass, 0.005, 20.0)?;
+        check_range("mu_table", self.mu_table, 0.05, 2.0)?;
+        check_range("mu_finger", self.mu_finger, 0.0, 2.0)?;
+        CuboidSize::new(self.size.long, self.size.short)
+            .map(|_| ())
+            .map_err(|e| SimError::InvalidParameter {
+                name: "size",
+                message: e.to_string(),
+            })
+    }
+}
+
+/// How the physics is stepped and when a push counts as finished.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PhysicsParams {
+    /// Time step, s (default 1/60: within 0.1 degree of 240 Hz for a 3 cm push).
+    pub dt: f64,
+    /// Solver iterations per step (default 4).
+    pub solver_iterations: usize,
+    /// Fingertip speed along a push, m/s (default 0.05: slow enough to be quasi-static).
+    pub push_speed: f64,
+    /// The cuboid is at rest when its linear speed is below this, m/s (default 1e-3).
+    pub settle_linear_speed: f64,
+    /// ... and its angular speed below this, rad/s (default 1e-2).
+    pub settle_angular_speed: f64,
+    /// At most this many steps are spent settling after the fingertip stops (default 120 = 2 s).
+    pub max_settle_steps: usize,
+}
+
+impl Default for PhysicsParams {
+    fn default() -> Self {
+        Self {
+            dt: 1.0 / 60.0,
+            solver_iterations: 4,
+            push_speed: 0.05,
+            settle_linear_speed: 1e-3,
+            settle_angular_speed: 1e-2,
+            max_settle_steps: 120,
+        }
+    }
+}
+
+impl PhysicsParams {
+    /// Checks every field against its supported range.
+    pub fn validate(&self) -> Result<(), SimError> {
+        check_range("dt", self.dt, 1e-4, 0.05)?;
+        check_range(
+            "solver_iterations",
+            self.solver_iterations as f64,
+            1.0,
+            64.0,
+        )?;
+        check_range("push_speed", self.push_speed, 0.001, 1.0)?;
+        check_range("settle_linear_speed", self.settle_linear_speed, 1e-6, 0.1)?;
+        check_range("settle_angular_speed", self.settle_angular_speed, 1e-6, 1.0)?;
+        check_range(
+            "max_settle_steps",
+            self.max_settle_steps as f64,
+            0.0,
+            100_000.0,
+        )
+    }
+}
+
+/// Errors of the pushing world.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SimError {
+    /// A parameter is out of range.
+    #[error("invalid {name}: {message}")]
+    InvalidParameter {
+        /// Parameter name.
+        name: &'static str,
+        /// What is wrong and what is allowed.
+        message: String,
+    },
+    /// The fingertip starts overlapping the cuboid.
+    #[error(
+        "the fingertip at ({x:.4}, {y:.4}) m overlaps the cuboid: its centre must be at least {min:.3} m (its radius) from the footprint"
+    )]
+    FingertipInsideCuboid {
+        /// Fingertip x, m.
+        x: f64,
+        /// Fingertip y, m.
+        y: f64,
+        /// Required clearance, m.
+        min: f64,
+    },
+}
+
+fn check_range(name: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), SimError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(SimError::InvalidParameter {
+            name,
+            message: format!("{v} is outside the allowed range [{lo}, {hi}]"),
+        })
+    }
+}
+
+/// The planar state of the scene: where the cuboid and the fingertip are.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SceneState {
+    /// Cuboid pose.
+    pub cuboid: Pose2,
+    /// Fingertip centre on the table plane, m.
+    pub fingertip: Vec2,
+}
+
+/// What one push did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PushOutcome {
+    /// Scene after the push (fingertip at the segment's end, cuboid at rest).
+    pub after: SceneState,
+    /// Length of the fingertip's path, m.
+    pub travel: f64,
+    /// Whether the fingertip pushed on the cuboid.
+    pub contact: bool,
+    /// Whether the analytic fast path answered (no stepping).
+    pub fast_path: bool,
+    /// Physics steps taken (0 on the fast path).
+    pub steps: usize,
+    /// Whether the cuboid came to rest within the settle bound.
+    pub settled: bool,
+}
+
+/// The full 3-D resting state of the cuboid, for checks that the planar pose hides.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CuboidRest {
+    /// Height of the centre above the table, m.
+    pub centre_z: f64,
+    /// Angle between the cuboid's up axis and world up, radians.
+    pub tilt: f64,
+    /// Smallest distance between the fingertip sphere's surface and the cuboid, m
+    /// (negative when they interpenetrate).
+    pub fingertip_clearance: f64,
+}
+
+/// The pushing world for one cuboid: parameters plus the push primitive.
+#[derive(Debug, Clone)]
+pub struct PushWorld {
+    cuboid: CuboidParams,
+    physics: PhysicsParams,
+}
+
+/// Distance beyond contact at which rapier starts generating (speculative) contacts, m.
+const PREDICTION_DISTANCE: f64 = 0.002;
+/// How far inside the cuboid a push may start, m (covers the solver's resting penetration).
+pub const START_PENETRATION_TOLERANCE: f64 = 0.002;
+/// Extra clearance required before the fast path may skip the physics, m.
+const FAST_PATH_MARGIN: f64 = 0.001;
+
+impl PushWorld {
+    /// A world for `cuboid`, stepped as `physics` says.
+    pub fn new(cuboid: CuboidParams, physics: PhysicsParams) -> Result<Self, SimError> {
+        cuboid.validate()?;
+        physics.validate()?;
+        Ok(Self { cuboid, physics })
+    }
+
+    /// The cuboid's parameters.
+    pub fn cuboid(&self) -> &CuboidParams {
+        &self.cuboid
+    }
+
+    /// The physics settings.
+    pub fn physics(&self) -> &PhysicsParams {
+        &self.physics
+    }
+
+    /// The cuboid's footprint at `pose`.
+    pub fn footprint(&self, pose: Pose2) -> Footprint {
+        Footprint::new(pose, self.cuboid.size)
+    }
+
+    /// Whether the fingertip at `p` is clear of the cuboid at `pose` (touching counts as clear).
+    pub fn fingertip_is_clear(&self, pose: Pose2, p: Vec2) -> bool {
+        self.footprint(pose).distance_to_point(p) >= FINGERTIP_RADIUS
+    }
+
+    /// True when the fingertip swept along `start -> start + displacement` cannot touch the
+    /// cuboid, so the physics would leave everything as it is.
+    pub fn sweep_misses(&self, scene: &SceneState, displacement: Vec2) -> bool {
+        let end = scene.fingertip + displacement;
+        self.footprint(scene.cuboid)
+            .distance_to_segment(scene.fingertip, end)
+            > FINGERTIP_RADIUS + PREDICTION_DISTANCE + FAST_PATH_MARGIN
+    }
+
+    /// Moves the fingertip along a straight segment and lets the cuboid come to rest.
+    ///
+    /// Misses take the analytic fast path; everything else is simulated.
+    pub fn push(&self, scene: &SceneState, displacement: Vec2) -> Result<PushOutcome, SimError> {
+        self.check_start(scene)?;
+        if self.sweep_misses(scene, displacement) {
+            return Ok(PushOutcome {
+                after: SceneState {
+                    cuboid: scene.cuboid,
+                    fingertip: scene.fingertip + displacement,
+                },
+                travel: displacement.norm(),
+                contact: false,
+                fast_path: true,
+                steps: 0,
+                settled: true,
+            });
+        }
+        Ok(self.simulate(scene, displacement).0)
+    }
+
+    /// Like [`PushWorld::push`] but always steps the physics, and also reports the cuboid's
+    /// 3-D resting state: the reference the fast path and the tests are checked against.
+    pub fn push_simulated(
+        &self,
+        scene: &SceneState,
+        displacement: Vec2,
+    ) -> Result<(PushOutcome, CuboidRest), SimError> {
+        self.check_start(scene)?;
+        Ok(self.simulate(scene, displacement))
+    }
+
+    fn check_start(&self, scene: &SceneState) -> Result<(), SimError> {
+        // A fingertip left resting against the cuboid by the previous push may sit a fraction
+        // of a millimetre inside it (the solver's penetration): that is a valid start.
+        let min = FINGERTIP_RADIUS - START_PENETRATION_TOLERANCE;
+        if self
+            .footprint(scene.cuboid)
+            .distance_to_point(scene.fingertip)
+            < min
+        {
+            return Err(SimError::FingertipInsideCuboid {
+                x: scene.fingertip.x,
+                y: scene.fingertip.y,
+                min: FINGERTIP_RADIUS,
+            });
+        }
+        Ok(())
+    }
+
+    fn simulate(&self, scene: &SceneState, displacement: Vec2) -> (PushOutcome, CuboidRest) {
+        let mut w = Scene::build(&self.cuboid, &self.physics, scene);
+        let distance = displacement.norm();
+        let per_step = self.physics.push_speed * self.physics.dt;
+        let motion_steps = (distance / per_step).ceil() as usize;
+        let mut contact = false;
+        let mut steps = 0;
+        for k in 1..=motion_steps {
+            let s = (k as f64 / motion_steps as f64).min(1.0);
+            w.move_fingertip_to(scene.fingertip + displacement.scale(s));
+            w.world.step();
+            steps += 1;
+            contact |= w.fingertip_pushed();
+        }
+        let mut settled = false;
+        for _ in 0..self.physics.max_settle_steps {
+            if w.cuboid_at_rest(&self.physics) {
+                settled = true;
+                break;
+            }
+            w.world.step();
+            steps += 1;
+            contact |= w.fingertip_pushed();
+        }
+        settled |= w.cuboid_at_rest(&self.physics);
+        let end = scene.fingertip + displacement;
+        let cuboid = w.cuboid_pose(scene.cuboid.theta);
+        let rest = w.rest_state(&self.cuboid, end);
+        (
+            PushOutcome {
+                after: SceneState {
+                    cuboid,
+                    fingertip: end,
+                },
+                travel: distance,
+                contact,
+                fast_path: false,
+                steps,
+                settled,
+            },
+            rest,
+        )
+    }
+}
+
+/// A rapier world holding the table, the cuboid and the fingertip.
+pub(crate) struct Scene {
+    pub(crate) world: PhysicsWorld,
+    pub(crate) cuboid_body: RigidBodyHandle,
+    pub(crate) cuboid_collider: ColliderHandle,
+    pub(crate) fingertip_body: RigidBodyHandle,
+    pub(crate) fingertip_collider: ColliderHandle,
+    fingertip_z: f32,
+}
+
+/// Half extent of the square table, m.
+pub(crate) const TABLE_HALF_EXTENT: f32 = 2.0;
+/// Thickness of the table slab, m.
+const TABLE_THICKNESS: f32 = 0.05;
+
+/// Quaternion of a yaw about +z, from libm so it is the same on every platform.
+pub(crate) fn yaw_rotation(theta: f64) -> Rotation {
+    let h = theta / 2.0;
+    Rotation::from_xyzw(0.0, 0.0, libm::sin(h) as f32, libm::cos(h) as f32)
+}
+
+impl Scene {
+    pub(crate) fn build(cuboid: &CuboidParams, physics: &PhysicsParams, s: &SceneState) -> Self {
+        let mut world = PhysicsWorld {
+            gravity: Vector::new(0.0, 0.0, -9.81),
+            ..PhysicsWorld::default()
+        };
+        let ip = &mut world.integration_parameters;
+        ip.dt = physics.dt as f32;
+        ip.num_solver_iterations = physics.solver_iterations;
+        ip.friction_model = FrictionModel::Coulomb;
+        ip.contact_recycling = false;
+        ip.normalized_prediction_distance = PREDICTION_DISTANCE as f32;
+
+        let half = cuboid.size.half_extents();
+        world.insert(
+            RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -TABLE_THICKNESS / 2.0)),
+            ColliderBuilder::cuboid(TABLE_HALF_EXTENT, TABLE_HALF_EXTENT, TABLE_THICKNESS / 2.0)
+                .friction(cuboid.mu_table as f32)
+                .friction_combine_rule(CoefficientCombineRule::Min)
+                .contact_skin(0.0),
+        );
+        let (cuboid_body, cuboid_collider) = world.insert(
+            RigidBodyBuilder::dynamic()
+                .pose(Pose::from_parts(
+                    Vector::new(
+                        s.cuboid.x as f32,
+                        s.cuboid.y as f32,
+                        (cuboid.height / 2.0) as f32,
+                    ),
+                    yaw_rotation(s.cuboid.theta),
+                ))
+                .sleeping(true),
+            ColliderBuilder::cuboid(half.x as f32, half.y as f32, (cuboid.height / 2.0) as f32)
+                .mass(cuboid.mass as f32)
+                // The pair's friction is the smaller of the two coefficients: the cuboid's
+                // is set high so the table and the fingertip each decide their own pair.
+                .friction(10.0)
+                .friction_combine_rule(CoefficientCombineRule::Min)
+                .restitution(0.0)
+                .contact_skin(0.0),
+        );
+        let fingertip_z = (FINGERTIP_RADIUS + FINGERTIP_TABLE_GAP) as f32;
+        let (fingertip_body, fingertip_collider) = world.insert(
+            RigidBodyBuilder::kinematic_position_based().translation(Vector::new(
+                s.fingertip.x as f32,
+                s.fingertip.y as f32,
+                fingertip_z,
+            )),
+            ColliderBuilder::ball(FINGERTIP_RADIUS as f32)
+                .friction(cuboid.mu_finger as f32)
+                .friction_combine_rule(CoefficientCombineRule::Min)
+                .contact_skin(0.0),
+        );
+        // A contact that starts wakes the bodies it touches: let the cuboid-table contact
+        // start now, then put the cuboid back to sleep, so only the fingertip can wake it.
+        world.detect_collisions(&(), &());
+        world.bodies[cuboid_body].sleep();
+        Self {
+            world,
+            cuboid_body,
+            cuboid_collider,
+            fingertip_body,
+            fingertip_collider,
+            fingertip_z,
+        }
+    }
+
+    fn move_fingertip_to(&mut self, p: Vec2) {
+        self.world.bodies[self.fingertip_body].set_next_kinematic_translation(Vector::new(
+            p.x as f32,
+            p.y as f32,
+            self.fingertip_z,
+        ));
+    }
+
+    fn fingertip_pushed(&self) -> bool {
+        self.world
+            .narrow_phase
+            .contact_pair(self.fingertip_collider, self.cuboid_collider)
+            .is_some_and(|p| p.total_impulse_magnitude() > 0.0)
+    }
+
+    fn cuboid_at_rest(&self, physics: &PhysicsParams) -> bool {
+        let b = &self.world.bodies[self.cuboid_body];
+        b.is_sleeping()
+            || (b.linvel().length() < physics.settle_linear_speed as f32
+                && b.angvel().length() < physics.settle_angular_speed as f32)
+    }
+
+    /// Planar pose of the cuboid, with theta unwrapped to lie within a half turn of `near`.
+    fn cuboid_pose(&self, near: f64) -> Pose2 {
+        let b = &self.world.bodies[self.cuboid_body];
+        let t = b.translation();
+        let q = b.rotation();
+        let (x, y, z, w) = (q.x as f64, q.y as f64, q.z as f64, q.w as f64);
+        let yaw = libm::atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z));
+        let two_pi = 2.0 * std::f64::consts::PI;
+        let theta = yaw + two_pi * libm::round((near - yaw) / two_pi);
+        Pose2::new(t.x as f64, t.y as f64, theta)
+    }
+
+    fn rest_state(&self, params: &CuboidParams, fingertip: Vec2) -> CuboidRest {
+        let b = &self.world.bodies[self.cuboid_body];
+        let up = b.rotation() * Vector::Z;
+        let tilt = libm::acos((up.z as f64).clamp(-1.0, 1.0));
+        // Exact sphere-box distance in the cuboid's frame.
+        let inv = b.rotation().inverse();
+        let rel = inv
+            * (Vector::new(fingertip.x as f32, fingertip.y as f32, self.fingertip_z)
+                - b.translation());
+        let he = params.size.half_extents();
+        let hz = params.height / 2.0;
+        let d = |v: f32, h: f64| ((v as f64).abs() - h).max(0.0);
+        let (dx, dy, dz) = (d(rel.x, he.x), d(rel.y, he.y), d(rel.z, hz));
+        let outside = (dx * dx + dy * dy + dz * dz).sqrt();
+        let inside_depth = if outside == 0.0 {
+            // Centre inside the box: negative of the distance to the nearest face.
+            -[
+                he.x - (rel.x as f64).abs(),
+                he.y - (rel.y as f64).abs(),
+                hz - (rel.z as f64).abs(),
+            ]
+            .into_iter()
+            .fold(f64::INFINITY, f64::min)
+        } else {
+            outside
+        };
+        CuboidRest {
+            centre_z: b.translation().z as f64,
+            tilt,
+            fingertip_clearance: inside_depth - FINGERTIP_RADIUS,
+        }
+    }
+}

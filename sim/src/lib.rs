@@ -10,6 +10,7 @@ pub mod camera;
 pub mod geometry;
 pub mod navigation;
 pub mod quasi_static;
+pub mod workload;
 pub mod world;
 
 pub use actions::PushAction;

@@ -283,6 +283,37 @@ impl PushWorld {
         Ok(self.simulate(scene, displacement))
     }
 
+    /// The fraction of the segment the fingertip covers before it first comes within
+    /// fast-path distance of the cuboid (0 when it starts that close).
+    fn approach_fraction(&self, scene: &SceneState, displacement: Vec2) -> f64 {
+        let fp = self.footprint(scene.cuboid);
+        let near = FINGERTIP_RADIUS + PREDICTION_DISTANCE + FAST_PATH_MARGIN;
+        let at = |s: f64| fp.distance_to_point(scene.fingertip + displacement.scale(s));
+        if at(0.0) <= near {
+            return 0.0;
+        }
+        // The distance to a convex set is convex along a line: bisect for the first crossing
+        // between the start (far) and the segment's closest point (near, or this is a miss).
+        let (mut lo, mut hi) = (0.0, 1.0);
+        if at(1.0) > near {
+            // The closest point lies inside the segment: find it by ternary search.
+            let (mut a, mut b) = (0.0, 1.0);
+            for _ in 0..60 {
+                let (m1, m2) = (a + (b - a) / 3.0, b - (b - a) / 3.0);
+                if at(m1) < at(m2) { b = m2 } else { a = m1 }
+            }
+            hi = (a + b) / 2.0;
+            if at(hi) > near {
+                return 0.0; // a miss the caller chose to simulate anyway
+            }
+        }
+        for _ in 0..50 {
+            let mid = (lo + hi) / 2.0;
+            if at(mid) > near { lo = mid } else { hi = mid }
+        }
+        lo
+    }
+
     fn check_start(&self, scene: &SceneState) -> Result<(), SimError> {
         // A fingertip left resting against the cuboid by the previous push may sit a fraction
         // of a millimetre inside it (the solver's penetration): that is a valid start.
@@ -302,18 +333,32 @@ impl PushWorld {
     }
 
     fn simulate(&self, scene: &SceneState, displacement: Vec2) -> (PushOutcome, CuboidRest) {
-        let mut w = Scene::build(&self.cuboid, &self.physics, scene);
         let distance = displacement.norm();
+        // Until the fingertip comes within prediction distance nothing can happen (the
+        // cuboid sleeps), so the physics starts where the swept disc first gets that close.
+        let approach = self.approach_fraction(scene, displacement);
+        let start = scene.fingertip + displacement.scale(approach);
+        let remaining = displacement.scale(1.0 - approach);
+        let mut w = Scene::build(
+            &self.cuboid,
+            &self.physics,
+            &SceneState {
+                cuboid: scene.cuboid,
+                fingertip: start,
+            },
+        );
         let per_step = self.physics.push_speed * self.physics.dt;
-        let motion_steps = (distance / per_step).ceil() as usize;
+        let motion_steps = (remaining.norm() / per_step).ceil() as usize;
         let mut contact = false;
+        let mut woke = false;
         let mut steps = 0;
         for k in 1..=motion_steps {
             let s = (k as f64 / motion_steps as f64).min(1.0);
-            w.move_fingertip_to(scene.fingertip + displacement.scale(s));
+            w.move_fingertip_to(start + remaining.scale(s));
             w.world.step();
             steps += 1;
             contact |= w.fingertip_pushed();
+            woke |= w.cuboid_awake();
         }
         let mut settled = false;
         for _ in 0..self.physics.max_settle_steps {
@@ -327,7 +372,13 @@ impl PushWorld {
         }
         settled |= w.cuboid_at_rest(&self.physics);
         let end = scene.fingertip + displacement;
-        let cuboid = w.cuboid_pose(scene.cuboid.theta);
+        // A cuboid that never woke did not move: report its pose as given rather than its
+        // f32 copy inside rapier, so misses agree bit for bit with the fast path.
+        let cuboid = if woke {
+            w.cuboid_pose(scene.cuboid.theta)
+        } else {
+            scene.cuboid
+        };
         let rest = w.rest_state(&self.cuboid, end);
         (
             PushOutcome {
@@ -356,10 +407,8 @@ pub(crate) struct Scene {
     fingertip_z: f32,
 }
 
-/// Half extent of the square table, m.
+/// Half extent of the square table the camera sees, m (physics uses a half-space).
 pub(crate) const TABLE_HALF_EXTENT: f32 = 2.0;
-/// Thickness of the table slab, m.
-const TABLE_THICKNESS: f32 = 0.05;
 
 /// Quaternion of a yaw about +z, from libm so it is the same on every platform.
 pub(crate) fn yaw_rotation(theta: f64) -> Rotation {
@@ -382,8 +431,8 @@ impl Scene {
 
         let half = cuboid.size.half_extents();
         world.insert(
-            RigidBodyBuilder::fixed().translation(Vector::new(0.0, 0.0, -TABLE_THICKNESS / 2.0)),
-            ColliderBuilder::cuboid(TABLE_HALF_EXTENT, TABLE_HALF_EXTENT, TABLE_THICKNESS / 2.0)
+            RigidBodyBuilder::fixed(),
+            ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
                 .friction(cuboid.mu_table as f32)
                 .friction_combine_rule(CoefficientCombineRule::Min)
                 .contact_skin(0.0),
@@ -447,6 +496,10 @@ impl Scene {
             .narrow_phase
             .contact_pair(self.fingertip_collider, self.cuboid_collider)
             .is_some_and(|p| p.total_impulse_magnitude() > 0.0)
+    }
+
+    fn cuboid_awake(&self) -> bool {
+        !self.world.bodies[self.cuboid_body].is_sleeping()
     }
 
     fn cuboid_at_rest(&self, physics: &PhysicsParams) -> bool {

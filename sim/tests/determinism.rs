@@ -73,4 +73,4 @@ fn rerunning_gives_identical_bits() {
     assert_eq!(digest_of_100_pushes(5), digest_of_100_pushes(5));
 }
 
-const GOLDEN: &str = "2f058a5aa7cafbe23773131d681e96e5783996ed1f9580b9b79b7d25ea9938a6";
+const GOLDEN: &str = "ed377e8e5e4d22293336b64a46af33801d70381b8f1a4e71a90192c650dd53a5";

@@ -131,7 +131,12 @@ fn after_random_pushes_the_cuboid_rests_flat_and_clear_of_the_fingertip() {
     let mut contacts = 0;
     for _ in 0..60 {
         let scene = random_touching_scene(&w, &mut rng);
-        let action = PushAction::ALL[rng.random_range(0..8)];
+        // Half the pushes go straight at the cuboid, the rest are any action.
+        let action = if rng.random_bool(0.5) {
+            PushAction::Perpendicular3
+        } else {
+            PushAction::ALL[rng.random_range(0..8)]
+        };
         let d = action.displacement(size_6x14(), &scene);
         let (out, rest) = w.push_simulated(&scene, d).unwrap();
         contacts += out.contact as usize;
@@ -190,7 +195,7 @@ pub fn random_touching_scene(w: &PushWorld, rng: &mut ChaCha8Rng) -> SceneState 
         let fingertip = cuboid.centre()
             + Vec2::new(rng.random_range(-0.12..0.12), rng.random_range(-0.12..0.12));
         let d = w.footprint(cuboid).distance_to_point(fingertip);
-        if d >= FINGERTIP_RADIUS && d < FINGERTIP_RADIUS + 0.03 {
+        if (FINGERTIP_RADIUS..FINGERTIP_RADIUS + 0.015).contains(&d) {
             return SceneState { cuboid, fingertip };
         }
     }

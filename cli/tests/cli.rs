@@ -1,0 +1,188 @@
+//! The `pushgen` command as its users call it.
+
+use std::process::Command;
+
+fn pushgen(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_pushgen"))
+        .args(args)
+        .output()
+        .expect("run pushgen")
+}
+
+#[test]
+fn push_json_reports_poses_travel_and_contact() {
+    let out = pushgen(&[
+        "push",
+        "--size",
+        "6x14",
+        "--ori",
+        "0",
+        "--fingertip",
+        "0.049,-0.0405",
+        "--dir",
+        "0,1",
+        "--dist",
+        "0.03",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["before"]["x"], 0.0);
+    assert_eq!(v["contact"], true);
+    assert!((v["fingertip_travel_m"].as_f64().unwrap() - 0.03).abs() < 1e-12);
+    let ori = v["after"]["ori_deg"].as_f64().unwrap();
+    assert!(
+        ori > 3.0 && ori < 30.0,
+        "an off-centre push turns the cuboid: {ori}"
+    );
+    assert!(v["after"]["y"].as_f64().unwrap() > 0.01);
+}
+
+#[test]
+fn push_that_misses_reports_no_contact_and_no_motion() {
+    let out = pushgen(&[
+        "push",
+        "--size",
+        "4x10",
+        "--ori",
+        "45",
+        "--fingertip",
+        "-0.3,-0.3",
+        "--dir",
+        "1,0",
+        "--dist",
+        "0.02",
+        "--json",
+    ]);
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["contact"], false);
+    assert_eq!(v["after"], v["before"]);
+    assert!((v["fingertip_after"][0].as_f64().unwrap() + 0.28).abs() < 1e-12);
+}
+
+#[test]
+fn bad_input_gets_a_clear_error() {
+    let out = pushgen(&[
+        "push",
+        "--size",
+        "2x14",
+        "--ori",
+        "0",
+        "--fingertip",
+        "0,-0.1",
+        "--dir",
+        "0,1",
+        "--dist",
+        "0.03",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("3..=30 cm"), "{err}");
+    let out = pushgen(&[
+        "push",
+        "--size",
+        "6x14",
+        "--ori",
+        "0",
+        "--fingertip",
+        "0,0",
+        "--dir",
+        "0,1",
+        "--dist",
+        "0.03",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("overlaps the cuboid"));
+    let out = pushgen(&[
+        "push",
+        "--size",
+        "6x14",
+        "--ori",
+        "0",
+        "--fingertip",
+        "0;1",
+        "--dir",
+        "0,1",
+        "--dist",
+        "0.03",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--fingertip expects two numbers"));
+}
+
+#[test]
+fn render_writes_the_top_view_the_channels_and_a_push_strip() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = pushgen(&[
+        "render",
+        "--size",
+        "6x14",
+        "--seed",
+        "7",
+        "--pushes",
+        "3",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for name in [
+        "scene.png",
+        "observation_x.png",
+        "observation_y.png",
+        "pushes.png",
+    ] {
+        let bytes = std::fs::read(dir.path().join(name)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{name} is not a PNG");
+    }
+    // Same seed, same pictures.
+    let again = tempfile::tempdir().unwrap();
+    pushgen(&[
+        "render",
+        "--size",
+        "6x14",
+        "--seed",
+        "7",
+        "--pushes",
+        "3",
+        "--out",
+        again.path().to_str().unwrap(),
+    ]);
+    assert_eq!(
+        std::fs::read(dir.path().join("pushes.png")).unwrap(),
+        std::fs::read(again.path().join("pushes.png")).unwrap()
+    );
+}
+
+#[test]
+fn bench_sim_prints_the_three_figures() {
+    let out = pushgen(&[
+        "bench",
+        "sim",
+        "--json",
+        "--repeats",
+        "1",
+        "--run-seconds",
+        "0.02",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in [
+        "contact_pushes_per_s",
+        "miss_pushes_per_s",
+        "observations_per_s",
+    ] {
+        assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
+    }
+}

@@ -1,7 +1,9 @@
-//! `pushgen`: the command line of pushgen. For now, the tools for exploring the pushing world:
-//! one push (`push`), pictures (`render`) and benchmarks (`bench sim`).
+//! `pushgen`: the command line of pushgen: exploring the pushing world (`push`, `render`),
+//! building MDP experts (`expert build`), evaluating policies (`eval`), benchmarks (`bench`).
 
 mod bench;
+mod eval;
+mod expert;
 mod push;
 mod render;
 
@@ -24,6 +26,11 @@ enum Command {
     Push(push::PushArgs),
     /// Write PNG pictures of a scene: a top view and the two observation channels.
     Render(render::RenderArgs),
+    /// Build MDP experts.
+    #[command(subcommand)]
+    Expert(expert::ExpertCommand),
+    /// Evaluate a policy in closed loop on one cuboid size (a row of Table I).
+    Eval(eval::EvalArgs),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -35,5 +42,7 @@ fn main() -> anyhow::Result<()> {
         Command::Push(a) => push::run(a),
         Command::Render(a) => render::run(a),
         Command::Bench(b) => bench::run(b),
+        Command::Expert(e) => expert::run(e),
+        Command::Eval(a) => eval::run(a),
     }
 }

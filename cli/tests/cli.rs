@@ -186,3 +186,101 @@ fn bench_sim_prints_the_three_figures() {
         assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
     }
 }
+
+#[test]
+fn expert_beats_the_baseline_travel_and_evaluations_are_reproducible() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let out = pushgen(&[
+        "expert",
+        "build",
+        "--size",
+        "4x10",
+        "--samples",
+        "2",
+        "--out",
+        d,
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let eval = |policy: &str| -> serde_json::Value {
+        let mut args = vec![
+            "eval", "--policy", policy, "--size", "4x10", "--trials", "20", "--seed", "3", "--json",
+        ];
+        if policy == "expert" {
+            args.extend(["--expert", d]);
+        }
+        let out = pushgen(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let (expert, baseline) = (eval("expert"), eval("baseline"));
+    for v in [&expert, &baseline] {
+        for k in [
+            "policy",
+            "size_cm",
+            "trials",
+            "successes",
+            "success_rate",
+            "success_ci95",
+            "mean_travel_m",
+            "mean_pushes",
+        ] {
+            assert!(!v[k].is_null(), "{k} missing in {v}");
+        }
+        assert!(v["success_rate"].as_f64().unwrap() >= 0.9, "{v}");
+    }
+    let travel = |v: &serde_json::Value| v["mean_travel_m"].as_f64().unwrap();
+    assert!(
+        travel(&expert) < travel(&baseline),
+        "expert {expert} vs baseline {baseline}"
+    );
+    assert_eq!(
+        eval("expert"),
+        expert,
+        "the same seed must give the same trials"
+    );
+    // An expert built for another size is refused, naming both sizes.
+    let out = pushgen(&[
+        "eval", "--policy", "expert", "--expert", d, "--size", "6x14", "--trials", "2",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("built for a 4x10 cm cuboid, not 6x14"),
+        "{err}"
+    );
+    // A damaged expert file is refused.
+    let path = dir.path().join("expert.bin");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&path, bytes).unwrap();
+    let out = pushgen(&[
+        "eval", "--policy", "expert", "--expert", d, "--size", "4x10", "--trials", "2",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("checksum"));
+}
+
+#[test]
+fn eval_without_an_expert_directory_says_what_to_do() {
+    let out = pushgen(&["eval", "--policy", "expert", "--size", "6x14"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--expert DIR"));
+    let out = pushgen(&[
+        "eval",
+        "--policy",
+        "expert",
+        "--size",
+        "6x14",
+        "--expert",
+        "/nonexistent/x",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("pushgen expert build --size 6x14"));
+}

@@ -6,9 +6,13 @@
 //! its inputs (and of an explicit seed where randomness is involved).
 
 pub mod actions;
+pub mod baseline;
 pub mod camera;
+pub mod evaluation;
 pub mod geometry;
+pub mod mdp;
 pub mod navigation;
+pub mod policy;
 pub mod quasi_static;
 pub mod workload;
 pub mod world;
@@ -17,4 +21,5 @@ pub use actions::PushAction;
 pub use camera::{DepthCamera, Observation, Renderer};
 pub use geometry::{CuboidSize, Footprint, Pose2, Vec2};
 pub use navigation::{Navigator, Path};
+pub use policy::{Policy, PolicyError, PolicyStep};
 pub use world::{CuboidParams, PhysicsParams, PushOutcome, PushWorld, SceneState, SimError};

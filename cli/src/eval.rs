@@ -1,0 +1,120 @@
+//! `pushgen eval`: closed-loop evaluation of the baseline or an MDP expert on one cuboid size,
+//! printed as a row of the paper's Table I (or one JSON object).
+
+use crate::expert;
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use pushgen_sim::baseline::BaselinePolicy;
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate};
+use pushgen_sim::mdp::ExpertPolicy;
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld};
+use serde_json::json;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum PolicyKind {
+    /// The paper's scripted baseline (85% push point, A* navigation, perpendicular pushes).
+    Baseline,
+    /// An MDP expert built by `pushgen expert build` (needs --expert DIR).
+    Expert,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Which policy to evaluate.
+    #[arg(long, env = "PUSHGEN_POLICY", value_enum)]
+    policy: PolicyKind,
+    /// Footprint in cm, e.g. 6x14.
+    #[arg(long, env = "PUSHGEN_SIZE")]
+    size: String,
+    /// Number of seeded trials.
+    #[arg(long, env = "PUSHGEN_TRIALS", default_value_t = 50)]
+    trials: usize,
+    /// Seed of the initial poses.
+    #[arg(long, env = "PUSHGEN_SEED", default_value_t = 1)]
+    seed: u64,
+    /// Pushes allowed per trial.
+    #[arg(long, env = "PUSHGEN_PUSH_BUDGET", default_value_t = 50)]
+    push_budget: usize,
+    /// Directory of the expert (from `pushgen expert build`).
+    #[arg(long, env = "PUSHGEN_EXPERT")]
+    expert: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    json: bool,
+}
+
+pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+    let size = CuboidSize::parse_cm(&a.size)?;
+    anyhow::ensure!(
+        (1..=100_000).contains(&a.trials),
+        "--trials must be between 1 and 100000, got {}",
+        a.trials
+    );
+    anyhow::ensure!(
+        (1..=1000).contains(&a.push_budget),
+        "--push-budget must be between 1 and 1000"
+    );
+    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default())?;
+    let protocol = EvalProtocol {
+        trials: a.trials,
+        seed: a.seed,
+        push_budget: a.push_budget,
+        ..EvalProtocol::default()
+    };
+    let summary = match a.policy {
+        PolicyKind::Baseline => evaluate(&world, || BaselinePolicy::new(size), &protocol),
+        PolicyKind::Expert => {
+            let dir = a
+                .expert
+                .as_ref()
+                .context("--policy expert needs --expert DIR (from `pushgen expert build`)")?;
+            let sol = Arc::new(expert::load(dir, size)?);
+            evaluate(&world, || ExpertPolicy::new(sol.clone()), &protocol)
+        }
+    };
+    if a.json {
+        println!("{}", summary_json(&summary));
+    } else {
+        println!("{}", table_row(&summary));
+    }
+    Ok(())
+}
+
+/// The JSON object of `pushgen eval --json` (and of the reports).
+pub fn summary_json(s: &EvalSummary) -> serde_json::Value {
+    json!({
+        "policy": s.policy,
+        "size_cm": [s.size_cm.0, s.size_cm.1],
+        "trials": s.trials,
+        "successes": s.successes,
+        "success_rate": s.success_rate,
+        "success_ci95": [s.success_ci95.0, s.success_ci95.1],
+        "mean_travel_m": s.mean_travel_m,
+        "mean_pushes": s.mean_pushes,
+        "failures": s.results.iter().filter(|r| !r.success).map(|r| json!({
+            "trial": r.index, "pushes": r.pushes, "final_ori_deg": r.final_ori_deg, "error": r.error,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// A Table I row: `(L, W)  policy  success [ci] / travel m (pushes)`.
+pub fn table_row(s: &EvalSummary) -> String {
+    let travel = s
+        .mean_travel_m
+        .map_or("-".to_string(), |t| format!("{t:.2}"));
+    let pushes = s.mean_pushes.map_or("-".to_string(), |p| format!("{p:.1}"));
+    format!(
+        "({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
+        s.size_cm.0,
+        s.size_cm.1,
+        s.policy,
+        s.success_rate,
+        s.success_ci95.0,
+        s.success_ci95.1,
+        travel,
+        pushes,
+        s.trials
+    )
+}

@@ -1,0 +1,286 @@
+//! The closed-loop evaluation harness: run a policy from many random initial scenes and report
+//! its success rate (with a Wilson score interval), travel and push counts.
+//!
+//! # Protocol
+//!
+//! Trial `i` of an [`EvalProtocol`] with seed `s` draws its initial scene from
+//! `ChaCha8Rng::seed_from_u64(s)` after `set_stream(i as u64)`, so each trial is reproducible
+//! from (seed, trial index) whatever thread runs it. In this order:
+//!
+//! 1. The cuboid is placed at the origin with `theta` drawn uniformly from [0, pi); a draw
+//!    inside the goal region (ori in (75, 105) degrees) is discarded and redrawn.
+//! 2. The fingertip is drawn uniformly from the box x in [-0.35, 0.35] m, y in [-0.40, 0] m
+//!    (x first, then y) and redrawn until both hold:
+//!    - its surface gap, the distance from its centre to the footprint minus
+//!      `FINGERTIP_RADIUS`, lies in [`EvalProtocol::min_start_gap`],
+//!      [`EvalProtocol::max_start_gap`]] (default [0.05, 0.20] m);
+//!    - it is on the robot's side of the cuboid: `fingertip.y <
+//!      footprint.closest_point(fingertip).y`.
+//!
+//! A trial then repeats, at most [`EvalProtocol::push_budget`] times: render an observation
+//! (default [`DepthCamera`], no noise) if the policy asks for one; ask the policy for a step;
+//! move the fingertip along its approach (the policy keeps it collision-free) and push. It
+//! succeeds as soon as the cuboid's orientation is in the goal region after a push. An error
+//! from the policy or the world ends the trial as a failure and keeps the message. Travel is
+//! the approach length plus the push length, summed over the trial.
+
+use crate::camera::{DepthCamera, Renderer};
+use crate::geometry::{Footprint, Pose2, Vec2, in_goal_region};
+use crate::policy::Policy;
+use crate::world::{FINGERTIP_RADIUS, PushWorld, SceneState};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// z of the two-sided 95% normal quantile, for the Wilson score interval.
+pub const Z95: f64 = 1.959964;
+
+/// How an evaluation is run; see the module documentation for the protocol.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EvalProtocol {
+    /// Number of trials (default 50).
+    pub trials: usize,
+    /// Seed of the initial scenes (default 1).
+    pub seed: u64,
+    /// Pushes allowed per trial before it counts as a failure (default 50).
+    pub push_budget: usize,
+    /// Smallest initial gap between the fingertip's surface and the cuboid, m (default 0.05).
+    pub min_start_gap: f64,
+    /// Largest initial gap between the fingertip's surface and the cuboid, m (default 0.20).
+    pub max_start_gap: f64,
+}
+
+impl Default for EvalProtocol {
+    fn default() -> Self {
+        Self {
+            trials: 50,
+            seed: 1,
+            push_budget: 50,
+            min_start_gap: 0.05,
+            max_start_gap: 0.20,
+        }
+    }
+}
+
+/// What happened in one trial.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialResult {
+    /// Trial index (the RNG stream of its initial scene).
+    pub index: usize,
+    /// Whether the cuboid reached the goal region within the push budget.
+    pub success: bool,
+    /// Pushes made.
+    pub pushes: usize,
+    /// Fingertip travel, approaches plus pushes, m.
+    pub travel_m: f64,
+    /// Orientation of the cuboid at the end, degrees in [0, 180).
+    pub final_ori_deg: f64,
+    /// The error that ended the trial, if one did.
+    pub error: Option<String>,
+}
+
+/// The result of evaluating one policy on one cuboid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    /// Policy name.
+    pub policy: String,
+    /// Cuboid sides in cm, paper order (short, long), rounded to 1e-6 cm.
+    pub size_cm: (f64, f64),
+    /// Number of trials.
+    pub trials: usize,
+    /// Successful trials.
+    pub successes: usize,
+    /// successes / trials (0 for no trials).
+    pub success_rate: f64,
+    /// 95% Wilson score interval of the success rate.
+    pub success_ci95: (f64, f64),
+    /// Mean travel over the successful trials, m (None without any).
+    pub mean_travel_m: Option<f64>,
+    /// Mean number of pushes over the successful trials (None without any).
+    pub mean_pushes: Option<f64>,
+    /// Every trial, ordered by index.
+    pub results: Vec<TrialResult>,
+}
+
+/// The 95% Wilson score interval (z = 1.959964) of a binomial proportion; (0, 1) for no trials.
+pub fn wilson_interval(successes: usize, trials: usize) -> (f64, f64) {
+    if trials == 0 {
+        return (0.0, 1.0);
+    }
+    let n = trials as f64;
+    let p = successes as f64 / n;
+    let z2 = Z95 * Z95;
+    let denom = 1.0 + z2 / n;
+    let centre = (p + z2 / (2.0 * n)) / denom;
+    let half = Z95 / denom * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    // The bounds are exactly 0 for no successes and exactly 1 for all; rounding would miss.
+    let lo = if successes == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if successes >= trials {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    (lo, hi)
+}
+
+/// The initial scene of trial `index` (see the module documentation).
+pub fn initial_scene(world: &PushWorld, protocol: &EvalProtocol, index: usize) -> SceneState {
+    let mut rng = ChaCha8Rng::seed_from_u64(protocol.seed);
+    rng.set_stream(index as u64);
+    let cuboid = loop {
+        let pose = Pose2::new(0.0, 0.0, rng.random_range(0.0..std::f64::consts::PI));
+        if !in_goal_region(pose.ori_deg()) {
+            break pose;
+        }
+    };
+    let fp = world.footprint(cuboid);
+    let fingertip = loop {
+        let x = rng.random_range(-0.35..=0.35);
+        let y = rng.random_range(-0.40..=0.0);
+        let p = Vec2::new(x, y);
+        if start_is_valid(&fp, protocol, p) {
+            break p;
+        }
+    };
+    SceneState { cuboid, fingertip }
+}
+
+/// Whether `p` satisfies the protocol's initial fingertip rule for the footprint `fp`.
+fn start_is_valid(fp: &Footprint, protocol: &EvalProtocol, p: Vec2) -> bool {
+    let gap = fp.distance_to_point(p) - FINGERTIP_RADIUS;
+    (protocol.min_start_gap..=protocol.max_start_gap).contains(&gap) && p.y < fp.closest_point(p).y
+}
+
+/// Runs trial `index` of `protocol` with `policy`.
+pub fn run_trial<P: Policy>(
+    world: &PushWorld,
+    policy: &mut P,
+    protocol: &EvalProtocol,
+    index: usize,
+) -> TrialResult {
+    let mut scene = initial_scene(world, protocol, index);
+    let mut renderer = policy
+        .needs_observation()
+        .then(|| Renderer::new(DepthCamera::default(), *world.cuboid()));
+    let mut pushes = 0;
+    let mut travel_m = 0.0;
+    let mut success = false;
+    let mut error = None;
+    while pushes < protocol.push_budget {
+        let observation = renderer.as_mut().map(|r| r.observe(&scene, None));
+        let step = match policy.act(observation.as_ref(), &scene) {
+            Ok(step) => step,
+            Err(e) => {
+                error = Some(e.to_string());
+                break;
+            }
+        };
+        if let Some(first) = step.approach.first()
+            && first.distance(scene.fingertip) > 1e-9
+        {
+            error = Some(format!(
+                "policy {} started its approach at ({:.4}, {:.4}) m, not at the fingertip ({:.4}, {:.4}) m",
+                policy.name(),
+                first.x,
+                first.y,
+                scene.fingertip.x,
+                scene.fingertip.y
+            ));
+            break;
+        }
+        travel_m += step.approach_length();
+        if let Some(last) = step.approach.last() {
+            scene.fingertip = *last;
+        }
+        let outcome = match world.push(&scene, step.push) {
+            Ok(outcome) => outcome,
+            Err(e) => {
+                error = Some(e.to_string());
+                break;
+            }
+        };
+        pushes += 1;
+        travel_m += outcome.travel;
+        scene = outcome.after;
+        if in_goal_region(scene.cuboid.ori_deg()) {
+            success = true;
+            break;
+        }
+    }
+    TrialResult {
+        index,
+        success,
+        pushes,
+        travel_m,
+        final_ori_deg: scene.cuboid.ori_deg(),
+        error,
+    }
+}
+
+/// Runs every trial of `protocol` in parallel, each with its own policy from `make_policy`.
+///
+/// Results are ordered by trial index and every trial depends only on (seed, index), so the
+/// summary is identical whatever the number of threads.
+pub fn evaluate<P: Policy, F: Fn() -> P + Sync>(
+    world: &PushWorld,
+    make_policy: F,
+    protocol: &EvalProtocol,
+) -> EvalSummary {
+    let results: Vec<TrialResult> = (0..protocol.trials)
+        .into_par_iter()
+        .map(|i| run_trial(world, &mut make_policy(), protocol, i))
+        .collect();
+    let trials = results.len();
+    let won: Vec<&TrialResult> = results.iter().filter(|r| r.success).collect();
+    let successes = won.len();
+    let mean = |f: fn(&TrialResult) -> f64| {
+        (successes > 0).then(|| won.iter().map(|r| f(r)).sum::<f64>() / successes as f64)
+    };
+    EvalSummary {
+        policy: make_policy().name().to_string(),
+        size_cm: {
+            // Round off the m -> cm conversion's last bits (0.14 m is 14.000000000000002 cm).
+            let (a, b) = world.cuboid().size.cm();
+            let r = |v: f64| (v * 1e6).round() / 1e6;
+            (r(a), r(b))
+        },
+        trials,
+        successes,
+        success_rate: if trials > 0 {
+            successes as f64 / trials as f64
+        } else {
+            0.0
+        },
+        success_ci95: wilson_interval(successes, trials),
+        mean_travel_m: mean(|r| r.travel_m),
+        mean_pushes: mean(|r| r.pushes as f64),
+        results,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: (f64, f64), b: (f64, f64)) -> bool {
+        (a.0 - b.0).abs() < 1e-4 && (a.1 - b.1).abs() < 1e-4
+    }
+
+    #[test]
+    fn wilson_interval_matches_known_values() {
+        assert!(close(wilson_interval(50, 50), (0.9287, 1.0)));
+        assert!(close(wilson_interval(0, 10), (0.0, 0.2775)));
+        // 5/10: 0.5 +- 0.2634 (symmetric).
+        assert!(close(wilson_interval(5, 10), (0.2366, 0.7634)));
+        // 45/50: (0.7864, 0.9565).
+        assert!(close(wilson_interval(45, 50), (0.7864, 0.9565)));
+        assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
+        assert_eq!(wilson_interval(7, 7).1, 1.0);
+        assert_eq!(wilson_interval(0, 7).0, 0.0);
+    }
+}

@@ -1,0 +1,122 @@
+//! The evaluation harness: the initial-scene protocol, reproducibility, and the scripted
+//! baseline's closed-loop performance and collision-free approaches.
+
+use pushgen_sim::baseline::BaselinePolicy;
+use pushgen_sim::evaluation::{EvalProtocol, evaluate, initial_scene, run_trial};
+use pushgen_sim::geometry::in_goal_region;
+use pushgen_sim::world::FINGERTIP_RADIUS;
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, Policy, PushWorld};
+
+fn size_6x14() -> CuboidSize {
+    CuboidSize::from_cm(6.0, 14.0).unwrap()
+}
+
+fn world() -> PushWorld {
+    PushWorld::new(CuboidParams::new(size_6x14()), PhysicsParams::default()).unwrap()
+}
+
+fn protocol(trials: usize) -> EvalProtocol {
+    EvalProtocol {
+        trials,
+        ..EvalProtocol::default()
+    }
+}
+
+#[test]
+fn initial_scenes_respect_the_protocol() {
+    let w = world();
+    let p = EvalProtocol::default();
+    for i in 0..200 {
+        let s = initial_scene(&w, &p, i);
+        assert_eq!((s.cuboid.x, s.cuboid.y), (0.0, 0.0));
+        assert!(
+            (0.0..std::f64::consts::PI).contains(&s.cuboid.theta),
+            "{s:?}"
+        );
+        assert!(!in_goal_region(s.cuboid.ori_deg()), "trial {i}: {s:?}");
+        let fp = w.footprint(s.cuboid);
+        let gap = fp.distance_to_point(s.fingertip) - FINGERTIP_RADIUS;
+        assert!((0.05..=0.20).contains(&gap), "trial {i}: gap {gap}");
+        assert!(s.fingertip.y < fp.closest_point(s.fingertip).y, "trial {i}");
+        assert!(s.fingertip.y <= 0.0 && s.fingertip.x.abs() <= 0.35);
+    }
+    // Different indices and seeds give different scenes.
+    assert_ne!(initial_scene(&w, &p, 0), initial_scene(&w, &p, 1));
+    let other = EvalProtocol { seed: 2, ..p };
+    assert_ne!(initial_scene(&w, &p, 0), initial_scene(&w, &other, 0));
+}
+
+#[test]
+fn trials_and_summaries_are_reproducible() {
+    let w = world();
+    let p = protocol(4);
+    let mut a = BaselinePolicy::new(size_6x14());
+    let mut b = BaselinePolicy::new(size_6x14());
+    assert_eq!(run_trial(&w, &mut a, &p, 3), run_trial(&w, &mut b, &p, 3));
+    let make = || BaselinePolicy::new(size_6x14());
+    let first = evaluate(&w, make, &p);
+    assert_eq!(first, evaluate(&w, make, &p));
+    assert_eq!(
+        first.results.iter().map(|r| r.index).collect::<Vec<_>>(),
+        [0, 1, 2, 3]
+    );
+    // A trial run alone equals the same trial inside a parallel evaluation.
+    assert_eq!(first.results[2], run_trial(&w, &mut a, &p, 2));
+}
+
+#[test]
+fn baseline_turns_6x14_into_the_goal() {
+    let w = world();
+    let summary = evaluate(&w, || BaselinePolicy::new(size_6x14()), &protocol(10));
+    assert_eq!(summary.policy, "baseline");
+    assert_eq!(summary.size_cm, (6.0, 14.0));
+    assert!(summary.successes >= 9, "{summary:#?}");
+    for r in summary.results.iter().filter(|r| r.success) {
+        assert!(
+            in_goal_region(r.final_ori_deg) && r.error.is_none(),
+            "{r:?}"
+        );
+    }
+    let travel = summary.mean_travel_m.unwrap();
+    assert!((0.05..=1.0).contains(&travel), "mean travel {travel} m");
+    let (lo, hi) = summary.success_ci95;
+    assert!(lo <= summary.success_rate && summary.success_rate <= hi);
+}
+
+/// Replays baseline trials and checks every approach leg against the cuboid: at least the
+/// fingertip radius away, except that the first leg may stay as close as the fingertip starts
+/// (one left resting against the cuboid by the last push backs straight out from there).
+#[test]
+fn baseline_approaches_keep_clear_of_the_cuboid() {
+    let w = world();
+    let p = EvalProtocol::default();
+    let mut legs = 0;
+    for i in 0..5 {
+        let mut scene = initial_scene(&w, &p, i);
+        let mut policy = BaselinePolicy::new(size_6x14());
+        for _ in 0..p.push_budget {
+            let step = policy.act(None, &scene).unwrap();
+            let fp = w.footprint(scene.cuboid);
+            let start_distance = fp.distance_to_point(scene.fingertip);
+            for (k, seg) in step.approach.windows(2).enumerate() {
+                let allowed = if k == 0 {
+                    start_distance
+                } else {
+                    f64::INFINITY
+                };
+                let need = FINGERTIP_RADIUS.min(allowed) - 1e-9;
+                let d = fp.distance_to_segment(seg[0], seg[1]);
+                assert!(d >= need, "trial {i}: leg {seg:?} is {d} m from the cuboid");
+                legs += 1;
+            }
+            if let Some(last) = step.approach.last() {
+                scene.fingertip = *last;
+            }
+            scene = w.push(&scene, step.push).unwrap().after;
+            if in_goal_region(scene.cuboid.ori_deg()) {
+                break;
+            }
+        }
+    }
+    assert!(legs > 5);
+}

@@ -4,7 +4,7 @@
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use pushgen_sim::mdp::{self, Solution, StateSpace, TransitionParams};
+use pushgen_sim::mdp::{self, PushCost, Solution, SolveParams, StateSpace, TransitionParams};
 use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams};
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -36,6 +36,13 @@ pub struct BuildArgs {
     /// Orientation bins over [0, 180) degrees (a multiple of 12).
     #[arg(long, env = "PUSHGEN_ORI_BINS", default_value_t = 36)]
     ori_bins: usize,
+    /// What a push costs in value iteration: the paper's -1 per push, or -1 per 3 cm of
+    /// fingertip travel.
+    #[arg(long, env = "PUSHGEN_COST", value_enum, default_value_t = CostArg::PerPush)]
+    cost: CostArg,
+    /// Discount factor of value iteration, in (0, 1).
+    #[arg(long, env = "PUSHGEN_DISCOUNT", default_value_t = mdp::DISCOUNT)]
+    discount: f64,
     /// Seed of the transition samples.
     #[arg(long, env = "PUSHGEN_SEED", default_value_t = 1)]
     seed: u64,
@@ -45,6 +52,13 @@ pub struct BuildArgs {
     /// Print the summary as one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
+}
+
+/// `--cost` values.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum CostArg {
+    PerPush,
+    PerTravel,
 }
 
 pub fn run(cmd: ExpertCommand) -> anyhow::Result<()> {
@@ -71,6 +85,15 @@ fn build(a: BuildArgs) -> anyhow::Result<()> {
         seed: a.seed,
     };
     params.validate()?;
+    let solve = SolveParams {
+        cost: match a.cost {
+            CostArg::PerPush => PushCost::PerPush,
+            CostArg::PerTravel => PushCost::PerTravel,
+        },
+        discount: a.discount,
+        ..SolveParams::default()
+    };
+    solve.validate()?;
     if let Some(t) = a.threads {
         rayon::ThreadPoolBuilder::new()
             .num_threads(t)
@@ -91,7 +114,7 @@ fn build(a: BuildArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let sampling_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let solution = mdp::value_iteration(&table)?;
+    let solution = mdp::value_iteration(&table, &solve)?;
     let solve_s = t1.elapsed().as_secs_f64();
     write(&a.out.join("transitions.bin"), &table.to_bytes())?;
     write(&a.out.join("expert.bin"), &solution.to_bytes())?;
@@ -99,6 +122,10 @@ fn build(a: BuildArgs) -> anyhow::Result<()> {
         "size_cm": [size.cm().0, size.cm().1],
         "states": n,
         "samples_per_state_action": a.samples,
+        "cell_m": params.space.cell,
+        "ori_bins": params.space.ori_bins,
+        "cost": solve.cost,
+        "discount": solve.discount,
         "transitions": table.next.len(),
         "sampling_s": sampling_s,
         "value_iteration_s": solve_s,

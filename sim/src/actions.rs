@@ -57,6 +57,15 @@ impl PushAction {
         }
     }
 
+    /// Length of the fingertip displacement this action commands, m (the same in every scene).
+    pub fn nominal_length(self) -> f64 {
+        match self {
+            PushAction::Forward1 | PushAction::Left1 | PushAction::Right1 => 0.01,
+            PushAction::Forward2 | PushAction::Left2 | PushAction::Right2 => 0.02,
+            PushAction::Forward3 | PushAction::Perpendicular3 => 0.03,
+        }
+    }
+
     /// The fingertip displacement this action commands in `scene`, m.
     pub fn displacement(self, size: CuboidSize, scene: &SceneState) -> Vec2 {
         match self {
@@ -92,5 +101,9 @@ mod tests {
         let d = PushAction::Perpendicular3.displacement(size, &scene);
         assert!((d.x - 0.03).abs() < 1e-12 && d.y.abs() < 1e-12, "{d:?}");
         assert_eq!(PushAction::ALL.map(|a| a.index()), [0, 1, 2, 3, 4, 5, 6, 7]);
+        for a in PushAction::ALL {
+            let len = a.displacement(size, &scene).norm();
+            assert!((len - a.nominal_length()).abs() < 1e-12, "{a:?}: {len}");
+        }
     }
 }

@@ -14,6 +14,7 @@ pub mod mdp;
 pub mod navigation;
 pub mod policy;
 pub mod quasi_static;
+pub mod rollout;
 pub mod workload;
 pub mod world;
 

@@ -15,8 +15,12 @@
 //! range of state indices is therefore independent of how the states are split into chunks:
 //! merged chunks equal one run over all states, byte for byte.
 //!
-//! Rewards (the paper's): +10 on reaching the goal region, -1 per push; discount
-//! [`DISCOUNT`], value iteration stops when no value changes by more than [`TOLERANCE`].
+//! Rewards: +10 on reaching the goal region, and a cost for every push ([`PushCost`]): the
+//! paper's -1 per push (the default), or -1 per 3 cm of commanded fingertip travel (a 3 cm
+//! push costs the paper's -1, a 1 cm push a third of it). Charging travel lowers the expert's
+//! travel by 3-5% but, on a 1 cm grid, lets it loop on tiny pushes in a few trials (8x18:
+//! 0.96 success); see BENCHMARKS.md. Discount [`DISCOUNT`]; value iteration stops when no
+//! value changes by more than [`TOLERANCE`] in a sweep. All three are [`SolveParams`] fields.
 
 use crate::actions::PushAction;
 use crate::geometry::{GOAL_MAX_DEG, GOAL_MIN_DEG, Pose2, Vec2, normalize_ori_deg};
@@ -37,14 +41,97 @@ use std::sync::atomic::{AtomicU64, Ordering};
 pub const ACTIONS: usize = PushAction::ALL.len();
 /// Reward for a push that reaches the goal region.
 pub const GOAL_REWARD: f64 = 10.0;
-/// Reward (cost) of every push.
+/// Reward (cost) of a push under [`PushCost::PerPush`], and of 3 cm of travel under
+/// [`PushCost::PerTravel`].
 pub const PUSH_REWARD: f64 = -1.0;
-/// Discount factor of value iteration.
+/// Default discount factor of value iteration.
 pub const DISCOUNT: f64 = 0.95;
-/// Value iteration stops when the largest change of a value in one sweep is below this.
+/// Default stopping tolerance: value iteration stops when the largest change of a value in one
+/// sweep is at most this.
 pub const TOLERANCE: f64 = 1e-6;
-/// Value iteration gives up after this many sweeps.
+/// Default limit of sweeps.
 pub const MAX_SWEEPS: usize = 2000;
+/// Travel that [`PushCost::PerTravel`] charges [`PUSH_REWARD`] for, m.
+pub const TRAVEL_COST_UNIT_M: f64 = 0.03;
+
+/// How value iteration charges a push.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PushCost {
+    /// The paper's reward: -1 for every push, whatever its length.
+    PerPush,
+    /// -1 per [`TRAVEL_COST_UNIT_M`] of the action's commanded fingertip travel.
+    PerTravel,
+}
+
+impl PushCost {
+    /// The reward of taking `action`.
+    pub fn reward(self, action: PushAction) -> f64 {
+        match self {
+            PushCost::PerPush => PUSH_REWARD,
+            PushCost::PerTravel => PUSH_REWARD * action.nominal_length() / TRAVEL_COST_UNIT_M,
+        }
+    }
+}
+
+/// How an MDP is solved.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SolveParams {
+    /// The cost of a push.
+    pub cost: PushCost,
+    /// Discount factor, in (0, 1).
+    pub discount: f64,
+    /// Stop when no value changes by more than this in a sweep.
+    pub tolerance: f64,
+    /// Stop after this many sweeps even if the tolerance is not met.
+    pub max_sweeps: usize,
+}
+
+impl Default for SolveParams {
+    fn default() -> Self {
+        Self {
+            cost: PushCost::PerPush,
+            discount: DISCOUNT,
+            tolerance: TOLERANCE,
+            max_sweeps: MAX_SWEEPS,
+        }
+    }
+}
+
+impl SolveParams {
+    /// Checks the fields.
+    pub fn validate(&self) -> Result<(), MdpError> {
+        if !(self.discount > 0.0 && self.discount < 1.0) {
+            return Err(MdpError::InvalidParameter {
+                name: "discount",
+                message: format!("{} is outside (0, 1)", self.discount),
+            });
+        }
+        if !(self.tolerance >= 0.0 && self.tolerance.is_finite()) {
+            return Err(MdpError::InvalidParameter {
+                name: "tolerance",
+                message: format!("{} is not a finite number >= 0", self.tolerance),
+            });
+        }
+        if !(1..=1_000_000).contains(&self.max_sweeps) {
+            return Err(MdpError::InvalidParameter {
+                name: "max_sweeps",
+                message: format!("{} is outside [1, 1000000]", self.max_sweeps),
+            });
+        }
+        Ok(())
+    }
+
+    /// Value of a state from which no sampled push was possible (the cell lies inside the
+    /// cuboid): the value of paying the dearest push forever without reaching the goal.
+    pub fn blocked_value(&self) -> f64 {
+        let dearest = PushAction::ALL
+            .iter()
+            .map(|a| self.cost.reward(*a))
+            .fold(0.0, f64::min);
+        dearest / (1.0 - self.discount)
+    }
+}
 
 /// Errors of the MDP expert.
 #[derive(Debug, thiserror::Error)]
@@ -395,19 +482,18 @@ pub struct Solution {
     pub q: Vec<f32>,
     /// Greedy action index per state (ties to the lowest index).
     pub policy: Vec<u8>,
+    /// How it was solved.
+    pub solve: SolveParams,
     /// Sweeps value iteration ran.
     pub sweeps: usize,
     /// Largest value change in the last sweep.
     pub residual: f64,
 }
 
-/// Value of a state from which no sampled push was possible (the cell lies inside the cuboid):
-/// the value of never reaching the goal.
-pub const BLOCKED_VALUE: f64 = PUSH_REWARD / (1.0 - DISCOUNT);
-
 /// Solves the MDP by value iteration (Jacobi sweeps, parallel over states: the result does not
 /// depend on the thread count).
-pub fn value_iteration(table: &TransitionTable) -> Result<Solution, MdpError> {
+pub fn value_iteration(table: &TransitionTable, solve: &SolveParams) -> Result<Solution, MdpError> {
+    solve.validate()?;
     let n = table.params.space.len();
     if table.states != (0..n) {
         return Err(MdpError::BadChunks(
@@ -420,18 +506,24 @@ pub fn value_iteration(table: &TransitionTable) -> Result<Solution, MdpError> {
     let mut next_v = vec![0.0f64; n];
     let mut sweeps = 0;
     let mut residual = f64::INFINITY;
+    let push_reward = PushAction::ALL.map(|a| solve.cost.reward(a));
+    let blocked = solve.blocked_value();
     let q_of = |s: usize, a: usize, v: &[f64]| -> Option<f64> {
         let mut total = 0u32;
         let mut acc = 0.0;
         for (sn, c) in table.successors(s, a) {
-            let r = PUSH_REWARD + if goal[sn] { GOAL_REWARD } else { 0.0 };
-            let future = if goal[sn] { 0.0 } else { DISCOUNT * v[sn] };
+            let r = push_reward[a] + if goal[sn] { GOAL_REWARD } else { 0.0 };
+            let future = if goal[sn] {
+                0.0
+            } else {
+                solve.discount * v[sn]
+            };
             acc += c as f64 * (r + future);
             total += c as u32;
         }
         (total > 0).then(|| acc / total as f64)
     };
-    while sweeps < MAX_SWEEPS && residual > TOLERANCE {
+    while sweeps < solve.max_sweeps && residual > solve.tolerance {
         next_v.par_iter_mut().enumerate().for_each(|(s, out)| {
             *out = if goal[s] {
                 0.0
@@ -439,7 +531,7 @@ pub fn value_iteration(table: &TransitionTable) -> Result<Solution, MdpError> {
                 (0..ACTIONS)
                     .filter_map(|a| q_of(s, a, &v))
                     .fold(None, |m: Option<f64>, q| Some(m.map_or(q, |m| m.max(q))))
-                    .unwrap_or(BLOCKED_VALUE)
+                    .unwrap_or(blocked)
             };
         });
         residual = v
@@ -461,7 +553,7 @@ pub fn value_iteration(table: &TransitionTable) -> Result<Solution, MdpError> {
                 let val = if goal[s] {
                     0.0
                 } else {
-                    q_of(s, a, &v).unwrap_or(BLOCKED_VALUE)
+                    q_of(s, a, &v).unwrap_or(blocked)
                 };
                 *q_out = val as f32;
                 if val > best {
@@ -475,9 +567,21 @@ pub fn value_iteration(table: &TransitionTable) -> Result<Solution, MdpError> {
         values: v.iter().map(|x| *x as f32).collect(),
         q,
         policy,
+        solve: *solve,
         sweeps,
         residual,
     })
+}
+
+/// What the expert decided in one scene.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExpertDecision {
+    /// The discrete state the scene falls in.
+    pub state: usize,
+    /// The greedy action.
+    pub action: PushAction,
+    /// Q-values of the state, in [`PushAction::ALL`] order.
+    pub q: [f32; ACTIONS],
 }
 
 /// The MDP expert as a policy: discretise the simulator state, look the action up.
@@ -493,13 +597,29 @@ impl ExpertPolicy {
     }
     /// The action the expert takes in `scene`.
     pub fn action(&self, scene: &SceneState) -> PushAction {
+        self.decide(scene).action
+    }
+
+    /// The expert's decision in `scene`: its discrete state, the action and the Q-values.
+    pub fn decide(&self, scene: &SceneState) -> ExpertDecision {
         let rel = scene.fingertip - scene.cuboid.centre();
         let (s, _) = self
             .solution
             .params
             .space
             .discretise(rel, scene.cuboid.ori_deg());
-        PushAction::ALL[self.solution.policy[s] as usize]
+        let mut q = [0.0f32; ACTIONS];
+        q.copy_from_slice(&self.solution.q[s * ACTIONS..(s + 1) * ACTIONS]);
+        ExpertDecision {
+            state: s,
+            action: PushAction::ALL[self.solution.policy[s] as usize],
+            q,
+        }
+    }
+
+    /// The solution it looks actions up in.
+    pub fn solution(&self) -> &Solution {
+        &self.solution
     }
 }
 
@@ -526,15 +646,19 @@ impl Policy for ExpertPolicy {
 // sha256 of everything before it (32 bytes).
 
 const MAGIC: &[u8; 8] = b"PUSHGENM";
-/// Version of the expert file format; files of another version are refused.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the expert file format; files of another version are refused. Version 2 added
+/// the state range of a chunk and the solve parameters.
+pub const FORMAT_VERSION: u32 = 2;
 const KIND_TRANSITIONS: u8 = 1;
 const KIND_SOLUTION: u8 = 2;
 
 #[derive(Serialize, Deserialize)]
 struct Header {
     params: TransitionParams,
+    /// States the arrays cover (a chunk of a transition table covers a sub-range).
+    states: Range<usize>,
     lens: Vec<usize>,
+    solve: Option<SolveParams>,
     sweeps: usize,
     residual: f64,
 }
@@ -637,11 +761,13 @@ fn le<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
 }
 
 impl TransitionTable {
-    /// Encodes the whole table (it must cover every state).
+    /// Encodes the table or chunk.
     pub fn to_bytes(&self) -> Vec<u8> {
         let header = Header {
             params: self.params,
+            states: self.states.clone(),
             lens: vec![self.offsets.len(), self.next.len()],
+            solve: None,
             sweeps: 0,
             residual: 0.0,
         };
@@ -659,12 +785,35 @@ impl TransitionTable {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, MdpError> {
         let what = "transition table";
         let (h, rest) = decode(what, KIND_TRANSITIONS, bytes)?;
+        let bad = |reason: String| MdpError::BadFormat { what, reason };
+        let [n_offsets, n_next] = h.lens[..] else {
+            return Err(bad("the header needs two array lengths".into()));
+        };
+        if h.states.start > h.states.end
+            || h.states.end > h.params.space.len()
+            || n_offsets != h.states.len() * ACTIONS + 1
+        {
+            return Err(bad(format!(
+                "states {:?} and {n_offsets} row offsets do not fit a space of {} states",
+                h.states,
+                h.params.space.len()
+            )));
+        }
         let mut r = Reader { rest, what };
-        let offsets = r.u32s(h.lens[0])?;
-        let next = r.u32s(h.lens[1])?;
-        let counts = r.u16s(h.lens[1])?;
+        let offsets = r.u32s(n_offsets)?;
+        let next = r.u32s(n_next)?;
+        let counts = r.u16s(n_next)?;
+        if offsets.first() != Some(&0)
+            || offsets.last().map(|o| *o as usize) != Some(n_next)
+            || offsets.windows(2).any(|w| w[0] > w[1])
+            || next.iter().any(|s| *s as usize >= h.params.space.len())
+        {
+            return Err(bad(
+                "row offsets or successor states are out of range".into()
+            ));
+        }
         Ok(Self {
-            states: 0..h.params.space.len(),
+            states: h.states,
             params: h.params,
             offsets,
             next,
@@ -678,7 +827,9 @@ impl Solution {
     pub fn to_bytes(&self) -> Vec<u8> {
         let header = Header {
             params: self.params,
+            states: 0..self.values.len(),
             lens: vec![self.values.len()],
+            solve: Some(self.solve),
             sweeps: self.sweeps,
             residual: self.residual,
         };
@@ -696,16 +847,29 @@ impl Solution {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, MdpError> {
         let what = "expert solution";
         let (h, rest) = decode(what, KIND_SOLUTION, bytes)?;
-        let n = h.lens[0];
+        let bad = |reason: String| MdpError::BadFormat { what, reason };
+        let n = h.params.space.len();
+        let (Some(solve), &[len]) = (h.solve, &h.lens[..]) else {
+            return Err(bad(
+                "the header lacks the solve parameters or the length".into()
+            ));
+        };
+        if len != n {
+            return Err(bad(format!("{len} values for a space of {n} states")));
+        }
         let mut r = Reader { rest, what };
         let values = r.f32s(n)?;
         let q = r.f32s(n * ACTIONS)?;
         let policy = r.take(n)?.to_vec();
+        if policy.iter().any(|a| *a as usize >= ACTIONS) {
+            return Err(bad("a policy entry is not an action".into()));
+        }
         Ok(Self {
             params: h.params,
             values,
             q,
             policy,
+            solve,
             sweeps: h.sweeps,
             residual: h.residual,
         })

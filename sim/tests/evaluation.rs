@@ -4,8 +4,12 @@
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, evaluate, initial_scene, run_trial};
 use pushgen_sim::geometry::in_goal_region;
+use pushgen_sim::mdp::{
+    ExpertPolicy, SolveParams, StateSpace, TransitionParams, estimate_transitions, value_iteration,
+};
 use pushgen_sim::world::FINGERTIP_RADIUS;
 use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, Policy, PushWorld};
+use std::sync::{Arc, OnceLock};
 
 fn size_6x14() -> CuboidSize {
     CuboidSize::from_cm(6.0, 14.0).unwrap()
@@ -119,4 +123,99 @@ fn baseline_approaches_keep_clear_of_the_cuboid() {
         }
     }
     assert!(legs > 5);
+}
+
+/// A coarse 6x14 expert (2 cm cells over +-32 cm, 36 bins; a few seconds to build), shared by
+/// the tests that need one.
+fn coarse_expert() -> ExpertPolicy {
+    static SOLUTION: OnceLock<Arc<pushgen_sim::mdp::Solution>> = OnceLock::new();
+    let solution = SOLUTION.get_or_init(|| {
+        let params = TransitionParams {
+            cuboid: CuboidParams::new(size_6x14()),
+            physics: PhysicsParams::default(),
+            space: StateSpace {
+                x_min: -0.32,
+                x_max: 0.32,
+                y_min: -0.32,
+                y_max: 0.32,
+                cell: 0.02,
+                ori_bins: 36,
+            },
+            samples: 4,
+            seed: 1,
+        };
+        let table = estimate_transitions(&params, 0..params.space.len(), &|_| {}).unwrap();
+        Arc::new(value_iteration(&table, &SolveParams::default()).unwrap())
+    });
+    ExpertPolicy::new(solution.clone())
+}
+
+#[test]
+fn expert_trials_are_reproducible() {
+    let w = world();
+    let p = protocol(6);
+    let (mut a, mut b) = (coarse_expert(), coarse_expert());
+    assert_eq!(run_trial(&w, &mut a, &p, 5), run_trial(&w, &mut b, &p, 5));
+    // Built outside the rayon pool: a pool thread blocked on the OnceLock would starve the
+    // build's own parallel sampling.
+    let expert = coarse_expert();
+    let first = evaluate(&w, || expert.clone(), &p);
+    assert_eq!(first, evaluate(&w, || expert.clone(), &p));
+    assert_eq!(first.results[4], run_trial(&w, &mut a, &p, 4));
+}
+
+/// The point of the expert: on the same seeded trials it succeeds as often as the baseline
+/// and its fingertip travels less (even this coarse one: about 0.88 x on 50 trials).
+#[test]
+fn expert_travels_less_than_the_baseline_on_the_same_trials() {
+    let w = world();
+    let p = protocol(30);
+    let policy = coarse_expert();
+    let expert = evaluate(&w, || policy.clone(), &p);
+    let baseline = evaluate(&w, || BaselinePolicy::new(size_6x14()), &p);
+    assert_eq!(expert.policy, "expert");
+    assert!(expert.successes >= 29, "{expert:#?}");
+    assert!(baseline.successes >= 29, "{baseline:#?}");
+    let (e, b) = (
+        expert.mean_travel_m.unwrap(),
+        baseline.mean_travel_m.unwrap(),
+    );
+    assert!(e < 0.95 * b, "expert travel {e:.3} m vs baseline {b:.3} m");
+}
+
+/// Expert rollouts (the training data): they end in the goal, every step's record is the
+/// scene before its push, the camera saw the cuboid, and a rerun gives the same records.
+#[test]
+fn expert_rollouts_reach_the_goal_and_record_every_step() {
+    use pushgen_sim::rollout::expert_rollout;
+    use pushgen_sim::{DepthCamera, Renderer};
+    let w = world();
+    let expert = coarse_expert();
+    let mut renderer = Renderer::new(DepthCamera::default(), *w.cuboid());
+    let p = protocol(4);
+    for i in 0..4 {
+        let start = initial_scene(&w, &p, i);
+        let r = expert_rollout(&w, &mut renderer, &expert, start, 50).unwrap();
+        assert!(
+            r.reached_goal && in_goal_region(r.last.cuboid.ori_deg()),
+            "{i}"
+        );
+        assert!(!r.steps.is_empty());
+        assert_eq!(r.steps[0].scene, start);
+        for (k, step) in r.steps.iter().enumerate() {
+            assert!(
+                step.observation.point_count() > 50,
+                "step {k} saw the cuboid"
+            );
+            let d = expert.decide(&step.scene);
+            assert_eq!(d.state, step.state_index);
+            let best = d.q.iter().cloned().fold(f32::MIN, f32::max);
+            assert_eq!(step.q_values[d.action.index()], best);
+            let after = w.push(&step.scene, step.action).unwrap().after;
+            let next = r.steps.get(k + 1).map_or(r.last, |s| s.scene);
+            assert_eq!(after, next, "step {k} leads to the next record");
+        }
+        let again = expert_rollout(&w, &mut renderer, &expert, start, 50).unwrap();
+        assert_eq!(again, r);
+    }
 }

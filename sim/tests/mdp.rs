@@ -1,8 +1,9 @@
 //! The MDP expert: value iteration, chunked transition estimation, the file format.
 
+use pushgen_sim::PushAction;
 use pushgen_sim::mdp::{
-    self, ACTIONS, DISCOUNT, StateSpace, TransitionParams, TransitionTable, estimate_transitions,
-    merge_chunks, value_iteration,
+    self, ACTIONS, DISCOUNT, PushCost, SolveParams, StateSpace, TransitionParams, TransitionTable,
+    estimate_transitions, merge_chunks, value_iteration,
 };
 use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams};
 
@@ -67,7 +68,11 @@ fn value_iteration_gives_the_known_optimal_values_of_a_small_mdp() {
         (7, 5, &[(6, 3), (8, 1)]), // mostly one push to the goal
         (8, 0, &[(7, 1)]),
     ]);
-    let sol = value_iteration(&t).unwrap();
+    let per_push = SolveParams {
+        cost: PushCost::PerPush,
+        ..SolveParams::default()
+    };
+    let sol = value_iteration(&t, &per_push).unwrap();
     let g = DISCOUNT;
     let v4 = -1.0 + 10.0;
     let v3 = -1.0 + g * v4;
@@ -92,6 +97,39 @@ fn value_iteration_gives_the_known_optimal_values_of_a_small_mdp() {
     assert_eq!(sol.policy[3], 2, "the expert avoids the trap");
     assert_eq!(sol.policy[7], 5);
     assert!((sol.q[3 * ACTIONS + 3] as f64 - (-1.0 + g * v0)).abs() < 1e-4);
+}
+
+#[test]
+fn travel_cost_prefers_the_shorter_of_two_ways_to_the_goal() {
+    // From state 4: forward3 (action 2, 3 cm) reaches the goal at once; left1 (action 3, 1 cm)
+    // reaches state 3, from which left1 again reaches the goal. Per push the single long push
+    // wins; per travel the two 1 cm pushes (2 cm in all) win, given a discount close enough
+    // to 1 (at 0.95 the discounted goal reward lost by the extra push outweighs 1 cm).
+    let t = hand_made(&[(4, 2, &[(5, 1)]), (4, 3, &[(3, 1)]), (3, 3, &[(6, 1)])]);
+    assert_eq!(
+        value_iteration(&t, &SolveParams::default()).unwrap().policy[4],
+        2
+    );
+    let far_sighted_per_travel = SolveParams {
+        cost: PushCost::PerTravel,
+        discount: 0.99,
+        ..SolveParams::default()
+    };
+    let per_travel = value_iteration(&t, &far_sighted_per_travel).unwrap();
+    assert_eq!(SolveParams::default().cost, PushCost::PerPush);
+    assert_eq!(per_travel.policy[4], 3);
+    let c1 = PushCost::PerTravel.reward(PushAction::Left1);
+    assert!((c1 + 1.0 / 3.0).abs() < 1e-12);
+    let v3 = c1 + 10.0;
+    let v4 = c1 + 0.99 * v3;
+    assert!((per_travel.values[4] as f64 - v4).abs() < 1e-4);
+    // Bad solve parameters are refused with the field's name.
+    let bad = SolveParams {
+        discount: 1.0,
+        ..SolveParams::default()
+    };
+    let err = value_iteration(&t, &bad).unwrap_err().to_string();
+    assert!(err.contains("discount"), "{err}");
 }
 
 fn small_real_params() -> TransitionParams {
@@ -147,7 +185,7 @@ fn files_round_trip_and_damage_is_detected() {
         TransitionTable::from_bytes(&bytes).unwrap() == t,
         "transition table round trip"
     );
-    let sol = value_iteration(&t).unwrap();
+    let sol = value_iteration(&t, &SolveParams::default()).unwrap();
     let sbytes = sol.to_bytes();
     assert!(
         mdp::Solution::from_bytes(&sbytes).unwrap() == sol,
@@ -157,6 +195,11 @@ fn files_round_trip_and_damage_is_detected() {
     damaged[40] ^= 1;
     let err = mdp::Solution::from_bytes(&damaged).unwrap_err().to_string();
     assert!(err.contains("checksum"), "{err}");
+    // A chunk round-trips with its state range.
+    let chunk = estimate_transitions(&p, 100..333, &|_| {}).unwrap();
+    let back = TransitionTable::from_bytes(&chunk.to_bytes()).unwrap();
+    assert_eq!(back.states, 100..333);
+    assert!(back == chunk, "chunk round trip");
     // A transition table is not a solution.
     let err = mdp::Solution::from_bytes(&bytes).unwrap_err().to_string();
     assert!(err.contains("kind"), "{err}");

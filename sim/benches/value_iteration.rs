@@ -3,30 +3,15 @@
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use pushgen_sim::mdp::{
-    ACTIONS, SolveParams, StateSpace, TransitionParams, estimate_transitions, value_iteration,
-};
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams};
+use pushgen_sim::mdp::{ACTIONS, SolveParams, estimate_transitions, value_iteration};
+use pushgen_sim::workload;
 use std::hint::black_box;
 
 /// Sweeps per measured solve; the tolerance is 0 so every solve runs exactly this many.
 const SWEEPS: usize = 20;
 
 fn value_iteration_backups(c: &mut Criterion) {
-    let params = TransitionParams {
-        cuboid: CuboidParams::new(CuboidSize::from_cm(6.0, 14.0).unwrap()),
-        physics: PhysicsParams::default(),
-        space: StateSpace {
-            x_min: -0.32,
-            x_max: 0.32,
-            y_min: -0.32,
-            y_max: 0.32,
-            cell: 0.02,
-            ori_bins: 36,
-        },
-        samples: 4,
-        seed: 1,
-    };
+    let params = workload::coarse_transition_params();
     let n = params.space.len();
     let table = estimate_transitions(&params, 0..n, &|_| {}).unwrap();
     let solve = SolveParams {

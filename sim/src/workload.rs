@@ -53,3 +53,23 @@ pub fn observation() -> (Renderer, SceneState, Observation) {
         Observation::empty(cam.width, cam.height),
     )
 }
+
+/// A coarse MDP of the benchmark cuboid (2 cm cells over +-32 cm, 36 orientation bins: 36,864
+/// states, 4 samples per state-action): a few seconds to build, used by the value-iteration
+/// bench and by tests that need a real expert.
+pub fn coarse_transition_params() -> crate::mdp::TransitionParams {
+    crate::mdp::TransitionParams {
+        cuboid: cuboid(),
+        physics: PhysicsParams::default(),
+        space: crate::mdp::StateSpace {
+            x_min: -0.32,
+            x_max: 0.32,
+            y_min: -0.32,
+            y_max: 0.32,
+            cell: 0.02,
+            ori_bins: 36,
+        },
+        samples: 4,
+        seed: 1,
+    }
+}

@@ -4,9 +4,7 @@
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, evaluate, initial_scene, run_trial};
 use pushgen_sim::geometry::in_goal_region;
-use pushgen_sim::mdp::{
-    ExpertPolicy, SolveParams, StateSpace, TransitionParams, estimate_transitions, value_iteration,
-};
+use pushgen_sim::mdp::{ExpertPolicy, SolveParams, estimate_transitions, value_iteration};
 use pushgen_sim::world::FINGERTIP_RADIUS;
 use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, Policy, PushWorld};
 use std::sync::{Arc, OnceLock};
@@ -130,20 +128,8 @@ fn baseline_approaches_keep_clear_of_the_cuboid() {
 fn coarse_expert() -> ExpertPolicy {
     static SOLUTION: OnceLock<Arc<pushgen_sim::mdp::Solution>> = OnceLock::new();
     let solution = SOLUTION.get_or_init(|| {
-        let params = TransitionParams {
-            cuboid: CuboidParams::new(size_6x14()),
-            physics: PhysicsParams::default(),
-            space: StateSpace {
-                x_min: -0.32,
-                x_max: 0.32,
-                y_min: -0.32,
-                y_max: 0.32,
-                cell: 0.02,
-                ori_bins: 36,
-            },
-            samples: 4,
-            seed: 1,
-        };
+        let params = pushgen_sim::workload::coarse_transition_params();
+        assert_eq!(params.cuboid.size, size_6x14());
         let table = estimate_transitions(&params, 0..params.space.len(), &|_| {}).unwrap();
         Arc::new(value_iteration(&table, &SolveParams::default()).unwrap())
     });

@@ -1,0 +1,442 @@
+//! Typed job parameters, their artifact-key stems and output keys, and seed derivation: the
+//! service contract's "Artifact keys" and "Determinism and seeds" sections as pure functions,
+//! so workers, trainers and the coordinator agree on every key.
+//!
+//! A job's key stem is unique within its campaign, names the job in logs and the store, and is
+//! the `job_key` its seed derives from:
+//!
+//! | job | stem | output keys (under `campaigns/{id}/`) |
+//! | --- | --- | --- |
+//! | transitions | `transitions/{size}/{begin:06}-{end:06}` | stem + `.pgt` |
+//! | solve | `experts/{size}/expert` | stem + `.pge` |
+//! | rollouts | `shards/{size}/{begin:06}-{end:06}` | stem + `.safetensors` |
+//! | evaluate | `eval/{policy}/{size}` | stem + `.json` |
+//! | train | `checkpoints` | `checkpoints/step-{step:08}.safetensors` and `.json` |
+//! | report | `report` | `report/table1.md`, `report/table1.json`, `report/*.png`, `manifest.json` |
+
+use crate::spec::{SpecError, size_from_proto, size_to_proto};
+use crate::v1;
+use pushgen_sim::CuboidSize;
+use sha2::{Digest, Sha256};
+
+/// `derive_seed(campaign_seed, job_key)`: the first 8 bytes, as a little-endian u64, of
+/// `sha256(campaign_seed.to_le_bytes() || job_key)`.
+pub fn derive_seed(campaign_seed: u64, job_key: &str) -> u64 {
+    let mut h = Sha256::new();
+    h.update(campaign_seed.to_le_bytes());
+    h.update(job_key.as_bytes());
+    let d = h.finalize();
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&d[..8]);
+    u64::from_le_bytes(b)
+}
+
+/// A size as keys write it: cm, short side first, `6x14` (fractional cm as `6.5x14`).
+pub fn size_key(size: &CuboidSize) -> String {
+    size.to_string()
+}
+
+/// The prefix of every artifact of a campaign: `campaigns/{campaign_id}/`.
+pub fn campaign_prefix(campaign_id: &str) -> String {
+    format!("campaigns/{campaign_id}/")
+}
+
+/// The train job's checkpoint keys for `step` (relative to the campaign prefix):
+/// `(checkpoints/step-{step:08}.safetensors, checkpoints/step-{step:08}.json)`.
+pub fn checkpoint_keys(step: u64) -> (String, String) {
+    (
+        format!("checkpoints/step-{step:08}.safetensors"),
+        format!("checkpoints/step-{step:08}.json"),
+    )
+}
+
+/// The report job's fixed keys (relative to the campaign prefix): Markdown and JSON tables.
+pub fn report_keys() -> (&'static str, &'static str) {
+    ("report/table1.md", "report/table1.json")
+}
+
+/// The campaign manifest's key (relative to the campaign prefix).
+pub fn manifest_key() -> &'static str {
+    "manifest.json"
+}
+
+impl v1::EvalPolicy {
+    /// Lowercase name used in keys and stage names: `baseline`, `expert`, `learned`.
+    pub fn name(self) -> &'static str {
+        match self {
+            v1::EvalPolicy::Unspecified => "unspecified",
+            v1::EvalPolicy::Baseline => "baseline",
+            v1::EvalPolicy::Expert => "expert",
+            v1::EvalPolicy::Learned => "learned",
+        }
+    }
+    /// The inverse of [`v1::EvalPolicy::name`].
+    pub fn from_name(name: &str) -> Option<Self> {
+        Some(match name {
+            "baseline" => v1::EvalPolicy::Baseline,
+            "expert" => v1::EvalPolicy::Expert,
+            "learned" => v1::EvalPolicy::Learned,
+            _ => return None,
+        })
+    }
+}
+
+impl v1::SizeSplit {
+    /// Lowercase name: `training`, `novel`.
+    pub fn name(self) -> &'static str {
+        match self {
+            v1::SizeSplit::Unspecified => "unspecified",
+            v1::SizeSplit::Training => "training",
+            v1::SizeSplit::Novel => "novel",
+        }
+    }
+}
+
+impl v1::JobKind {
+    /// Lowercase name: `transitions`, `solve`, `rollouts`, `train`, `evaluate`, `report`,
+    /// `noop`.
+    pub fn name(self) -> &'static str {
+        match self {
+            v1::JobKind::Unspecified => "unspecified",
+            v1::JobKind::Transitions => "transitions",
+            v1::JobKind::Solve => "solve",
+            v1::JobKind::Rollouts => "rollouts",
+            v1::JobKind::Train => "train",
+            v1::JobKind::Evaluate => "evaluate",
+            v1::JobKind::Report => "report",
+            v1::JobKind::Noop => "noop",
+        }
+    }
+    /// The inverse of [`v1::JobKind::name`].
+    pub fn from_name(name: &str) -> Option<Self> {
+        Some(match name {
+            "transitions" => v1::JobKind::Transitions,
+            "solve" => v1::JobKind::Solve,
+            "rollouts" => v1::JobKind::Rollouts,
+            "train" => v1::JobKind::Train,
+            "evaluate" => v1::JobKind::Evaluate,
+            "report" => v1::JobKind::Report,
+            "noop" => v1::JobKind::Noop,
+            _ => return None,
+        })
+    }
+}
+
+impl v1::CampaignState {
+    /// Lowercase name: `queued`, `running`, `succeeded`, `failed`, `cancelled`.
+    pub fn name(self) -> &'static str {
+        match self {
+            v1::CampaignState::Unspecified => "unspecified",
+            v1::CampaignState::Queued => "queued",
+            v1::CampaignState::Running => "running",
+            v1::CampaignState::Succeeded => "succeeded",
+            v1::CampaignState::Failed => "failed",
+            v1::CampaignState::Cancelled => "cancelled",
+        }
+    }
+    /// Whether no more changes will happen.
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            v1::CampaignState::Succeeded | v1::CampaignState::Failed | v1::CampaignState::Cancelled
+        )
+    }
+}
+
+impl v1::JobState {
+    /// Lowercase name: `blocked`, `ready`, `leased`, `succeeded`, `failed`, `cancelled`.
+    pub fn name(self) -> &'static str {
+        match self {
+            v1::JobState::Unspecified => "unspecified",
+            v1::JobState::Blocked => "blocked",
+            v1::JobState::Ready => "ready",
+            v1::JobState::Leased => "leased",
+            v1::JobState::Succeeded => "succeeded",
+            v1::JobState::Failed => "failed",
+            v1::JobState::Cancelled => "cancelled",
+        }
+    }
+}
+
+/// A job's typed parameters (the Rust side of `v1::JobParams`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum JobParams {
+    /// Estimate transitions of states `[state_begin, state_end)` of one size.
+    Transitions {
+        /// The cuboid.
+        size: CuboidSize,
+        /// First state.
+        state_begin: u64,
+        /// One past the last state.
+        state_end: u64,
+    },
+    /// Merge a size's transitions and solve the MDP.
+    Solve {
+        /// The cuboid.
+        size: CuboidSize,
+    },
+    /// Roll the expert out over sequences `[sequence_begin, sequence_end)` of one size.
+    Rollouts {
+        /// The cuboid.
+        size: CuboidSize,
+        /// First sequence.
+        sequence_begin: u64,
+        /// One past the last sequence.
+        sequence_end: u64,
+    },
+    /// Train the CNN.
+    Train,
+    /// Evaluate a policy on a size.
+    Evaluate {
+        /// The policy.
+        policy: v1::EvalPolicy,
+        /// The cuboid.
+        size: CuboidSize,
+        /// Training or novel size.
+        split: v1::SizeSplit,
+    },
+    /// Write the report and the manifest.
+    Report,
+    /// A benchmark no-op job, numbered.
+    Noop {
+        /// Its number (only for its key).
+        index: u64,
+    },
+}
+
+impl JobParams {
+    /// The job kind.
+    pub fn kind(&self) -> v1::JobKind {
+        match self {
+            JobParams::Transitions { .. } => v1::JobKind::Transitions,
+            JobParams::Solve { .. } => v1::JobKind::Solve,
+            JobParams::Rollouts { .. } => v1::JobKind::Rollouts,
+            JobParams::Train => v1::JobKind::Train,
+            JobParams::Evaluate { .. } => v1::JobKind::Evaluate,
+            JobParams::Report => v1::JobKind::Report,
+            JobParams::Noop { .. } => v1::JobKind::Noop,
+        }
+    }
+
+    /// The stage the job belongs to: the kind's name, or `evaluate/{policy}`.
+    pub fn stage(&self) -> String {
+        match self {
+            JobParams::Evaluate { policy, .. } => format!("evaluate/{}", policy.name()),
+            other => other.kind().name().to_string(),
+        }
+    }
+
+    /// The artifact-key stem (and seed key) of the job; see the module table.
+    pub fn key_stem(&self) -> String {
+        match self {
+            JobParams::Transitions {
+                size,
+                state_begin,
+                state_end,
+            } => format!("transitions/{size}/{state_begin:06}-{state_end:06}"),
+            JobParams::Solve { size } => format!("experts/{size}/expert"),
+            JobParams::Rollouts {
+                size,
+                sequence_begin,
+                sequence_end,
+            } => format!("shards/{size}/{sequence_begin:06}-{sequence_end:06}"),
+            JobParams::Train => "checkpoints".to_string(),
+            JobParams::Evaluate { policy, size, .. } => format!("eval/{}/{size}", policy.name()),
+            JobParams::Report => "report".to_string(),
+            JobParams::Noop { index } => format!("noop/{index:08}"),
+        }
+    }
+
+    /// The job's main output key relative to the campaign prefix, for the jobs with exactly
+    /// one (`transitions`, `solve`, `rollouts`, `evaluate`); `None` for `train` (see
+    /// [`checkpoint_keys`]), `report` (see [`report_keys`], [`manifest_key`]) and `noop`.
+    pub fn output_key(&self) -> Option<String> {
+        let ext = match self {
+            JobParams::Transitions { .. } => ".pgt",
+            JobParams::Solve { .. } => ".pge",
+            JobParams::Rollouts { .. } => ".safetensors",
+            JobParams::Evaluate { .. } => ".json",
+            _ => return None,
+        };
+        Some(format!("{}{ext}", self.key_stem()))
+    }
+
+    /// The job's seed: `derive_seed(campaign_seed, key_stem)`.
+    pub fn seed(&self, campaign_seed: u64) -> u64 {
+        derive_seed(campaign_seed, &self.key_stem())
+    }
+
+    /// The wire message.
+    pub fn to_proto(&self) -> v1::JobParams {
+        use v1::job_params::Params;
+        let p = match *self {
+            JobParams::Transitions {
+                size,
+                state_begin,
+                state_end,
+            } => Params::Transitions(v1::TransitionsParams {
+                size: Some(size_to_proto(&size)),
+                state_begin,
+                state_end,
+            }),
+            JobParams::Solve { size } => Params::Solve(v1::SolveParams {
+                size: Some(size_to_proto(&size)),
+            }),
+            JobParams::Rollouts {
+                size,
+                sequence_begin,
+                sequence_end,
+            } => Params::Rollouts(v1::RolloutsParams {
+                size: Some(size_to_proto(&size)),
+                sequence_begin,
+                sequence_end,
+            }),
+            JobParams::Train => Params::Train(v1::TrainParams {}),
+            JobParams::Evaluate {
+                policy,
+                size,
+                split,
+            } => Params::Evaluate(v1::EvaluateParams {
+                policy: policy as i32,
+                size: Some(size_to_proto(&size)),
+                split: split as i32,
+            }),
+            JobParams::Report => Params::Report(v1::ReportParams {}),
+            JobParams::Noop { .. } => Params::Noop(v1::NoopParams {}),
+        };
+        v1::JobParams { params: Some(p) }
+    }
+
+    /// From the wire message (a `noop` comes back with index 0).
+    pub fn from_proto(p: &v1::JobParams) -> Result<Self, SpecError> {
+        use v1::job_params::Params;
+        let size = |s: &Option<v1::CuboidSize>| size_from_proto(s.as_ref(), "params.size");
+        Ok(match p.params.as_ref() {
+            None => return Err(SpecError::new("params", "missing: a job needs parameters")),
+            Some(Params::Transitions(t)) => JobParams::Transitions {
+                size: size(&t.size)?,
+                state_begin: t.state_begin,
+                state_end: t.state_end,
+            },
+            Some(Params::Solve(s)) => JobParams::Solve {
+                size: size(&s.size)?,
+            },
+            Some(Params::Rollouts(r)) => JobParams::Rollouts {
+                size: size(&r.size)?,
+                sequence_begin: r.sequence_begin,
+                sequence_end: r.sequence_end,
+            },
+            Some(Params::Train(_)) => JobParams::Train,
+            Some(Params::Evaluate(e)) => JobParams::Evaluate {
+                policy: v1::EvalPolicy::try_from(e.policy)
+                    .ok()
+                    .filter(|p| *p != v1::EvalPolicy::Unspecified)
+                    .ok_or_else(|| {
+                        SpecError::new("params.policy", "must be baseline, expert or learned")
+                    })?,
+                size: size(&e.size)?,
+                split: v1::SizeSplit::try_from(e.split)
+                    .ok()
+                    .filter(|s| *s != v1::SizeSplit::Unspecified)
+                    .ok_or_else(|| SpecError::new("params.split", "must be training or novel"))?,
+            },
+            Some(Params::Report(_)) => JobParams::Report,
+            Some(Params::Noop(_)) => JobParams::Noop { index: 0 },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn derive_seed_is_pinned() {
+        // Computed independently: Python's
+        // hashlib.sha256(struct.pack('<Q', 1) + b'rollouts/6x14/000000-000050'), first 8
+        // bytes little-endian. Changing it changes every artifact of every campaign.
+        assert_eq!(
+            derive_seed(1, "rollouts/6x14/000000-000050"),
+            0x1bbc_2205_8890_5003
+        );
+        assert_eq!(
+            derive_seed(42, "transitions/6x14/000000-016384"),
+            0x0380_acac_adeb_d06a
+        );
+        assert_ne!(
+            derive_seed(2, "rollouts/6x14/000000-000050"),
+            0x1bbc_2205_8890_5003
+        );
+    }
+
+    #[test]
+    fn key_stems_follow_the_contract() {
+        let size = CuboidSize::parse_cm("6x14").unwrap();
+        let t = JobParams::Transitions {
+            size,
+            state_begin: 0,
+            state_end: 16384,
+        };
+        assert_eq!(t.key_stem(), "transitions/6x14/000000-016384");
+        assert_eq!(
+            t.output_key().unwrap(),
+            "transitions/6x14/000000-016384.pgt"
+        );
+        assert_eq!(
+            JobParams::Solve { size }.output_key().unwrap(),
+            "experts/6x14/expert.pge"
+        );
+        let r = JobParams::Rollouts {
+            size,
+            sequence_begin: 50,
+            sequence_end: 100,
+        };
+        assert_eq!(
+            r.output_key().unwrap(),
+            "shards/6x14/000050-000100.safetensors"
+        );
+        let e = JobParams::Evaluate {
+            policy: v1::EvalPolicy::Baseline,
+            size: CuboidSize::parse_cm("6.5x14").unwrap(),
+            split: v1::SizeSplit::Novel,
+        };
+        assert_eq!(e.output_key().unwrap(), "eval/baseline/6.5x14.json");
+        assert_eq!(e.stage(), "evaluate/baseline");
+        assert_eq!(JobParams::Train.key_stem(), "checkpoints");
+        assert_eq!(JobParams::Report.output_key(), None);
+        assert_eq!(
+            checkpoint_keys(2500).0,
+            "checkpoints/step-00002500.safetensors"
+        );
+        assert_eq!(campaign_prefix("abc"), "campaigns/abc/");
+    }
+
+    #[test]
+    fn params_round_trip_through_proto() {
+        let size = CuboidSize::parse_cm("4x10").unwrap();
+        for p in [
+            JobParams::Transitions {
+                size,
+                state_begin: 3,
+                state_end: 9,
+            },
+            JobParams::Solve { size },
+            JobParams::Rollouts {
+                size,
+                sequence_begin: 0,
+                sequence_end: 25,
+            },
+            JobParams::Train,
+            JobParams::Evaluate {
+                policy: v1::EvalPolicy::Learned,
+                size,
+                split: v1::SizeSplit::Training,
+            },
+            JobParams::Report,
+        ] {
+            let back = JobParams::from_proto(&p.to_proto()).unwrap();
+            assert_eq!(back.key_stem(), p.key_stem());
+            assert_eq!(back.kind(), p.kind());
+        }
+    }
+}

@@ -1,0 +1,32 @@
+//! `pushgen-proto`: the `pushgen.v1` gRPC protocol and the types every service crate shares.
+//!
+//! - [`v1`]: the generated prost messages and tonic clients/servers of the `Campaigns`
+//!   (client-facing) and `Workers` (worker-facing) services, compiled from
+//!   `proto/pushgen/v1/pushgen.proto` with protox (no system `protoc`).
+//! - [`spec`]: [`CampaignSpec`], read from TOML or a preset, validated field by field, and its
+//!   conversion to and from the wire message.
+//! - [`job`]: typed job parameters ([`JobParams`]), their artifact-key stems and output keys
+//!   (the service contract's table), and [`derive_seed`].
+//! - [`client`]: connecting to the coordinator with a bearer token (and optional TLS).
+
+pub mod client;
+pub mod job;
+pub mod spec;
+
+/// The generated `pushgen.v1` protocol: messages, `campaigns_client`/`campaigns_server`,
+/// `workers_client`/`workers_server`.
+#[allow(missing_docs, clippy::all, clippy::pedantic)]
+pub mod v1 {
+    tonic::include_proto!("pushgen.v1");
+}
+
+pub use client::{
+    AuthChannel, BearerToken, ClientError, ClientTls, campaigns_client, connect, connect_campaigns,
+    connect_workers, workers_client,
+};
+pub use job::{
+    JobParams, campaign_prefix, checkpoint_keys, derive_seed, manifest_key, report_keys, size_key,
+};
+pub use spec::{
+    CampaignSpec, EvalSpec, MdpSpec, PRESETS, RolloutSpec, SpecError, SpecReadError, TrainSpec,
+};

@@ -1,0 +1,953 @@
+//! The campaign spec: what a campaign produces, read from TOML or a preset, validated field by
+//! field (every error names the field and the allowed range), and converted to and from the
+//! wire message `v1::CampaignSpec`.
+//!
+//! Sizes are written in TOML as the paper writes them, cm with the short side first
+//! (`"6x14"`); on the wire and in code they are metres ([`CuboidSize`]).
+//!
+//! ```toml
+//! name = "smoke"
+//! seed = 1
+//! training_sizes = ["6x14"]
+//! novel_sizes = ["5x13"]
+//! [mdp]
+//! resolution_m = 0.02
+//! bound_m = 0.24
+//! ori_bins = 12
+//! samples_per_state_action = 2
+//! states_per_job = 1728
+//! [rollouts]
+//! sequences_per_size = 8
+//! sequences_per_job = 4
+//! max_steps = 30
+//! [eval]
+//! trials_per_size = 5
+//! push_budget = 30
+//! [train]            # absent: a data-only campaign
+//! steps = 200
+//! ```
+//!
+//! Sections and fields left out take the defaults of [`MdpSpec::default`] etc.; unknown
+//! fields are errors (a typo must not silently fall back to a default).
+
+use crate::job::JobParams;
+use crate::v1;
+use pushgen_sim::CuboidSize;
+use pushgen_sim::mdp::StateSpace;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// Most sizes per split.
+pub const MAX_SIZES: usize = 32;
+/// Most jobs a campaign may create.
+pub const MAX_JOBS: usize = 100_000;
+
+/// A spec that is not valid: which field, and what is allowed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct SpecError {
+    /// The field, as a path (`mdp.resolution_m`, `training_sizes[2]`).
+    pub field: String,
+    /// What is wrong and what is allowed.
+    pub message: String,
+}
+
+impl SpecError {
+    /// An error about `field`.
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// The discretised MDP of the expert (see `pushgen_sim::mdp`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MdpSpec {
+    /// Grid cell side of the relative fingertip position, m, in [0.002, 0.05].
+    pub resolution_m: f64,
+    /// Half width of the grid, m, in [0.05, 1.0]; `2 * bound_m / resolution_m` must be whole.
+    pub bound_m: f64,
+    /// Orientation bins over [0, 180) degrees: a multiple of 12 in [12, 360].
+    pub ori_bins: u32,
+    /// Continuous samples per (state, action), in [1, 1000].
+    pub samples_per_state_action: u32,
+    /// States per `transitions` job, >= 1.
+    pub states_per_job: u32,
+}
+
+impl Default for MdpSpec {
+    /// The simulator's default MDP (1 cm over +-32 cm, 36 bins: 147,456 states), 4 samples,
+    /// 9 transitions jobs per size.
+    fn default() -> Self {
+        let s = StateSpace::default();
+        Self {
+            resolution_m: s.cell,
+            bound_m: s.x_max,
+            ori_bins: s.ori_bins as u32,
+            samples_per_state_action: 4,
+            states_per_job: 16_384,
+        }
+    }
+}
+
+impl MdpSpec {
+    /// The simulator's state space.
+    pub fn state_space(&self) -> StateSpace {
+        StateSpace {
+            x_min: -self.bound_m,
+            x_max: self.bound_m,
+            y_min: -self.bound_m,
+            y_max: self.bound_m,
+            cell: self.resolution_m,
+            ori_bins: self.ori_bins as usize,
+        }
+    }
+
+    /// Number of MDP states.
+    pub fn states(&self) -> u64 {
+        self.state_space().len() as u64
+    }
+
+    /// The state ranges of the `transitions` jobs of one size, in order.
+    pub fn state_ranges(&self) -> Vec<(u64, u64)> {
+        ranges(self.states(), self.states_per_job as u64)
+    }
+
+    fn validate(&self) -> Result<(), SpecError> {
+        let r = self.resolution_m;
+        if !(r.is_finite() && (0.002..=0.05).contains(&r)) {
+            return Err(SpecError::new(
+                "mdp.resolution_m",
+                format!("{r} m is outside [0.002, 0.05] m"),
+            ));
+        }
+        let b = self.bound_m;
+        if !(b.is_finite() && (0.05..=1.0).contains(&b)) {
+            return Err(SpecError::new(
+                "mdp.bound_m",
+                format!("{b} m is outside [0.05, 1.0] m"),
+            ));
+        }
+        let cells = 2.0 * b / r;
+        if (cells - cells.round()).abs() > 1e-6 {
+            return Err(SpecError::new(
+                "mdp.bound_m",
+                format!("2 * bound_m / resolution_m = {cells:.4} must be a whole number of cells"),
+            ));
+        }
+        if cells.round() > 2000.0 {
+            return Err(SpecError::new(
+                "mdp.resolution_m",
+                format!("{} cells per axis; at most 2000 allowed", cells.round()),
+            ));
+        }
+        let o = self.ori_bins;
+        if !(12..=360).contains(&o) || !o.is_multiple_of(12) {
+            return Err(SpecError::new(
+                "mdp.ori_bins",
+                format!("{o} must be a multiple of 12 in [12, 360]"),
+            ));
+        }
+        let n = self.samples_per_state_action;
+        if !(1..=1000).contains(&n) {
+            return Err(SpecError::new(
+                "mdp.samples_per_state_action",
+                format!("{n} is outside [1, 1000]"),
+            ));
+        }
+        if self.states_per_job == 0 {
+            return Err(SpecError::new(
+                "mdp.states_per_job",
+                format!("0 is outside [1, {}]", u32::MAX),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Expert rollouts (image/action shards).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RolloutSpec {
+    /// Sequences per training size, in [1, 1000000].
+    pub sequences_per_size: u32,
+    /// Sequences per `rollouts` job (one shard each), in [1, sequences_per_size].
+    pub sequences_per_job: u32,
+    /// Pushes after which a sequence is cut off, in [1, 1000].
+    pub max_steps: u32,
+}
+
+impl Default for RolloutSpec {
+    fn default() -> Self {
+        Self {
+            sequences_per_size: 100,
+            sequences_per_job: 25,
+            max_steps: 50,
+        }
+    }
+}
+
+impl RolloutSpec {
+    /// The sequence ranges of the `rollouts` jobs of one size, in order.
+    pub fn sequence_ranges(&self) -> Vec<(u64, u64)> {
+        ranges(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
+    fn validate(&self) -> Result<(), SpecError> {
+        let n = self.sequences_per_size;
+        if !(1..=1_000_000).contains(&n) {
+            return Err(SpecError::new(
+                "rollouts.sequences_per_size",
+                format!("{n} is outside [1, 1000000]"),
+            ));
+        }
+        let j = self.sequences_per_job;
+        if !(1..=n).contains(&j) {
+            return Err(SpecError::new(
+                "rollouts.sequences_per_job",
+                format!("{j} is outside [1, {n}] (at most sequences_per_size)"),
+            ));
+        }
+        let m = self.max_steps;
+        if !(1..=1000).contains(&m) {
+            return Err(SpecError::new(
+                "rollouts.max_steps",
+                format!("{m} is outside [1, 1000]"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Closed-loop evaluation (see `pushgen_sim::evaluation`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalSpec {
+    /// Seeded trials per (policy, size), in [1, 100000].
+    pub trials_per_size: u32,
+    /// Pushes allowed per trial, in [1, 1000].
+    pub push_budget: u32,
+}
+
+impl Default for EvalSpec {
+    /// The paper's 50 trials and the simulator's 50-push budget.
+    fn default() -> Self {
+        let p = pushgen_sim::evaluation::EvalProtocol::default();
+        Self {
+            trials_per_size: p.trials as u32,
+            push_budget: p.push_budget as u32,
+        }
+    }
+}
+
+impl EvalSpec {
+    fn validate(&self) -> Result<(), SpecError> {
+        let t = self.trials_per_size;
+        if !(1..=100_000).contains(&t) {
+            return Err(SpecError::new(
+                "eval.trials_per_size",
+                format!("{t} is outside [1, 100000]"),
+            ));
+        }
+        let b = self.push_budget;
+        if !(1..=1000).contains(&b) {
+            return Err(SpecError::new(
+                "eval.push_budget",
+                format!("{b} is outside [1, 1000]"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// CNN training settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainSpec {
+    /// Optimiser steps, in [1, 100000000].
+    pub steps: u64,
+    /// Samples per step, in [1, 65536].
+    pub batch_size: u32,
+    /// Adam's learning rate, in (0, 1].
+    pub learning_rate: f64,
+    /// Checkpoint period in steps, in [1, steps].
+    pub checkpoint_every: u64,
+    /// Fraction of sequences held out for validation, in [0, 0.5].
+    pub validation_fraction: f64,
+    /// Trainer threads, 0 = all cores, at most 1024.
+    pub threads: u32,
+}
+
+impl Default for TrainSpec {
+    fn default() -> Self {
+        Self {
+            steps: 5_000,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            checkpoint_every: 1_000,
+            validation_fraction: 0.1,
+            threads: 0,
+        }
+    }
+}
+
+impl TrainSpec {
+    fn validate(&self) -> Result<(), SpecError> {
+        let s = self.steps;
+        if !(1..=100_000_000).contains(&s) {
+            return Err(SpecError::new(
+                "train.steps",
+                format!("{s} is outside [1, 100000000]"),
+            ));
+        }
+        let b = self.batch_size;
+        if !(1..=65_536).contains(&b) {
+            return Err(SpecError::new(
+                "train.batch_size",
+                format!("{b} is outside [1, 65536]"),
+            ));
+        }
+        let lr = self.learning_rate;
+        if !(lr.is_finite() && lr > 0.0 && lr <= 1.0) {
+            return Err(SpecError::new(
+                "train.learning_rate",
+                format!("{lr} is outside (0, 1]"),
+            ));
+        }
+        let c = self.checkpoint_every;
+        if !(1..=s).contains(&c) {
+            return Err(SpecError::new(
+                "train.checkpoint_every",
+                format!("{c} is outside [1, {s}] (at most train.steps)"),
+            ));
+        }
+        let v = self.validation_fraction;
+        if !(v.is_finite() && (0.0..=0.5).contains(&v)) {
+            return Err(SpecError::new(
+                "train.validation_fraction",
+                format!("{v} is outside [0, 0.5]"),
+            ));
+        }
+        if self.threads > 1024 {
+            return Err(SpecError::new(
+                "train.threads",
+                format!("{} is outside [0, 1024] (0 = all cores)", self.threads),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What a campaign produces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignSpec {
+    /// A name, 1 to 128 printable characters.
+    pub name: String,
+    /// The campaign seed.
+    pub seed: u64,
+    /// Training sizes (1 to 32, distinct), `"6x14"` in TOML.
+    #[serde(with = "sizes_cm")]
+    pub training_sizes: Vec<CuboidSize>,
+    /// Novel sizes (0 to 32, distinct, none a training size).
+    #[serde(with = "sizes_cm", default)]
+    pub novel_sizes: Vec<CuboidSize>,
+    /// The MDP.
+    #[serde(default)]
+    pub mdp: MdpSpec,
+    /// The rollouts.
+    #[serde(default)]
+    pub rollouts: RolloutSpec,
+    /// The evaluation.
+    #[serde(default)]
+    pub eval: EvalSpec,
+    /// Training; `None` is a data-only campaign.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train: Option<TrainSpec>,
+}
+
+/// Errors reading a spec file or naming a preset.
+#[derive(Debug, thiserror::Error)]
+pub enum SpecReadError {
+    /// The TOML does not parse into a spec.
+    #[error("cannot read the campaign spec: {0}")]
+    Toml(#[from] toml::de::Error),
+    /// It parses but is not valid.
+    #[error("invalid campaign spec: {0}")]
+    Invalid(#[from] SpecError),
+    /// No preset of that name.
+    #[error("no preset named {0:?}: the presets are smoke, quick and paper")]
+    UnknownPreset(String),
+}
+
+/// The preset names.
+pub const PRESETS: [&str; 3] = ["smoke", "quick", "paper"];
+
+fn sizes(list: &[&str]) -> Vec<CuboidSize> {
+    list.iter()
+        .map(|s| CuboidSize::parse_cm(s).expect("preset sizes are valid"))
+        .collect()
+}
+
+impl CampaignSpec {
+    /// The `smoke` preset: one training size (6x14) and one novel size (5x13), a coarse MDP
+    /// (2 cm cells over +-24 cm, 12 bins of 15 degrees, 2 samples: 6,912 states in 4 jobs), 8
+    /// sequences, 5 trials. The data-only campaign takes well under a minute on 2 cores.
+    pub fn smoke() -> Self {
+        Self {
+            name: "smoke".into(),
+            seed: 1,
+            training_sizes: sizes(&["6x14"]),
+            novel_sizes: sizes(&["5x13"]),
+            mdp: MdpSpec {
+                resolution_m: 0.02,
+                bound_m: 0.24,
+                ori_bins: 12,
+                samples_per_state_action: 2,
+                states_per_job: 1728,
+            },
+            rollouts: RolloutSpec {
+                sequences_per_size: 8,
+                sequences_per_job: 4,
+                max_steps: 30,
+            },
+            eval: EvalSpec {
+                trials_per_size: 5,
+                push_budget: 30,
+            },
+            train: Some(TrainSpec {
+                steps: 200,
+                batch_size: 32,
+                learning_rate: 1e-3,
+                checkpoint_every: 100,
+                validation_fraction: 0.1,
+                threads: 0,
+            }),
+        }
+    }
+
+    /// The `quick` preset: three training sizes, two novel ones, the default 1 cm MDP, 100
+    /// sequences per size, 20 trials: a few minutes.
+    pub fn quick() -> Self {
+        Self {
+            name: "quick".into(),
+            seed: 1,
+            training_sizes: sizes(&["4x10", "6x14", "8x18"]),
+            novel_sizes: sizes(&["5x13", "7x20"]),
+            mdp: MdpSpec::default(),
+            rollouts: RolloutSpec {
+                sequences_per_size: 100,
+                sequences_per_job: 25,
+                max_steps: 50,
+            },
+            eval: EvalSpec {
+                trials_per_size: 20,
+                push_budget: 50,
+            },
+            train: Some(TrainSpec {
+                steps: 2_000,
+                batch_size: 64,
+                learning_rate: 1e-3,
+                checkpoint_every: 500,
+                validation_fraction: 0.1,
+                threads: 0,
+            }),
+        }
+    }
+
+    /// The `paper` preset: the paper's 8 training and 8 novel sizes, 1000 sequences per
+    /// training size, 50 trials per size, the default MDP.
+    pub fn paper() -> Self {
+        Self {
+            name: "paper".into(),
+            seed: 1,
+            training_sizes: sizes(&[
+                "4x10", "4x12", "4x14", "6x10", "6x14", "8x14", "8x16", "8x18",
+            ]),
+            novel_sizes: sizes(&[
+                "4x11", "4x13", "5x13", "5x19", "6x19", "6x22", "7x13", "7x20",
+            ]),
+            mdp: MdpSpec::default(),
+            rollouts: RolloutSpec {
+                sequences_per_size: 1000,
+                sequences_per_job: 50,
+                max_steps: 50,
+            },
+            eval: EvalSpec {
+                trials_per_size: 50,
+                push_budget: 50,
+            },
+            train: Some(TrainSpec {
+                steps: 25_000,
+                batch_size: 64,
+                learning_rate: 1e-3,
+                checkpoint_every: 2_500,
+                validation_fraction: 0.1,
+                threads: 0,
+            }),
+        }
+    }
+
+    /// A preset by name (`smoke`, `quick`, `paper`).
+    pub fn preset(name: &str) -> Result<Self, SpecReadError> {
+        match name {
+            "smoke" => Ok(Self::smoke()),
+            "quick" => Ok(Self::quick()),
+            "paper" => Ok(Self::paper()),
+            other => Err(SpecReadError::UnknownPreset(other.to_string())),
+        }
+    }
+
+    /// The same spec without training: a data-only campaign.
+    pub fn with_no_train(mut self) -> Self {
+        self.train = None;
+        self
+    }
+
+    /// Parses and validates a TOML spec.
+    pub fn from_toml(text: &str) -> Result<Self, SpecReadError> {
+        let spec: Self = toml::from_str(text)?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    /// The spec as TOML (the form [`CampaignSpec::from_toml`] reads).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a campaign spec always serialises")
+    }
+
+    /// Checks every field; the first error names the field and the allowed range.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        let n = self.name.chars().count();
+        if !(1..=128).contains(&n) || self.name.chars().any(char::is_control) {
+            return Err(SpecError::new(
+                "name",
+                format!(
+                    "{:?} has {n} characters; [1, 128] printable ones allowed",
+                    self.name
+                ),
+            ));
+        }
+        validate_sizes("training_sizes", &self.training_sizes, 1)?;
+        validate_sizes("novel_sizes", &self.novel_sizes, 0)?;
+        for (i, s) in self.novel_sizes.iter().enumerate() {
+            if self
+                .training_sizes
+                .iter()
+                .any(|t| t.to_string() == s.to_string())
+            {
+                return Err(SpecError::new(
+                    format!("novel_sizes[{i}]"),
+                    format!("{s} is also a training size; a novel size must not be one"),
+                ));
+            }
+        }
+        self.mdp.validate()?;
+        self.rollouts.validate()?;
+        self.eval.validate()?;
+        if let Some(t) = &self.train {
+            t.validate()?;
+        }
+        let jobs = self.job_count();
+        if jobs > MAX_JOBS {
+            let per_size_t = self.mdp.state_ranges().len();
+            let per_size_r = self.rollouts.sequence_ranges().len();
+            let field = if per_size_t >= per_size_r {
+                "mdp.states_per_job"
+            } else {
+                "rollouts.sequences_per_job"
+            };
+            return Err(SpecError::new(
+                field,
+                format!(
+                    "the campaign would have {jobs} jobs, [1, {MAX_JOBS}] allowed: raise {field}"
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Whether the spec trains a CNN (otherwise it is data-only).
+    pub fn trains(&self) -> bool {
+        self.train.is_some()
+    }
+
+    /// How many jobs the campaign's DAG has.
+    pub fn job_count(&self) -> usize {
+        let t = self.training_sizes.len();
+        let all = t + self.novel_sizes.len();
+        let per_size = self.mdp.state_ranges().len() + 1 + self.rollouts.sequence_ranges().len();
+        let learned = if self.trains() { 1 + all } else { 0 };
+        t * per_size + all + t + learned + 1
+    }
+
+    /// Every evaluate job's parameters, in DAG order: baseline on every size (training, then
+    /// novel), expert on every training size, learned on every size if the spec trains.
+    pub fn evaluations(&self) -> Vec<JobParams> {
+        let split_sizes = || {
+            self.training_sizes
+                .iter()
+                .map(|s| (*s, v1::SizeSplit::Training))
+                .chain(self.novel_sizes.iter().map(|s| (*s, v1::SizeSplit::Novel)))
+        };
+        let mut out: Vec<JobParams> = split_sizes()
+            .map(|(size, split)| JobParams::Evaluate {
+                policy: v1::EvalPolicy::Baseline,
+                size,
+                split,
+            })
+            .collect();
+        out.extend(self.training_sizes.iter().map(|&size| JobParams::Evaluate {
+            policy: v1::EvalPolicy::Expert,
+            size,
+            split: v1::SizeSplit::Training,
+        }));
+        if self.trains() {
+            out.extend(split_sizes().map(|(size, split)| JobParams::Evaluate {
+                policy: v1::EvalPolicy::Learned,
+                size,
+                split,
+            }));
+        }
+        out
+    }
+
+    /// The wire message.
+    pub fn to_proto(&self) -> v1::CampaignSpec {
+        v1::CampaignSpec {
+            name: self.name.clone(),
+            seed: self.seed,
+            training_sizes: self.training_sizes.iter().map(size_to_proto).collect(),
+            novel_sizes: self.novel_sizes.iter().map(size_to_proto).collect(),
+            mdp: Some(v1::MdpSettings {
+                resolution_m: self.mdp.resolution_m,
+                bound_m: self.mdp.bound_m,
+                ori_bins: self.mdp.ori_bins,
+                samples_per_state_action: self.mdp.samples_per_state_action,
+                states_per_job: self.mdp.states_per_job,
+            }),
+            rollouts: Some(v1::RolloutSettings {
+                sequences_per_size: self.rollouts.sequences_per_size,
+                sequences_per_job: self.rollouts.sequences_per_job,
+                max_steps: self.rollouts.max_steps,
+            }),
+            eval: Some(v1::EvalSettings {
+                trials_per_size: self.eval.trials_per_size,
+                push_budget: self.eval.push_budget,
+            }),
+            train: self.train.map(|t| v1::TrainSettings {
+                steps: t.steps,
+                batch_size: t.batch_size,
+                learning_rate: t.learning_rate,
+                checkpoint_every: t.checkpoint_every,
+                validation_fraction: t.validation_fraction,
+                threads: t.threads,
+            }),
+        }
+    }
+
+    /// From the wire message, validated.
+    pub fn from_proto(p: &v1::CampaignSpec) -> Result<Self, SpecError> {
+        let sizes = |field: &str, list: &[v1::CuboidSize]| {
+            list.iter()
+                .enumerate()
+                .map(|(i, s)| size_from_proto(Some(s), &format!("{field}[{i}]")))
+                .collect::<Result<Vec<_>, _>>()
+        };
+        let missing = |f: &str| SpecError::new(f, "missing: the section is required");
+        let mdp = p.mdp.as_ref().ok_or_else(|| missing("mdp"))?;
+        let ro = p.rollouts.as_ref().ok_or_else(|| missing("rollouts"))?;
+        let ev = p.eval.as_ref().ok_or_else(|| missing("eval"))?;
+        let spec = Self {
+            name: p.name.clone(),
+            seed: p.seed,
+            training_sizes: sizes("training_sizes", &p.training_sizes)?,
+            novel_sizes: sizes("novel_sizes", &p.novel_sizes)?,
+            mdp: MdpSpec {
+                resolution_m: mdp.resolution_m,
+                bound_m: mdp.bound_m,
+                ori_bins: mdp.ori_bins,
+                samples_per_state_action: mdp.samples_per_state_action,
+                states_per_job: mdp.states_per_job,
+            },
+            rollouts: RolloutSpec {
+                sequences_per_size: ro.sequences_per_size,
+                sequences_per_job: ro.sequences_per_job,
+                max_steps: ro.max_steps,
+            },
+            eval: EvalSpec {
+                trials_per_size: ev.trials_per_size,
+                push_budget: ev.push_budget,
+            },
+            train: p.train.as_ref().map(|t| TrainSpec {
+                steps: t.steps,
+                batch_size: t.batch_size,
+                learning_rate: t.learning_rate,
+                checkpoint_every: t.checkpoint_every,
+                validation_fraction: t.validation_fraction,
+                threads: t.threads,
+            }),
+        };
+        spec.validate()?;
+        Ok(spec)
+    }
+}
+
+impl fmt::Display for CampaignSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.to_toml())
+    }
+}
+
+fn validate_sizes(field: &str, list: &[CuboidSize], min: usize) -> Result<(), SpecError> {
+    if list.len() < min || list.len() > MAX_SIZES {
+        return Err(SpecError::new(
+            field,
+            format!("{} sizes given; [{min}, {MAX_SIZES}] allowed", list.len()),
+        ));
+    }
+    for (i, s) in list.iter().enumerate() {
+        let f = format!("{field}[{i}]");
+        let text = s.to_string();
+        // Keys write sizes to 0.01 cm: a finer size would share a key with another.
+        let back = CuboidSize::parse_cm(&text).map_err(|e| SpecError::new(&f, e.to_string()))?;
+        if (back.long - s.long).abs() > 1e-9 || (back.short - s.short).abs() > 1e-9 {
+            return Err(SpecError::new(
+                &f,
+                format!("{text}: give sides to at most 0.01 cm"),
+            ));
+        }
+        if list[..i].iter().any(|o| o.to_string() == text) {
+            return Err(SpecError::new(&f, format!("{text} is listed twice")));
+        }
+    }
+    Ok(())
+}
+
+/// Splits `0..total` into consecutive ranges of `per` (the last may be shorter).
+fn ranges(total: u64, per: u64) -> Vec<(u64, u64)> {
+    let per = per.max(1);
+    (0..total.div_ceil(per))
+        .map(|i| (i * per, ((i + 1) * per).min(total)))
+        .collect()
+}
+
+/// The wire form of a size.
+pub fn size_to_proto(s: &CuboidSize) -> v1::CuboidSize {
+    v1::CuboidSize {
+        short_m: s.short,
+        long_m: s.long,
+    }
+}
+
+/// A size from the wire; `field` names it in the error.
+pub fn size_from_proto(s: Option<&v1::CuboidSize>, field: &str) -> Result<CuboidSize, SpecError> {
+    let s = s.ok_or_else(|| SpecError::new(field, "missing"))?;
+    CuboidSize::new(s.short_m, s.long_m).map_err(|e| {
+        SpecError::new(
+            field,
+            format!("{} (short_m {} m, long_m {} m)", e, s.short_m, s.long_m),
+        )
+    })
+}
+
+/// Serde for `Vec<CuboidSize>` as `["6x14", ...]`.
+mod sizes_cm {
+    use pushgen_sim::CuboidSize;
+    use serde::{Deserialize, Deserializer, Serializer, de::Error, ser::SerializeSeq};
+
+    pub fn serialize<S: Serializer>(v: &[CuboidSize], s: S) -> Result<S::Ok, S::Error> {
+        let mut seq = s.serialize_seq(Some(v.len()))?;
+        for size in v {
+            seq.serialize_element(&size.to_string())?;
+        }
+        seq.end()
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<CuboidSize>, D::Error> {
+        let texts = Vec::<String>::deserialize(d)?;
+        texts
+            .iter()
+            .map(|t| CuboidSize::parse_cm(t).map_err(D::Error::custom))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_sized_as_documented() {
+        for name in PRESETS {
+            let s = CampaignSpec::preset(name).unwrap();
+            s.validate().unwrap();
+            assert_eq!(s.name, name);
+            s.clone().with_no_train().validate().unwrap();
+        }
+        let smoke = CampaignSpec::smoke();
+        assert_eq!(smoke.mdp.states(), 24 * 24 * 12);
+        assert_eq!(smoke.mdp.state_ranges().len(), 4);
+        let paper = CampaignSpec::paper();
+        assert_eq!(paper.training_sizes.len(), 8);
+        assert_eq!(paper.novel_sizes.len(), 8);
+        assert_eq!(paper.eval.trials_per_size, 50);
+        assert_eq!(paper.training_sizes[0].to_string(), "4x10");
+        assert_eq!(paper.novel_sizes[7].to_string(), "7x20");
+        assert!(CampaignSpec::preset("huge").is_err());
+    }
+
+    #[test]
+    fn job_count_matches_the_dag_shape() {
+        let s = CampaignSpec::smoke();
+        // 1 size: 4 transitions + solve + 2 rollouts; baseline x2, expert x1; train;
+        // learned x2; report.
+        assert_eq!(s.job_count(), 4 + 1 + 2 + 2 + 1 + 1 + 2 + 1);
+        assert_eq!(s.clone().with_no_train().job_count(), 4 + 1 + 2 + 2 + 1 + 1);
+        assert_eq!(s.evaluations().len(), 5);
+        assert_eq!(s.with_no_train().evaluations().len(), 3);
+    }
+
+    #[test]
+    fn toml_round_trip_and_defaults() {
+        let s = CampaignSpec::quick();
+        let back = CampaignSpec::from_toml(&s.to_toml()).unwrap();
+        assert_eq!(back, s);
+        let minimal =
+            CampaignSpec::from_toml("name = \"m\"\nseed = 3\ntraining_sizes = [\"14x6\"]\n")
+                .unwrap();
+        assert_eq!(minimal.training_sizes[0].to_string(), "6x14");
+        assert_eq!(minimal.mdp, MdpSpec::default());
+        assert!(minimal.train.is_none());
+        assert!(minimal.novel_sizes.is_empty());
+    }
+
+    #[test]
+    fn unknown_fields_and_bad_sizes_are_refused() {
+        let e = CampaignSpec::from_toml(
+            "name = \"m\"\nseed = 3\ntraining_sizes = [\"6x14\"]\n[mdp]\nresolutoin_m = 0.01\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("resolutoin_m"), "{e}");
+        let e = CampaignSpec::from_toml("name = \"m\"\nseed = 3\ntraining_sizes = [\"2x14\"]\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("3..=30 cm"), "{e}");
+    }
+
+    #[test]
+    fn every_error_names_its_field_and_range() {
+        let base = CampaignSpec::smoke();
+        type Mutation = Box<dyn Fn(&mut CampaignSpec)>;
+        let cases: Vec<(&str, Mutation)> = vec![
+            ("name", Box::new(|s| s.name.clear())),
+            ("training_sizes", Box::new(|s| s.training_sizes.clear())),
+            (
+                "training_sizes[1]",
+                Box::new(|s| s.training_sizes.push(s.training_sizes[0])),
+            ),
+            (
+                "novel_sizes[0]",
+                Box::new(|s| s.novel_sizes[0] = s.training_sizes[0]),
+            ),
+            (
+                "training_sizes[0]",
+                Box::new(|s| s.training_sizes[0] = CuboidSize::new(0.06001, 0.14).unwrap()),
+            ),
+            ("mdp.resolution_m", Box::new(|s| s.mdp.resolution_m = 0.1)),
+            ("mdp.bound_m", Box::new(|s| s.mdp.bound_m = 0.245)),
+            ("mdp.bound_m", Box::new(|s| s.mdp.bound_m = f64::NAN)),
+            ("mdp.ori_bins", Box::new(|s| s.mdp.ori_bins = 18)),
+            (
+                "mdp.samples_per_state_action",
+                Box::new(|s| s.mdp.samples_per_state_action = 0),
+            ),
+            ("mdp.states_per_job", Box::new(|s| s.mdp.states_per_job = 0)),
+            (
+                "mdp.states_per_job",
+                Box::new(|s| {
+                    s.mdp.ori_bins = 360;
+                    s.mdp.states_per_job = 1;
+                }),
+            ),
+            (
+                "rollouts.sequences_per_size",
+                Box::new(|s| s.rollouts.sequences_per_size = 0),
+            ),
+            (
+                "rollouts.sequences_per_job",
+                Box::new(|s| s.rollouts.sequences_per_job = 9),
+            ),
+            ("rollouts.max_steps", Box::new(|s| s.rollouts.max_steps = 0)),
+            (
+                "eval.trials_per_size",
+                Box::new(|s| s.eval.trials_per_size = 0),
+            ),
+            ("eval.push_budget", Box::new(|s| s.eval.push_budget = 5000)),
+            (
+                "train.steps",
+                Box::new(|s| s.train.as_mut().unwrap().steps = 0),
+            ),
+            (
+                "train.batch_size",
+                Box::new(|s| s.train.as_mut().unwrap().batch_size = 0),
+            ),
+            (
+                "train.learning_rate",
+                Box::new(|s| s.train.as_mut().unwrap().learning_rate = 0.0),
+            ),
+            (
+                "train.checkpoint_every",
+                Box::new(|s| s.train.as_mut().unwrap().checkpoint_every = 1000),
+            ),
+            (
+                "train.validation_fraction",
+                Box::new(|s| s.train.as_mut().unwrap().validation_fraction = 0.9),
+            ),
+            (
+                "train.threads",
+                Box::new(|s| s.train.as_mut().unwrap().threads = 5000),
+            ),
+        ];
+        for (field, mutate) in cases {
+            let mut s = base.clone();
+            mutate(&mut s);
+            let err = s
+                .validate()
+                .err()
+                .unwrap_or_else(|| panic!("no error for a bad {field}"));
+            assert_eq!(err.field, field, "{err}");
+            assert!(
+                err.message.contains('[')
+                    || err.message.contains("(0, 1]")
+                    || err.message.contains("twice")
+                    || err.message.contains("training size")
+                    || err.message.contains("0.01 cm")
+                    || err.message.contains("whole number"),
+                "the message should state the allowed range: {err}"
+            );
+        }
+        base.validate().unwrap();
+    }
+
+    #[test]
+    fn proto_round_trip_and_missing_sections() {
+        for s in [CampaignSpec::smoke(), CampaignSpec::paper().with_no_train()] {
+            assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        }
+        let mut p = CampaignSpec::smoke().to_proto();
+        p.mdp = None;
+        assert_eq!(CampaignSpec::from_proto(&p).unwrap_err().field, "mdp");
+        let mut p = CampaignSpec::smoke().to_proto();
+        p.novel_sizes[0].long_m = 0.5;
+        assert_eq!(
+            CampaignSpec::from_proto(&p).unwrap_err().field,
+            "novel_sizes[0]"
+        );
+    }
+}

@@ -1,0 +1,128 @@
+//! Evaluation results (`campaigns/{id}/eval/{policy}/{size}.json`): an [`EvalRecord`] is the
+//! harness's [`EvalSummary`] plus the split the size belongs to. Its JSON keeps the field names
+//! of `pushgen eval --json` at the top level (`policy`, `size_cm`, `trials`, `successes`,
+//! `success_rate`, `success_ci95`, `mean_travel_m`, `mean_pushes`), adds `split`, and keeps every
+//! trial under `results`.
+
+use crate::error::{Error, Result};
+use crate::keys::eval_key;
+use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore};
+use pushgen_sim::evaluation::EvalSummary;
+use pushgen_sim::geometry::CuboidSize;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// Which set of sizes a size belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Split {
+    /// A size the expert was built for and the learned policy trained on.
+    Training,
+    /// A size never trained on.
+    Novel,
+}
+
+impl Split {
+    /// `training` or `novel`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Training => "training",
+            Self::Novel => "novel",
+        }
+    }
+}
+
+impl fmt::Display for Split {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// One evaluation of one policy on one size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// The harness's summary, flattened into the top level of the JSON.
+    #[serde(flatten)]
+    pub summary: EvalSummary,
+    /// The size's split.
+    pub split: Split,
+}
+
+impl EvalRecord {
+    /// A record of `summary` on a size of `split`.
+    pub fn new(split: Split, summary: EvalSummary) -> Self {
+        Self { summary, split }
+    }
+
+    /// The cuboid size evaluated.
+    pub fn size(&self) -> Result<CuboidSize> {
+        let (a, b) = self.summary.size_cm;
+        CuboidSize::from_cm(a, b).map_err(|e| Error::InvalidJson {
+            key: format!("eval/{}", self.summary.policy),
+            reason: format!("size_cm: {e}"),
+        })
+    }
+
+    /// Its key in campaign `campaign_id`: `eval/{policy}/{size}.json`.
+    pub fn key(&self, campaign_id: &str) -> Result<String> {
+        Ok(eval_key(campaign_id, &self.summary.policy, self.size()?))
+    }
+
+    /// Pretty JSON ending in a newline (deterministic for a given record).
+    pub fn to_json_bytes(&self) -> Vec<u8> {
+        let mut out = serde_json::to_vec_pretty(self).expect("an eval record serialises");
+        out.push(b'\n');
+        out
+    }
+
+    /// Parses and checks record JSON read from `key`.
+    pub fn from_json(key: &str, bytes: &[u8]) -> Result<Self> {
+        let bad = |reason: String| Error::InvalidJson {
+            key: key.to_string(),
+            reason,
+        };
+        let r: Self = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
+        r.check().map_err(bad)?;
+        Ok(r)
+    }
+
+    fn check(&self) -> std::result::Result<(), String> {
+        let s = &self.summary;
+        if s.policy.is_empty() || s.policy.contains('/') {
+            return Err(format!("policy name {:?} is empty or has a '/'", s.policy));
+        }
+        if s.successes > s.trials {
+            return Err(format!("{} successes of {} trials", s.successes, s.trials));
+        }
+        if !s.results.is_empty() && s.results.len() != s.trials {
+            return Err(format!(
+                "{} trial results for {} trials",
+                s.results.len(),
+                s.trials
+            ));
+        }
+        self.size().map(|_| ()).map_err(|e| e.to_string())
+    }
+
+    /// Writes the record to its key; the reference's `records` is the number of trials.
+    pub async fn write(&self, store: &ArtifactStore, campaign_id: &str) -> Result<ArtifactRef> {
+        self.check().map_err(|reason| Error::InvalidJson {
+            key: format!("eval/{}", self.summary.policy),
+            reason,
+        })?;
+        store
+            .put(
+                &self.key(campaign_id)?,
+                self.to_json_bytes(),
+                ArtifactKind::Eval,
+                self.summary.trials as u64,
+            )
+            .await
+    }
+
+    /// Reads a record back through its reference (size and sha256 checked).
+    pub async fn read(store: &ArtifactStore, reference: &ArtifactRef) -> Result<Self> {
+        let bytes = store.get_verified(reference).await?;
+        Self::from_json(&reference.key, &bytes)
+    }
+}

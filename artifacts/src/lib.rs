@@ -1,0 +1,21 @@
+//! Every artifact the pushgen pipeline writes, and where: the object store (a local directory
+//! or an S3-compatible bucket), the deterministic keys of `docs/SERVICE-CONTRACT.md`, checksums,
+//! the safetensors shard format, the campaign manifest, evaluation results and the Table I
+//! report (Markdown, JSON and PNG plots).
+//!
+//! Readers only ever see whole objects and verify sizes and sha256 checksums before parsing.
+
+pub mod error;
+pub mod eval;
+pub mod keys;
+pub mod manifest;
+pub mod report;
+pub mod shard;
+pub mod store;
+
+pub use error::{Error, Result};
+pub use eval::{EvalRecord, Split};
+pub use manifest::{DatasetCounts, Manifest, ManifestEntry, VerifySummary, verify_manifest};
+pub use report::{RenderedReport, Table1, Table1Row, render_rollout_strip};
+pub use shard::{ShardMeta, ShardReader, ShardRecord, ShardWriter};
+pub use store::{ArtifactKind, ArtifactRef, ArtifactStore, ListedObject, S3Options, sha256_hex};

@@ -1,0 +1,230 @@
+//! Top-down strips of a rollout: one tile per scene state, all at the same scale, showing the
+//! table (5 cm grid), the goal orientations as a green double wedge at the cuboid's centre, the
+//! cuboid's footprint (green once its orientation is in the goal region), its previous footprint
+//! dashed, the fingertip, and an arrow for the fingertip's move since the previous frame. For
+//! policies that push from where the fingertip is (the expert and the learned policy) that
+//! arrow is exactly the push.
+
+use super::draw::{Align, Canvas, Rgba};
+use crate::error::{Error, Result};
+use crate::keys::size_label;
+use pushgen_sim::geometry::{Footprint, GOAL_MAX_DEG, GOAL_MIN_DEG, in_goal_region};
+use pushgen_sim::world::{FINGERTIP_RADIUS, SceneState};
+use pushgen_sim::{CuboidSize, Vec2};
+
+/// The most frames one strip draws.
+pub const MAX_STRIP_FRAMES: usize = 64;
+
+const TILE: f32 = 260.0;
+const CAPTION: f32 = 44.0;
+const PAD: f32 = 8.0;
+const HEADER: f32 = 48.0;
+const PER_ROW: usize = 8;
+const GRID_M: f64 = 0.05;
+
+const TABLE: Rgba = Rgba(245, 240, 228, 255);
+const GRID: Rgba = Rgba(222, 214, 196, 255);
+const GOAL: Rgba = Rgba(85, 168, 104, 70);
+const CUBOID: Rgba = Rgba(76, 114, 176, 220);
+const CUBOID_AT_GOAL: Rgba = Rgba(85, 168, 104, 230);
+const FINGER: Rgba = Rgba(196, 78, 82, 255);
+const ARROW: Rgba = Rgba(221, 132, 82, 255);
+
+/// The world window every tile shows: centre and side, m.
+struct View {
+    cx: f64,
+    cy: f64,
+    scale: f64,
+}
+
+impl View {
+    fn fit(size: CuboidSize, frames: &[SceneState]) -> Self {
+        let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
+        let mut take = |x: f64, y: f64, r: f64| {
+            lo = (lo.0.min(x - r), lo.1.min(y - r));
+            hi = (hi.0.max(x + r), hi.1.max(y + r));
+        };
+        for f in frames {
+            for c in Footprint::new(f.cuboid, size).corners() {
+                take(c.x, c.y, 0.0);
+            }
+            take(f.fingertip.x, f.fingertip.y, FINGERTIP_RADIUS);
+        }
+        let span = ((hi.0 - lo.0).max(hi.1 - lo.1) + 0.06).max(0.25);
+        Self {
+            cx: (lo.0 + hi.0) / 2.0,
+            cy: (lo.1 + hi.1) / 2.0,
+            scale: TILE as f64 / span,
+        }
+    }
+
+    /// Tile pixel of a world point (+x right, +y up the picture).
+    fn px(&self, x: f64, y: f64) -> (f32, f32) {
+        (
+            (TILE as f64 / 2.0 + (x - self.cx) * self.scale) as f32,
+            (TILE as f64 / 2.0 - (y - self.cy) * self.scale) as f32,
+        )
+    }
+}
+
+/// A PNG strip of `frames` (the scene before the first push, then after each push) of a
+/// rollout of a cuboid of `size`: up to 8 tiles a row, at most [`MAX_STRIP_FRAMES`] frames.
+pub fn render_rollout_strip(size: CuboidSize, frames: &[SceneState]) -> Result<Vec<u8>> {
+    if frames.is_empty() || frames.len() > MAX_STRIP_FRAMES {
+        return Err(Error::Report {
+            reason: format!(
+                "a rollout strip draws 1..={MAX_STRIP_FRAMES} frames, got {}",
+                frames.len()
+            ),
+        });
+    }
+    let finite = frames.iter().all(|f| {
+        [
+            f.cuboid.x,
+            f.cuboid.y,
+            f.cuboid.theta,
+            f.fingertip.x,
+            f.fingertip.y,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
+    });
+    if !finite {
+        return Err(Error::Report {
+            reason: "a rollout frame holds a non-finite pose".into(),
+        });
+    }
+    let view = View::fit(size, frames);
+    let cols = frames.len().min(PER_ROW);
+    let rows = frames.len().div_ceil(PER_ROW);
+    let width = (PAD + cols as f32 * (TILE + PAD)).ceil() as u32;
+    let height = (HEADER + rows as f32 * (TILE + CAPTION + PAD)).ceil() as u32;
+    let mut canvas = Canvas::new(width, height, Rgba::WHITE)?;
+    let pushes = frames.len() - 1;
+    canvas.text(
+        PAD,
+        10.0,
+        &format!(
+            "Rollout of a {} cm cuboid, {pushes} pushes",
+            size_label(size)
+        ),
+        2,
+        Align::Left,
+        Rgba::BLACK,
+    );
+    canvas.text(
+        PAD,
+        32.0,
+        &format!(
+            "top view, +y away from the robot, 5 cm grid; green wedge: goal orientations {GOAL_MIN_DEG:.0}-{GOAL_MAX_DEG:.0} deg; arrow: fingertip move"
+        ),
+        1,
+        Align::Left,
+        Rgba::GREY,
+    );
+    for (i, f) in frames.iter().enumerate() {
+        let tile = draw_tile(size, &view, f, i.checked_sub(1).map(|p| &frames[p]))?;
+        let (col, row) = (i % PER_ROW, i / PER_ROW);
+        let x = PAD + col as f32 * (TILE + PAD);
+        let y = HEADER + row as f32 * (TILE + CAPTION + PAD);
+        let ori = f.cuboid.ori_deg();
+        let title = if i == 0 {
+            "start".to_string()
+        } else {
+            format!("push {i}")
+        };
+        canvas.text(x, y + 4.0, &title, 2, Align::Left, Rgba::BLACK);
+        let goal = if in_goal_region(ori) { " goal" } else { "" };
+        canvas.text(
+            x,
+            y + 24.0,
+            &format!("ori {ori:.0} deg{goal}"),
+            2,
+            Align::Left,
+            Rgba::GREY,
+        );
+        canvas.blit(&tile, x as i32, (y + CAPTION) as i32);
+    }
+    canvas.png()
+}
+
+fn draw_tile(
+    size: CuboidSize,
+    view: &View,
+    frame: &SceneState,
+    previous: Option<&SceneState>,
+) -> Result<Canvas> {
+    let mut c = Canvas::new(TILE as u32, TILE as u32, TABLE)?;
+    // Grid lines on world multiples of 5 cm.
+    let half = TILE as f64 / 2.0 / view.scale;
+    let mut g = ((view.cx - half) / GRID_M).floor() * GRID_M;
+    while g <= view.cx + half {
+        let (x, _) = view.px(g, 0.0);
+        c.line((x, 0.0), (x, TILE), 1.0, GRID);
+        g += GRID_M;
+    }
+    let mut g = ((view.cy - half) / GRID_M).floor() * GRID_M;
+    while g <= view.cy + half {
+        let (_, y) = view.px(0.0, g);
+        c.line((0.0, y), (TILE, y), 1.0, GRID);
+        g += GRID_M;
+    }
+    // Goal wedge: long-axis orientations in (75, 105) and (255, 285) degrees.
+    let centre = frame.cuboid.centre();
+    let radius = size.long / 2.0 + 0.025;
+    for base in [0.0, 180.0] {
+        let mut pts = vec![view.px(centre.x, centre.y)];
+        for k in 0..=12 {
+            let a = (base + GOAL_MIN_DEG + (GOAL_MAX_DEG - GOAL_MIN_DEG) * k as f64 / 12.0)
+                .to_radians();
+            pts.push(view.px(centre.x + radius * a.cos(), centre.y + radius * a.sin()));
+        }
+        c.polygon(&pts, GOAL);
+    }
+    let outline = |pose| -> Vec<(f32, f32)> {
+        Footprint::new(pose, size)
+            .corners()
+            .iter()
+            .map(|p| view.px(p.x, p.y))
+            .collect()
+    };
+    if let Some(p) = previous {
+        c.polyline(&outline(p.cuboid), true, 1.5, Rgba::GREY, Some((5.0, 4.0)));
+    }
+    let body = outline(frame.cuboid);
+    let fill = if in_goal_region(frame.cuboid.ori_deg()) {
+        CUBOID_AT_GOAL
+    } else {
+        CUBOID
+    };
+    c.polygon(&body, fill);
+    c.polyline(&body, true, 2.0, Rgba::BLACK, None);
+    // The long axis, so the orientation reads against the wedge.
+    let axis = frame.cuboid.to_world(Vec2::new(size.long / 2.0, 0.0));
+    let axis_b = frame.cuboid.to_world(Vec2::new(-size.long / 2.0, 0.0));
+    c.line(
+        view.px(axis.x, axis.y),
+        view.px(axis_b.x, axis_b.y),
+        1.0,
+        Rgba::WHITE.alpha(200),
+    );
+    let tip = view.px(frame.fingertip.x, frame.fingertip.y);
+    if let Some(p) = previous {
+        let from = view.px(p.fingertip.x, p.fingertip.y);
+        c.circle(
+            from,
+            (FINGERTIP_RADIUS * view.scale) as f32 * 0.5,
+            FINGER.alpha(90),
+            FINGER.alpha(120),
+        );
+        c.arrow(from, tip, 2.5, ARROW);
+    }
+    c.circle(
+        tip,
+        ((FINGERTIP_RADIUS * view.scale) as f32).max(3.0),
+        FINGER,
+        Rgba::BLACK,
+    );
+    c.rect_outline(0.5, 0.5, TILE - 1.0, TILE - 1.0, 1.0, Rgba::GREY);
+    Ok(c)
+}

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Idempotent set-up of the project-local Python that the artifacts tests use.
+#
+# Creates the virtual environment `.venv` (ignored by git) with `python3 -m venv` when it is
+# missing, and pip-installs numpy, safetensors and moto[server] into it when any is missing.
+# Another script (scripts/setup-torch.sh) adds torch to the same `.venv`; this one never
+# installs torch. Prints what it did on stderr; exits non-zero when the set-up failed.
+#
+# Usage: scripts/setup-python.sh
+set -euo pipefail
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$root/.venv"
+py="$venv/bin/python"
+
+if [[ ! -x "$py" ]]; then
+    echo "setup-python: creating $venv" >&2
+    python3 -m venv "$venv"
+fi
+
+# Succeeds when numpy, safetensors and moto (with its server) are importable.
+have() {
+    "$py" - <<'PY' 2>/dev/null
+import importlib
+for m in ("numpy", "safetensors.numpy", "moto", "moto.server", "flask"):
+    importlib.import_module(m)
+PY
+}
+
+if ! have; then
+    echo "setup-python: installing numpy safetensors moto[server] into $venv" >&2
+    "$py" -m pip install --quiet --disable-pip-version-check numpy safetensors "moto[server]"
+    have || { echo "setup-python: packages still not importable after pip install" >&2; exit 1; }
+fi
+echo "setup-python: $py has numpy, safetensors and moto[server]" >&2

@@ -23,7 +23,7 @@ const BAR_W: f32 = 20.0;
 const GROUP_GAP: f32 = 22.0;
 const LEFT: f32 = 96.0;
 const RIGHT: f32 = 24.0;
-const TOP: f32 = 84.0;
+const TOP: f32 = 96.0;
 const PLOT_H: f32 = 380.0;
 const BOTTOM: f32 = 110.0;
 
@@ -150,27 +150,39 @@ fn present_series(table: &Table1) -> Vec<String> {
 impl Chart<'_> {
     fn draw(&self) -> Result<Vec<u8>> {
         let nb = self.series.len().max(1) as f32;
-        let group_w = nb * BAR_W + GROUP_GAP;
         let split_gap = 24.0;
         let n_groups = self.groups.len().max(1) as f32;
-        let plot_w = (n_groups * group_w + split_gap).max(420.0);
+        let legend_w: f32 = self
+            .series
+            .iter()
+            .map(|n| Canvas::text_width(n, TEXT) + 46.0)
+            .sum();
+        let x_label = "cuboid size (cm, short x long side)";
+        // Wide enough for the bars, the title, the note, the legend and the x label; extra
+        // width spreads the groups.
+        let plot_w = (n_groups * (nb * BAR_W + GROUP_GAP) + split_gap)
+            .max(Canvas::text_width(self.title, TEXT))
+            .max(Canvas::text_width(self.note, TEXT))
+            .max(legend_w)
+            .max(Canvas::text_width(x_label, TEXT))
+            .max(420.0);
+        let group_w = (plot_w - split_gap) / n_groups;
         let width = (LEFT + plot_w + RIGHT).ceil() as u32;
         let height = (TOP + PLOT_H + BOTTOM).ceil() as u32;
         let mut c = Canvas::new(width, height, Rgba::WHITE)?;
         let (x0, y0, y1) = (LEFT, TOP + PLOT_H, TOP);
         let y_of = |v: f64| y0 - (v / self.y_max).clamp(0.0, 1.05) as f32 * PLOT_H;
 
-        c.text(LEFT, 14.0, self.title, TEXT, Align::Left, Rgba::BLACK);
-        c.text(LEFT, 38.0, self.note, SMALL + 1, Align::Left, Rgba::GREY);
+        c.text(LEFT, 10.0, self.title, TEXT, Align::Left, Rgba::BLACK);
+        c.text(LEFT, 34.0, self.note, TEXT, Align::Left, Rgba::GREY);
 
-        // Legend, top right.
+        // Legend, on its own line, right-aligned.
         let mut lx = width as f32 - RIGHT;
         for (i, name) in self.series.iter().enumerate().rev() {
-            let w = Canvas::text_width(name, TEXT);
-            lx -= w;
-            c.text(lx, 50.0, name, TEXT, Align::Left, Rgba::BLACK);
+            lx -= Canvas::text_width(name, TEXT);
+            c.text(lx, 60.0, name, TEXT, Align::Left, Rgba::BLACK);
             lx -= 22.0;
-            c.rect(lx, 50.0, 16.0, 16.0, PALETTE[i % PALETTE.len()]);
+            c.rect(lx, 60.0, 16.0, 16.0, PALETTE[i % PALETTE.len()]);
             lx -= 24.0;
         }
 
@@ -193,11 +205,11 @@ impl Chart<'_> {
         c.text_up(14.0, TOP + PLOT_H / 2.0, self.y_label, TEXT, Rgba::BLACK);
 
         // Bars.
-        let mut x = x0 + GROUP_GAP / 2.0;
+        let mut x = x0 + (group_w - nb * BAR_W) / 2.0;
         let mut split_ranges: Vec<(Split, f32, f32)> = vec![];
         for (gi, g) in self.groups.iter().enumerate() {
             if gi > 0 && self.groups[gi - 1].split != g.split {
-                let sep = x + split_gap / 2.0 - GROUP_GAP / 2.0;
+                let sep = x + split_gap / 2.0 - (group_w - nb * BAR_W) / 2.0;
                 c.dashed((sep, y1 - 6.0), (sep, y0 + 44.0), 1.5, Rgba::GREY);
                 x += split_gap;
             }
@@ -258,7 +270,7 @@ impl Chart<'_> {
         c.text(
             x0 + plot_w / 2.0,
             y0 + 74.0,
-            "cuboid size (cm, short x long side)",
+            x_label,
             TEXT,
             Align::Centre,
             Rgba::BLACK,

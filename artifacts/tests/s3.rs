@@ -157,8 +157,52 @@ async fn s3_store_passes_the_artifact_path() {
             !under.is_empty(),
             "prefixed objects are not under runs/{run}/"
         );
+        // The same path with the store configured only by the usual AWS_* variables, in a
+        // child process (this process's environment stays as it is).
+        let out = tokio::time::timeout(
+            Duration::from_secs(120),
+            Command::new(std::env::current_exe().unwrap())
+                .args([
+                    "--exact",
+                    "s3_store_from_aws_env",
+                    "--ignored",
+                    "--nocapture",
+                ])
+                .env("PUSHGEN_S3_ENV_CHILD", "1")
+                .env("AWS_ENDPOINT_URL", &endpoint)
+                .env("AWS_ACCESS_KEY_ID", "test")
+                .env("AWS_SECRET_ACCESS_KEY", "test")
+                .env("AWS_REGION", "us-east-1")
+                .env_remove("AWS_ALLOW_HTTP")
+                .kill_on_drop(true)
+                .output(),
+        )
+        .await
+        .expect("the AWS_* child ran past 120 s")
+        .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && text.contains("AWS_* store passed"),
+            "{text}"
+        );
         eprintln!("s3 artifact path passed against {endpoint}");
     })
     .await;
     result.expect("the S3 test ran past 240 s");
+}
+
+/// Run by `s3_store_passes_the_artifact_path` in a child process with `AWS_ENDPOINT_URL` and
+/// credentials set: `ArtifactStore::open` alone must find the server (plain HTTP allowed
+/// because the endpoint is `http://`).
+#[tokio::test]
+#[ignore = "run as a child of s3_store_passes_the_artifact_path, with AWS_* set"]
+async fn s3_store_from_aws_env() {
+    if std::env::var("PUSHGEN_S3_ENV_CHILD").as_deref() != Ok("1") {
+        eprintln!("s3_store_from_aws_env: only meaningful as a child of the S3 test");
+        return;
+    }
+    let store = ArtifactStore::open(&format!("s3://{BUCKET}/env/{}", std::process::id())).unwrap();
+    common::exercise_store(&store, "env").await;
+    eprintln!("AWS_* store passed");
 }

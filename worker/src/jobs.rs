@@ -1,0 +1,385 @@
+//! The simulation jobs a worker runs. Each reads its inputs (verified) from the artifact
+//! store, computes on the blocking pool (rayon inside), writes its outputs under the
+//! campaign's deterministic keys and returns their references. Everything an output holds is
+//! a function of the spec and the job's parameters ([`crate::seeds`]), so a retried job
+//! rewrites the same keys with the same bytes.
+
+use crate::agent::{JobContext, JobError, JobExecutor, JobOutcome};
+use crate::seeds;
+use anyhow::Context;
+use pushgen_artifacts::keys::{expert_key, transitions_key};
+use pushgen_artifacts::shard::state_vector;
+use pushgen_artifacts::{
+    ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardRecord,
+    ShardWriter, Split, Table1,
+};
+use pushgen_proto::{JobParams, v1};
+use pushgen_sim::baseline::BaselinePolicy;
+use pushgen_sim::evaluation::{EvalSummary, evaluate, initial_scene};
+use pushgen_sim::mdp::{
+    ExpertPolicy, Solution, SolveParams, TransitionTable, estimate_transitions, merge_chunks,
+    value_iteration,
+};
+use pushgen_sim::rollout::{Rollout, expert_rollout};
+use pushgen_sim::{CuboidParams, CuboidSize, DepthCamera, PhysicsParams, PushWorld, Renderer};
+use rayon::prelude::*;
+use serde_json::json;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Runs `transitions`, `solve`, `rollouts`, `evaluate(baseline|expert)` and `report`.
+#[derive(Debug, Clone, Default)]
+pub struct SimExecutor;
+
+/// The job kinds and evaluation policies a [`SimExecutor`] runs.
+pub fn sim_job_kinds() -> (Vec<v1::JobKind>, Vec<v1::EvalPolicy>) {
+    (
+        vec![
+            v1::JobKind::Transitions,
+            v1::JobKind::Solve,
+            v1::JobKind::Rollouts,
+            v1::JobKind::Evaluate,
+            v1::JobKind::Report,
+        ],
+        vec![v1::EvalPolicy::Baseline, v1::EvalPolicy::Expert],
+    )
+}
+
+impl JobExecutor for SimExecutor {
+    async fn run(&self, ctx: JobContext) -> Result<JobOutcome, JobError> {
+        match ctx.params {
+            JobParams::Transitions {
+                size,
+                state_begin,
+                state_end,
+            } => transitions(&ctx, size, state_begin, state_end).await,
+            JobParams::Solve { size } => solve(&ctx, size).await,
+            JobParams::Rollouts {
+                size,
+                sequence_begin,
+                sequence_end,
+            } => rollouts(&ctx, size, sequence_begin, sequence_end).await,
+            JobParams::Evaluate {
+                policy: policy @ (v1::EvalPolicy::Baseline | v1::EvalPolicy::Expert),
+                size,
+                split,
+            } => evaluate_job(&ctx, policy, size, split).await,
+            JobParams::Report => report(&ctx).await,
+            other => Err(JobError::permanent(format!(
+                "a pushgen-worker does not run {} jobs (a pushgen-trainer does)",
+                other.stage()
+            ))),
+        }
+    }
+}
+
+/// Runs CPU-bound work on the blocking pool.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, JobError> + Send + 'static,
+) -> Result<T, JobError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| JobError::permanent(format!("the job's computation panicked: {e}")))?
+}
+
+fn sim_error(e: impl std::error::Error + Send + Sync + 'static) -> JobError {
+    JobError::Permanent(anyhow::Error::new(e))
+}
+
+async fn transitions(
+    ctx: &JobContext,
+    size: CuboidSize,
+    begin: u64,
+    end: u64,
+) -> Result<JobOutcome, JobError> {
+    let params = seeds::transition_params(&ctx.spec, size);
+    let n = params.space.len() as u64;
+    if begin >= end || end > n {
+        return Err(JobError::permanent(format!(
+            "state range {begin}..{end} is not inside the {n} states of the MDP"
+        )));
+    }
+    let report = ctx.progress_reporter();
+    let done = Arc::new(AtomicU64::new(0));
+    let table = blocking(move || {
+        let total = (end - begin) as f64;
+        estimate_transitions(&params, begin as usize..end as usize, &|k| {
+            let d = done.fetch_add(k, Ordering::Relaxed) + k;
+            report(d as f64 / total, d);
+        })
+        .map_err(sim_error)
+    })
+    .await?;
+    let entries = table.next.len();
+    let bytes = table.to_bytes();
+    let key = transitions_key(ctx.campaign_id(), size, begin, end);
+    let out = ctx
+        .store
+        .put(&key, bytes, ArtifactKind::Transitions, end - begin)
+        .await?;
+    Ok(JobOutcome {
+        outputs: vec![out],
+        summary_json: json!({ "states": end - begin, "entries": entries }).to_string(),
+    })
+}
+
+async fn solve(ctx: &JobContext, size: CuboidSize) -> Result<JobOutcome, JobError> {
+    let inputs = ctx.inputs(ArtifactKind::Transitions)?;
+    if inputs.is_empty() {
+        return Err(JobError::permanent("solve got no transition tables"));
+    }
+    let mut chunks = Vec::with_capacity(inputs.len());
+    for r in &inputs {
+        let bytes = ctx.store.get_verified(r).await?;
+        let t = TransitionTable::from_bytes(&bytes)
+            .with_context(|| format!("reading {}", r.key))
+            .map_err(JobError::Permanent)?;
+        chunks.push(t);
+    }
+    let expected = seeds::transition_params(&ctx.spec, size);
+    if let Some(c) = chunks.iter().find(|c| c.params != expected) {
+        return Err(JobError::permanent(format!(
+            "a transition chunk ({:?}) was made with other parameters than this campaign's {size} cm MDP",
+            c.states
+        )));
+    }
+    chunks.sort_by_key(|c| c.states.start);
+    let started = std::time::Instant::now();
+    let solution = blocking(move || {
+        let table = merge_chunks(chunks).map_err(sim_error)?;
+        value_iteration(&table, &SolveParams::default()).map_err(sim_error)
+    })
+    .await?;
+    let seconds = started.elapsed().as_secs_f64();
+    let out = ctx
+        .store
+        .put(
+            &expert_key(ctx.campaign_id(), size),
+            solution.to_bytes(),
+            ArtifactKind::Expert,
+            solution.values.len() as u64,
+        )
+        .await?;
+    Ok(JobOutcome {
+        outputs: vec![out],
+        summary_json: json!({
+            "states": solution.values.len(),
+            "sweeps": solution.sweeps,
+            "residual": solution.residual,
+            "merge_and_solve_s": seconds,
+        })
+        .to_string(),
+    })
+}
+
+/// Loads the expert among the job's inputs and checks it is `size`'s.
+async fn load_expert(ctx: &JobContext, size: CuboidSize) -> Result<Solution, JobError> {
+    let inputs = ctx.inputs(ArtifactKind::Expert)?;
+    let [r] = &inputs[..] else {
+        return Err(JobError::permanent(format!(
+            "expected one expert among the inputs, got {}",
+            inputs.len()
+        )));
+    };
+    let bytes = ctx.store.get_verified(r).await?;
+    let solution = Solution::from_bytes(&bytes)
+        .with_context(|| format!("reading {}", r.key))
+        .map_err(JobError::Permanent)?;
+    if solution.params.cuboid.size != size {
+        return Err(JobError::permanent(format!(
+            "{} holds the expert of a {} cm cuboid, not {size} cm",
+            r.key, solution.params.cuboid.size
+        )));
+    }
+    Ok(solution)
+}
+
+fn world_of(size: CuboidSize) -> Result<PushWorld, JobError> {
+    PushWorld::new(CuboidParams::new(size), PhysicsParams::default()).map_err(sim_error)
+}
+
+/// Rolls the expert out over `sequences` (in parallel, results in order).
+pub fn rollouts_of(
+    spec: &pushgen_proto::CampaignSpec,
+    solution: Arc<Solution>,
+    sequences: std::ops::Range<u64>,
+    progress: &(dyn Fn(u64) + Sync),
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Vec<Rollout>, JobError> {
+    let size = solution.params.cuboid.size;
+    let world = world_of(size)?;
+    let protocol = seeds::rollout_protocol(spec, size);
+    let expert = ExpertPolicy::new(solution);
+    let max_steps = spec.rollouts.max_steps as usize;
+    sequences
+        .into_par_iter()
+        .map_init(
+            || Renderer::new(DepthCamera::default(), *world.cuboid()),
+            |renderer, i| {
+                if stop() {
+                    return Err(JobError::LeaseLost);
+                }
+                let start = initial_scene(&world, &protocol, i as usize);
+                let r = expert_rollout(&world, renderer, &expert, start, max_steps)
+                    .map_err(sim_error)?;
+                progress(r.steps.len() as u64);
+                Ok(r)
+            },
+        )
+        .collect()
+}
+
+async fn rollouts(
+    ctx: &JobContext,
+    size: CuboidSize,
+    begin: u64,
+    end: u64,
+) -> Result<JobOutcome, JobError> {
+    if begin >= end || end > u64::from(ctx.spec.rollouts.sequences_per_size) {
+        return Err(JobError::permanent(format!(
+            "sequence range {begin}..{end} is not inside the spec's {} sequences",
+            ctx.spec.rollouts.sequences_per_size
+        )));
+    }
+    let solution = Arc::new(load_expert(ctx, size).await?);
+    let spec = ctx.spec.clone();
+    let report = ctx.progress_reporter();
+    let lost = ctx.lost_flag();
+    let writer = blocking(move || {
+        let done = AtomicU64::new(0);
+        let samples = AtomicU64::new(0);
+        let total = (end - begin) as f64;
+        let rolled = rollouts_of(
+            &spec,
+            solution,
+            begin..end,
+            &|steps| {
+                let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                let s = samples.fetch_add(steps, Ordering::Relaxed) + steps;
+                report(d as f64 / total, s);
+            },
+            &|| lost.load(Ordering::Relaxed),
+        )?;
+        let mut writer = ShardWriter::new(size, begin, end);
+        for (seq, rollout) in (begin..end).zip(&rolled) {
+            for (step, s) in rollout.steps.iter().enumerate() {
+                writer.push_observation(
+                    &s.observation,
+                    &ShardRecord {
+                        observation: &[],
+                        action: [s.action.x as f32, s.action.y as f32],
+                        state: state_vector(&s.scene),
+                        state_index: s.state_index as i64,
+                        q_values: s.q_values,
+                        sequence_id: seq as i64,
+                        step_id: step as i64,
+                    },
+                )?;
+            }
+        }
+        let reached = rolled.iter().filter(|r| r.reached_goal).count();
+        Ok((writer, reached))
+    })
+    .await?;
+    let (writer, reached) = writer;
+    let out = writer.write(&ctx.store, ctx.campaign_id()).await?;
+    Ok(JobOutcome {
+        summary_json: json!({
+            "sequences": end - begin,
+            "pairs": out.records,
+            "reached_goal": reached,
+        })
+        .to_string(),
+        outputs: vec![out],
+    })
+}
+
+/// Evaluates the baseline or an expert on `size` with the campaign's protocol.
+pub fn evaluate_sim_policy(
+    spec: &pushgen_proto::CampaignSpec,
+    size: CuboidSize,
+    expert: Option<Arc<Solution>>,
+) -> Result<EvalSummary, JobError> {
+    let world = world_of(size)?;
+    let protocol = seeds::evaluation_protocol(spec, size);
+    Ok(match expert {
+        Some(solution) => evaluate(&world, || ExpertPolicy::new(solution.clone()), &protocol),
+        None => evaluate(&world, || BaselinePolicy::new(size), &protocol),
+    })
+}
+
+/// The artifacts crate's split of a wire split.
+pub fn split_of(split: v1::SizeSplit) -> Result<Split, JobError> {
+    match split {
+        v1::SizeSplit::Training => Ok(Split::Training),
+        v1::SizeSplit::Novel => Ok(Split::Novel),
+        v1::SizeSplit::Unspecified => Err(JobError::permanent("evaluate job without a split")),
+    }
+}
+
+async fn evaluate_job(
+    ctx: &JobContext,
+    policy: v1::EvalPolicy,
+    size: CuboidSize,
+    split: v1::SizeSplit,
+) -> Result<JobOutcome, JobError> {
+    let split = split_of(split)?;
+    let expert = match policy {
+        v1::EvalPolicy::Expert => Some(Arc::new(load_expert(ctx, size).await?)),
+        _ => None,
+    };
+    let spec = ctx.spec.clone();
+    let summary = blocking(move || evaluate_sim_policy(&spec, size, expert)).await?;
+    let record = EvalRecord::new(split, summary);
+    let out = record.write(&ctx.store, ctx.campaign_id()).await?;
+    Ok(JobOutcome {
+        outputs: vec![out],
+        summary_json: String::from_utf8(record.to_json_bytes())
+            .map_err(|e| JobError::permanent(format!("eval JSON: {e}")))?,
+    })
+}
+
+async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
+    let inputs: Vec<ArtifactRef> = ctx.all_inputs()?;
+    let mut records = Vec::new();
+    for r in inputs.iter().filter(|r| r.kind == ArtifactKind::Eval) {
+        records.push(EvalRecord::read(&ctx.store, r).await?);
+    }
+    // Every input came from a completed job; the lease carries no producer ids, so the
+    // manifest names the producing stage by its key instead.
+    let spec_json = serde_json::to_value(&ctx.spec)
+        .map_err(|e| JobError::permanent(format!("spec JSON: {e}")))?;
+    let mut listed: Vec<(String, ArtifactRef)> = inputs
+        .iter()
+        .map(|r| (producer_of(ctx.campaign_id(), &r.key), r.clone()))
+        .collect();
+    let partial = Manifest::build(ctx.campaign_id(), spec_json.clone(), listed.clone())?;
+    let dataset: DatasetCounts = partial.dataset_counts();
+    let table = Table1::build(&records, dataset)?;
+    let rendered = RenderedReport::render(table, Vec::new())?;
+    let report_refs = rendered.write(&ctx.store, ctx.campaign_id()).await?;
+    listed.extend(
+        report_refs
+            .iter()
+            .map(|r| ("report".to_string(), r.clone())),
+    );
+    let manifest = Manifest::build(ctx.campaign_id(), spec_json, listed)?;
+    let manifest_ref = manifest.write(&ctx.store).await?;
+    let markdown = rendered.table.to_markdown();
+    let table_json: serde_json::Value = serde_json::from_slice(&rendered.table.to_json_bytes())
+        .map_err(|e| JobError::permanent(format!("table JSON: {e}")))?;
+    let mut outputs = report_refs;
+    outputs.push(manifest_ref);
+    Ok(JobOutcome {
+        outputs,
+        summary_json: json!({ "markdown": markdown, "json": table_json }).to_string(),
+    })
+}
+
+/// The stage that wrote `key` (its first path component under the campaign prefix).
+fn producer_of(campaign_id: &str, key: &str) -> String {
+    let rest = key
+        .strip_prefix(&pushgen_proto::campaign_prefix(campaign_id))
+        .unwrap_or(key);
+    rest.split('/').next().unwrap_or(rest).to_string()
+}

@@ -1,0 +1,455 @@
+//! The service's client commands: `submit`, `watch`, `status`, `report`, `cancel`. The
+//! endpoint and token come from flags, from `PUSHGEN_ENDPOINT` / `PUSHGEN_TOKEN`, or from the
+//! files `pushgen up` writes under `--data`.
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use pushgen_proto::v1::campaigns_client::CampaignsClient;
+use pushgen_proto::{AuthChannel, CampaignSpec, connect_campaigns, v1};
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The file `pushgen up` writes under `--data` with the addresses it serves on.
+pub const ENDPOINT_FILE: &str = "endpoint.json";
+/// The file holding the bearer token under `--data`.
+pub const TOKEN_FILE: &str = "token";
+
+/// Where the coordinator is and how to authenticate.
+#[derive(Args, Debug, Clone)]
+pub struct ConnectArgs {
+    /// The data directory of `pushgen up` (its endpoint and token are read from there).
+    #[arg(long, env = "PUSHGEN_DATA", default_value = "./pushgen-data")]
+    pub data: PathBuf,
+    /// The coordinator's gRPC endpoint (default: from --data).
+    #[arg(long, env = "PUSHGEN_ENDPOINT")]
+    pub endpoint: Option<String>,
+    /// The bearer token (default: from --data).
+    #[arg(long, env = "PUSHGEN_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+}
+
+impl ConnectArgs {
+    /// The endpoint and token to use.
+    pub fn resolve(&self) -> anyhow::Result<(String, String)> {
+        let endpoint = match &self.endpoint {
+            Some(e) => e.clone(),
+            None => read_endpoint(&self.data)?.grpc,
+        };
+        let token = match &self.token {
+            Some(t) => t.clone(),
+            None => read_token(&self.data)?,
+        };
+        Ok((endpoint, token))
+    }
+
+    /// A connected `Campaigns` client.
+    pub async fn connect(&self) -> anyhow::Result<CampaignsClient<AuthChannel>> {
+        let (endpoint, token) = self.resolve()?;
+        connect_campaigns(&endpoint, &token, None)
+            .await
+            .with_context(|| format!("connecting to the coordinator at {endpoint}"))
+    }
+}
+
+/// What `pushgen up` writes to `endpoint.json`.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct EndpointFile {
+    /// gRPC endpoint URL.
+    pub grpc: String,
+    /// Metrics address (`http://.../metrics`).
+    pub metrics: String,
+    /// Process id of `pushgen up`.
+    pub pid: u32,
+}
+
+/// Reads `endpoint.json` under `data`.
+pub fn read_endpoint(data: &Path) -> anyhow::Result<EndpointFile> {
+    let path = data.join(ENDPOINT_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "no running service found: {} is missing; start one with `pushgen up --data {}` or pass --endpoint",
+            path.display(),
+            data.display()
+        )
+    })?;
+    serde_json::from_str(&text).with_context(|| format!("reading {}", path.display()))
+}
+
+/// Reads the token under `data`.
+pub fn read_token(data: &Path) -> anyhow::Result<String> {
+    let path = data.join(TOKEN_FILE);
+    Ok(std::fs::read_to_string(&path)
+        .with_context(|| {
+            format!(
+                "no token at {}: pass --token or start the service with `pushgen up --data {}`",
+                path.display(),
+                data.display()
+            )
+        })?
+        .trim()
+        .to_string())
+}
+
+/// gRPC errors as one readable line.
+pub fn status_error(what: &str, s: tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
+}
+
+/// `submit` flags.
+#[derive(Args, Debug)]
+pub struct SubmitArgs {
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// A preset: smoke, quick or paper.
+    #[arg(
+        long,
+        env = "PUSHGEN_PRESET",
+        conflicts_with = "spec",
+        required_unless_present = "spec"
+    )]
+    pub preset: Option<String>,
+    /// A campaign spec file (TOML).
+    #[arg(long, env = "PUSHGEN_SPEC")]
+    pub spec: Option<PathBuf>,
+    /// Leave training out (a data-only campaign).
+    #[arg(long, env = "PUSHGEN_NO_TRAIN")]
+    pub no_train: bool,
+}
+
+/// The spec a `submit` or `run` names.
+pub fn load_spec(
+    preset: Option<&str>,
+    spec: Option<&Path>,
+    no_train: bool,
+) -> anyhow::Result<CampaignSpec> {
+    let s = match (preset, spec) {
+        (Some(p), _) => CampaignSpec::preset(p)?,
+        (None, Some(f)) => {
+            let text = std::fs::read_to_string(f)
+                .with_context(|| format!("reading the spec {}", f.display()))?;
+            CampaignSpec::from_toml(&text).with_context(|| format!("in {}", f.display()))?
+        }
+        (None, None) => anyhow::bail!("name a --preset or a --spec file"),
+    };
+    Ok(if no_train { s.with_no_train() } else { s })
+}
+
+/// Submits a spec and returns the campaign id.
+pub async fn submit_spec(
+    client: &mut CampaignsClient<AuthChannel>,
+    spec: &CampaignSpec,
+) -> anyhow::Result<String> {
+    let r = client
+        .submit_campaign(v1::SubmitCampaignRequest {
+            spec: Some(spec.to_proto()),
+        })
+        .await
+        .map_err(|s| status_error("submitting the campaign", s))?;
+    Ok(r.into_inner().campaign_id)
+}
+
+/// `pushgen submit`.
+pub async fn submit(a: SubmitArgs) -> anyhow::Result<()> {
+    let spec = load_spec(a.preset.as_deref(), a.spec.as_deref(), a.no_train)?;
+    let mut client = a.connect.connect().await?;
+    println!("{}", submit_spec(&mut client, &spec).await?);
+    Ok(())
+}
+
+/// Flags of the commands that take a campaign id.
+#[derive(Args, Debug)]
+pub struct CampaignArgs {
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// The campaign id (from `submit`).
+    pub id: String,
+    /// Print one JSON object.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    pub json: bool,
+}
+
+/// `status` flags: a campaign id is optional (without one, every campaign).
+#[derive(Args, Debug)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    pub connect: ConnectArgs,
+    /// The campaign id; every campaign without one.
+    pub id: Option<String>,
+    /// Print JSON.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    pub json: bool,
+}
+
+/// A campaign state's name as `status --json` writes it.
+pub fn state_name(state: i32) -> &'static str {
+    match v1::CampaignState::try_from(state).unwrap_or(v1::CampaignState::Unspecified) {
+        v1::CampaignState::Queued => "queued",
+        v1::CampaignState::Running => "running",
+        v1::CampaignState::Succeeded => "succeeded",
+        v1::CampaignState::Failed => "failed",
+        v1::CampaignState::Cancelled => "cancelled",
+        v1::CampaignState::Unspecified => "unspecified",
+    }
+}
+
+fn counts_json(c: Option<&v1::JobCounts>) -> serde_json::Value {
+    let c = c.copied().unwrap_or_default();
+    json!({
+        "blocked": c.blocked, "ready": c.ready, "leased": c.leased,
+        "succeeded": c.succeeded, "failed": c.failed, "cancelled": c.cancelled, "total": c.total,
+    })
+}
+
+/// The JSON `status --json` prints for one campaign.
+pub fn campaign_json(c: &v1::Campaign) -> serde_json::Value {
+    let stages: BTreeMap<String, serde_json::Value> = c
+        .stages
+        .iter()
+        .map(|s| {
+            (
+                s.stage.clone(),
+                json!({
+                    "jobs": counts_json(s.counts.as_ref()),
+                    "progress": s.progress,
+                    "samples": s.samples,
+                }),
+            )
+        })
+        .collect();
+    json!({
+        "id": c.id,
+        "name": c.name,
+        "state": state_name(c.state),
+        "error": (!c.error.is_empty()).then(|| c.error.clone()),
+        "jobs": counts_json(c.totals.as_ref()),
+        "stages": stages,
+    })
+}
+
+fn print_campaign(c: &v1::Campaign) {
+    let t = c.totals.unwrap_or_default();
+    println!(
+        "{}  {}  {}  jobs {}/{} done, {} leased, {} failed",
+        c.id,
+        c.name,
+        state_name(c.state),
+        t.succeeded,
+        t.total,
+        t.leased,
+        t.failed
+    );
+    for s in &c.stages {
+        let k = s.counts.unwrap_or_default();
+        println!(
+            "  {:<18} {:>5}/{:<5} {:>5.1}%  samples {}",
+            s.stage,
+            k.succeeded,
+            k.total,
+            100.0 * s.progress,
+            s.samples
+        );
+    }
+    if !c.error.is_empty() {
+        println!("  error: {}", c.error);
+    }
+}
+
+/// `pushgen status`.
+pub async fn status(a: StatusArgs) -> anyhow::Result<()> {
+    let mut client = a.connect.connect().await?;
+    let campaigns = match &a.id {
+        Some(id) => vec![get_campaign(&mut client, id).await?],
+        None => {
+            client
+                .list_campaigns(v1::ListCampaignsRequest { limit: 0 })
+                .await
+                .map_err(|s| status_error("listing campaigns", s))?
+                .into_inner()
+                .campaigns
+        }
+    };
+    if a.json {
+        let out: Vec<_> = campaigns.iter().map(campaign_json).collect();
+        match (&a.id, out.as_slice()) {
+            (Some(_), [one]) => println!("{one}"),
+            _ => println!("{}", serde_json::Value::Array(out)),
+        }
+    } else {
+        campaigns.iter().for_each(print_campaign);
+    }
+    Ok(())
+}
+
+/// One campaign.
+pub async fn get_campaign(
+    client: &mut CampaignsClient<AuthChannel>,
+    id: &str,
+) -> anyhow::Result<v1::Campaign> {
+    Ok(client
+        .get_campaign(v1::GetCampaignRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| status_error(&format!("campaign {id}"), s))?
+        .into_inner())
+}
+
+/// `pushgen report`.
+pub async fn report(a: CampaignArgs) -> anyhow::Result<()> {
+    let mut client = a.connect.connect().await?;
+    let r = fetch_report(&mut client, &a.id).await?;
+    if a.json {
+        println!("{}", r.json);
+    } else {
+        println!("{}", r.markdown);
+    }
+    Ok(())
+}
+
+/// The report of a campaign (an error naming the state where there is none yet).
+pub async fn fetch_report(
+    client: &mut CampaignsClient<AuthChannel>,
+    id: &str,
+) -> anyhow::Result<v1::GetReportResponse> {
+    let r = client
+        .get_report(v1::GetReportRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| status_error(&format!("report of {id}"), s))?
+        .into_inner();
+    anyhow::ensure!(
+        !r.json.is_empty(),
+        "campaign {id} has no report yet (it is {}); `pushgen watch {id}` follows it",
+        state_name(r.state)
+    );
+    Ok(r)
+}
+
+/// `pushgen cancel`.
+pub async fn cancel(a: CampaignArgs) -> anyhow::Result<()> {
+    let mut client = a.connect.connect().await?;
+    let r = client
+        .cancel_campaign(v1::CancelCampaignRequest {
+            campaign_id: a.id.clone(),
+        })
+        .await
+        .map_err(|s| status_error(&format!("cancelling {}", a.id), s))?
+        .into_inner();
+    if a.json {
+        println!(
+            "{}",
+            json!({"id": a.id, "state": state_name(r.state), "jobs_cancelled": r.jobs_cancelled})
+        );
+    } else {
+        println!(
+            "{}: {} ({} jobs cancelled)",
+            a.id,
+            state_name(r.state),
+            r.jobs_cancelled
+        );
+    }
+    Ok(())
+}
+
+/// `pushgen watch`.
+pub async fn watch(a: CampaignArgs) -> anyhow::Result<()> {
+    let mut client = a.connect.connect().await?;
+    let state = watch_campaign(&mut client, &a.id, !a.json).await?;
+    let c = get_campaign(&mut client, &a.id).await?;
+    if a.json {
+        println!("{}", campaign_json(&c));
+    } else {
+        print_campaign(&c);
+    }
+    anyhow::ensure!(
+        state == v1::CampaignState::Succeeded,
+        "campaign {} ended {}: {}",
+        a.id,
+        state_name(state as i32),
+        c.error
+    );
+    Ok(())
+}
+
+/// Follows a campaign's events until it ends, with a progress bar per stage (when `bars`),
+/// and returns its final state.
+pub async fn watch_campaign(
+    client: &mut CampaignsClient<AuthChannel>,
+    id: &str,
+    bars: bool,
+) -> anyhow::Result<v1::CampaignState> {
+    let mut stream = client
+        .watch_campaign(v1::WatchCampaignRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| status_error(&format!("watching {id}"), s))?
+        .into_inner();
+    let multi = MultiProgress::new();
+    if !bars {
+        multi.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let style = ProgressStyle::with_template("{prefix:>18} {bar:32} {pos:>5}/{len:<5} {msg}")
+        .expect("valid template");
+    let mut stage_bars: BTreeMap<String, ProgressBar> = BTreeMap::new();
+    let mut last_state = v1::CampaignState::Unspecified;
+    while let Some(event) = stream
+        .message()
+        .await
+        .map_err(|s| status_error(&format!("watching {id}"), s))?
+    {
+        match event.event {
+            Some(v1::campaign_event::Event::Stage(s)) => {
+                let counts = s.counts.unwrap_or_default();
+                let bar = stage_bars.entry(s.stage.clone()).or_insert_with(|| {
+                    let b = multi.add(ProgressBar::new(u64::from(counts.total)));
+                    b.set_style(style.clone());
+                    b.set_prefix(s.stage.clone());
+                    b
+                });
+                bar.set_length(u64::from(counts.total));
+                bar.set_position(u64::from(counts.succeeded));
+                let mut msg = format!("{:.0}%", 100.0 * s.progress);
+                if s.samples > 0 {
+                    msg.push_str(&format!("  {} samples", s.samples));
+                }
+                if counts.failed > 0 {
+                    msg.push_str(&format!("  {} failed", counts.failed));
+                }
+                bar.set_message(msg);
+            }
+            Some(v1::campaign_event::Event::Artifact(a)) => {
+                if let Some(r) = a.record.and_then(|r| r.artifact)
+                    && r.kind.starts_with("checkpoint")
+                {
+                    let _ = multi.println(format!("checkpoint {}", r.key));
+                }
+            }
+            Some(v1::campaign_event::Event::State(s)) => {
+                last_state =
+                    v1::CampaignState::try_from(s.state).unwrap_or(v1::CampaignState::Unspecified);
+                if matches!(
+                    last_state,
+                    v1::CampaignState::Succeeded
+                        | v1::CampaignState::Failed
+                        | v1::CampaignState::Cancelled
+                ) {
+                    break;
+                }
+            }
+            None => {}
+        }
+    }
+    for b in stage_bars.values() {
+        b.finish();
+    }
+    if last_state == v1::CampaignState::Unspecified {
+        // The stream ended without a final state: ask.
+        last_state = v1::CampaignState::try_from(get_campaign(client, id).await?.state)
+            .unwrap_or(v1::CampaignState::Unspecified);
+    }
+    Ok(last_state)
+}

@@ -1,0 +1,334 @@
+//! Whole-system tests with real processes on loopback: `pushgen up` with two workers running
+//! the smoke campaign end to end, reruns giving byte-identical shards, and a worker killed
+//! with SIGKILL in the middle of a rollouts job losing and duplicating nothing.
+
+use pushgen_artifacts::{ArtifactKind, ArtifactStore, Manifest, ShardReader, verify_manifest};
+use pushgen_e2e::{Proc, bin, http_get, json_of, pushgen, wait_for};
+use pushgen_proto::{CampaignSpec, v1};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::time::Duration;
+
+const CAMPAIGN_TIMEOUT: Duration = Duration::from_secs(300);
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// The campaign's manifest, verified against the store (sizes and checksums).
+fn verified_manifest(artifacts: &Path, id: &str) -> Manifest {
+    let rt = runtime();
+    let store = ArtifactStore::open(artifacts.to_str().unwrap()).unwrap();
+    rt.block_on(async {
+        let m = Manifest::read_campaign(&store, id).await.unwrap();
+        verify_manifest(&store, &m).await.unwrap();
+        m
+    })
+}
+
+/// Shard key (relative to the campaign) -> sha256.
+fn shard_digests(m: &Manifest) -> BTreeMap<String, String> {
+    let prefix = format!("campaigns/{}/", m.campaign_id);
+    m.of_kind(ArtifactKind::Shard)
+        .map(|e| {
+            (
+                e.key.strip_prefix(&prefix).unwrap().to_string(),
+                e.sha256.clone(),
+            )
+        })
+        .collect()
+}
+
+fn submit_and_watch(data: &[&str], spec_args: &[&str]) -> String {
+    let mut args = vec!["submit"];
+    args.extend_from_slice(data);
+    args.extend_from_slice(spec_args);
+    let out = pushgen(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_string();
+    let mut args = vec!["watch", id.as_str(), "--json"];
+    args.extend_from_slice(data);
+    let watched = json_of(&pushgen(&args));
+    assert_eq!(watched["state"], "succeeded", "{watched:#}");
+    id
+}
+
+#[test]
+fn smoke_campaign_end_to_end_with_two_workers() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let data_s = data.to_str().unwrap().to_string();
+    let log = dir.path().join("up.log");
+    let mut up = Proc::start(
+        "up",
+        &bin("pushgen"),
+        &[
+            "up",
+            "--data",
+            &data_s,
+            "--workers",
+            "2",
+            "--trainers",
+            "0",
+            "--worker-threads",
+            "1",
+        ],
+        &log,
+    );
+    let endpoint: serde_json::Value = wait_for("endpoint.json", Duration::from_secs(60), || {
+        std::fs::read_to_string(data.join("endpoint.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+    });
+    let d = ["--data", data_s.as_str()];
+    let id = submit_and_watch(&d, &["--preset", "smoke", "--no-train"]);
+
+    // Every job done, counts as the spec says.
+    let spec = CampaignSpec::smoke().with_no_train();
+    let status = json_of(&pushgen(&["status", &id, "--json", "--data", &data_s]));
+    assert_eq!(status["id"], id.as_str());
+    assert_eq!(status["state"], "succeeded");
+    let total = spec.job_count() as u64;
+    assert_eq!(status["jobs"]["total"], total, "{status:#}");
+    assert_eq!(status["jobs"]["succeeded"], total, "{status:#}");
+
+    // The manifest lists what the spec implies, and every checksum verifies.
+    let artifacts = data.join("artifacts");
+    let m = verified_manifest(&artifacts, &id);
+    let t = spec.training_sizes.len();
+    assert_eq!(
+        m.of_kind(ArtifactKind::Transitions).count(),
+        t * spec.mdp.state_ranges().len()
+    );
+    assert_eq!(m.of_kind(ArtifactKind::Expert).count(), t);
+    assert_eq!(
+        m.of_kind(ArtifactKind::Shard).count(),
+        t * spec.rollouts.sequence_ranges().len()
+    );
+    assert_eq!(
+        m.of_kind(ArtifactKind::Eval).count(),
+        spec.evaluations().len()
+    );
+    let counts = m.dataset_counts();
+    assert_eq!(
+        counts.sequences,
+        t as u64 * u64::from(spec.rollouts.sequences_per_size)
+    );
+    assert!(counts.pairs >= counts.sequences, "{counts:?}");
+
+    // Metrics show the jobs.
+    let metrics_addr = endpoint["metrics"]
+        .as_str()
+        .unwrap()
+        .trim_start_matches("http://")
+        .to_string();
+    let metrics = http_get(&metrics_addr, "/metrics").unwrap();
+    for kind in ["transitions", "solve", "rollouts", "evaluate", "report"] {
+        assert!(metrics.contains(kind), "/metrics lacks {kind}:\n{metrics}");
+    }
+    let st: serde_json::Value =
+        serde_json::from_str(&http_get(&metrics_addr, "/status").unwrap()).unwrap();
+    assert!(st.is_object(), "{st}");
+
+    // The report: Table I as Markdown and JSON.
+    let md = pushgen(&["report", &id, "--data", &data_s]);
+    let md = String::from_utf8(md.stdout).unwrap();
+    assert!(md.contains("6x14") || md.contains("(6, 14)"), "{md}");
+    let report = json_of(&pushgen(&["report", &id, "--json", "--data", &data_s]));
+    let rows = report["rows"].as_array().unwrap();
+    assert!(rows.iter().any(|r| r["policy"] == "baseline"));
+    assert!(rows.iter().any(|r| r["policy"] == "expert"));
+    assert_eq!(report["dataset"]["pairs"], counts.pairs);
+
+    // The same spec again: byte-identical shards.
+    let again = submit_and_watch(&d, &["--preset", "smoke", "--no-train"]);
+    assert_ne!(again, id);
+    let m2 = verified_manifest(&artifacts, &again);
+    assert_eq!(shard_digests(&m2), shard_digests(&m));
+
+    // A wrong token is refused with a clear message.
+    let bad = pushgen(&["status", &id, "--data", &data_s, "--token", "wrong"]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("Unauthenticated"), "{err}");
+
+    // Clean shutdown on SIGTERM, children included.
+    up.signal(nix::sys::signal::Signal::SIGTERM);
+    let exit = up.wait_timeout(Duration::from_secs(60));
+    assert!(exit.is_some(), "pushgen up did not stop on SIGTERM");
+    assert!(!data.join("endpoint.json").exists());
+    let logs = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(exit.unwrap().success(), "{logs}");
+}
+
+/// A spec whose rollouts jobs run long enough (about a second each here) to be killed in
+/// the middle.
+const KILL_SPEC: &str = r#"
+name = "kill-test"
+seed = 7
+training_sizes = ["6x14"]
+novel_sizes = []
+
+[mdp]
+resolution_m = 0.02
+bound_m = 0.24
+ori_bins = 12
+samples_per_state_action = 2
+states_per_job = 3456
+
+[rollouts]
+sequences_per_size = 48
+sequences_per_job = 24
+max_steps = 30
+
+[eval]
+trials_per_size = 2
+push_budget = 30
+"#;
+
+#[test]
+fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path();
+    let token = "e2e-token-kill-test";
+    std::fs::write(data.join("token"), token).unwrap();
+    let spec_path = data.join("spec.toml");
+    std::fs::write(&spec_path, KILL_SPEC).unwrap();
+    let spec_path = spec_path.to_str().unwrap();
+    let spec = CampaignSpec::from_toml(KILL_SPEC).unwrap();
+    let artifacts = data.join("artifacts");
+    let db = format!("sqlite://{}", data.join("jobs.db").display());
+    let ready = data.join("ready.json");
+    let _coordinator = Proc::start(
+        "coordinator",
+        &bin("pushgen-coordinator"),
+        &[
+            "serve",
+            "--db",
+            &db,
+            "--artifacts",
+            artifacts.to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-listen",
+            "127.0.0.1:0",
+            "--token-file",
+            data.join("token").to_str().unwrap(),
+            "--ready-file",
+            ready.to_str().unwrap(),
+            "--lease-ttl-s",
+            "2",
+            "--heartbeat-s",
+            "0.3",
+            "--backoff-s",
+            "0.2",
+        ],
+        &data.join("coordinator.log"),
+    );
+    let grpc: String = wait_for("the coordinator", Duration::from_secs(60), || {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&ready).ok()?).ok()?;
+        Some(format!("http://{}", v["grpc"].as_str()?))
+    });
+    let conn = ["--endpoint", grpc.as_str(), "--token", token];
+    let worker = |name: &str| {
+        Proc::start(
+            name,
+            &bin("pushgen-worker"),
+            &[
+                "--endpoint",
+                &grpc,
+                "--token",
+                token,
+                "--name",
+                name,
+                "--threads",
+                "1",
+            ],
+            &data.join(format!("{name}.log")),
+        )
+    };
+    let victim = worker("victim");
+    let mut args = vec!["submit", "--spec", spec_path];
+    args.extend_from_slice(&conn);
+    let out = pushgen(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let id = String::from_utf8(out.stdout).unwrap().trim().to_string();
+
+    // Kill the only worker as soon as it holds a rollouts lease.
+    wait_for("a leased rollouts job", CAMPAIGN_TIMEOUT, || {
+        let mut args = vec!["status", id.as_str(), "--json"];
+        args.extend_from_slice(&conn);
+        let s = json_of(&pushgen(&args));
+        (s["stages"]["rollouts"]["jobs"]["leased"].as_u64() >= Some(1)).then_some(())
+    });
+    victim.signal(nix::sys::signal::Signal::SIGKILL);
+    drop(victim);
+    let _survivor = worker("survivor");
+    let mut args = vec!["watch", id.as_str(), "--json"];
+    args.extend_from_slice(&conn);
+    assert_eq!(json_of(&pushgen(&args))["state"], "succeeded");
+
+    // The killed job was leased again after its lease expired.
+    let rt = runtime();
+    let jobs = rt.block_on(async {
+        let mut c = pushgen_proto::connect_campaigns(&grpc, token, None)
+            .await
+            .unwrap();
+        c.list_jobs(v1::ListJobsRequest {
+            campaign_id: id.clone(),
+            state: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+    });
+    assert!(
+        jobs.iter()
+            .any(|j| j.kind == v1::JobKind::Rollouts as i32 && j.attempt >= 2),
+        "no rollouts job was re-leased: {jobs:#?}"
+    );
+
+    // Exactly the expected samples: every (sequence, step) once, every sequence present.
+    let m = verified_manifest(&artifacts, &id);
+    let store = ArtifactStore::open(artifacts.to_str().unwrap()).unwrap();
+    let mut seen = BTreeSet::new();
+    let mut sequences = BTreeSet::new();
+    for e in m.of_kind(ArtifactKind::Shard) {
+        let shard = rt
+            .block_on(ShardReader::load(&store, &e.artifact_ref()))
+            .unwrap();
+        for (s, t) in shard.sequence_ids().iter().zip(shard.step_ids()) {
+            assert!(seen.insert((*s, *t)), "({s}, {t}) twice");
+            sequences.insert(*s);
+        }
+    }
+    assert_eq!(
+        sequences,
+        (0..i64::from(spec.rollouts.sequences_per_size)).collect()
+    );
+
+    // ...and shards identical to an undisturbed run of the same spec.
+    let mut args = vec!["submit", "--spec", spec_path];
+    args.extend_from_slice(&conn);
+    let out = pushgen(&args);
+    let reference = String::from_utf8(out.stdout).unwrap().trim().to_string();
+    let mut args = vec!["watch", reference.as_str(), "--json"];
+    args.extend_from_slice(&conn);
+    assert_eq!(json_of(&pushgen(&args))["state"], "succeeded");
+    let undisturbed = verified_manifest(&artifacts, &reference);
+    assert_eq!(shard_digests(&m), shard_digests(&undisturbed));
+    assert_eq!(m.dataset_counts(), undisturbed.dataset_counts());
+}

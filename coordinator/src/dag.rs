@@ -1,0 +1,218 @@
+//! A campaign's job DAG, exactly as the service contract lists it:
+//!
+//! - `transitions(size, state range)` for every training size (`mdp.states_per_job` states
+//!   each);
+//! - `solve(size)` after all of its size's `transitions`;
+//! - `rollouts(size, sequence range)` after its size's `solve`;
+//! - `evaluate(baseline, size)` for every size of both splits, no dependencies;
+//! - `evaluate(expert, size)` for every training size, after its `solve`;
+//! - if the spec trains: `train` after every `rollouts`, and `evaluate(learned, size)` for
+//!   every size of both splits after `train`;
+//! - `report` after every `evaluate`.
+//!
+//! [`plan`] is a pure function of the spec; the coordinator stores its result in one
+//! transaction.
+
+use pushgen_proto::{CampaignSpec, JobParams, v1};
+
+/// One job of the plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedJob {
+    /// What it does.
+    pub params: JobParams,
+    /// Indices of the jobs it depends on (all earlier in the plan).
+    pub deps: Vec<usize>,
+}
+
+/// The job DAG of a (valid) spec, dependencies first.
+pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
+    let mut jobs: Vec<PlannedJob> = Vec::with_capacity(spec.job_count());
+    let push = |jobs: &mut Vec<PlannedJob>, params, deps| {
+        jobs.push(PlannedJob { params, deps });
+        jobs.len() - 1
+    };
+    let mut solve_of = Vec::new();
+    let mut rollouts = Vec::new();
+    for &size in &spec.training_sizes {
+        let transitions: Vec<usize> = spec
+            .mdp
+            .state_ranges()
+            .into_iter()
+            .map(|(state_begin, state_end)| {
+                push(
+                    &mut jobs,
+                    JobParams::Transitions {
+                        size,
+                        state_begin,
+                        state_end,
+                    },
+                    vec![],
+                )
+            })
+            .collect();
+        let solve = push(&mut jobs, JobParams::Solve { size }, transitions);
+        solve_of.push((size.to_string(), solve));
+        for (sequence_begin, sequence_end) in spec.rollouts.sequence_ranges() {
+            rollouts.push(push(
+                &mut jobs,
+                JobParams::Rollouts {
+                    size,
+                    sequence_begin,
+                    sequence_end,
+                },
+                vec![solve],
+            ));
+        }
+    }
+    let train = spec
+        .trains()
+        .then(|| push(&mut jobs, JobParams::Train, rollouts.clone()));
+    let mut evaluations = Vec::new();
+    for e in spec.evaluations() {
+        let deps = match e {
+            JobParams::Evaluate {
+                policy: v1::EvalPolicy::Expert,
+                size,
+                ..
+            } => solve_of
+                .iter()
+                .filter(|(s, _)| *s == size.to_string())
+                .map(|(_, i)| *i)
+                .collect(),
+            JobParams::Evaluate {
+                policy: v1::EvalPolicy::Learned,
+                ..
+            } => train.into_iter().collect(),
+            _ => vec![],
+        };
+        evaluations.push(push(&mut jobs, e, deps));
+    }
+    push(&mut jobs, JobParams::Report, evaluations);
+    jobs
+}
+
+/// The lease class of a job: its kind, or `evaluate/{policy}` (so that workers and trainers
+/// lease different evaluations).
+pub fn class_of(params: &JobParams) -> String {
+    params.stage()
+}
+
+/// The stages in DAG order, for display.
+pub const STAGES: [&str; 8] = [
+    "transitions",
+    "solve",
+    "rollouts",
+    "train",
+    "evaluate/baseline",
+    "evaluate/expert",
+    "evaluate/learned",
+    "report",
+];
+
+/// The order in which a worker's lease classes are tried: the end of the DAG first (finish
+/// what is started, results early), the baseline evaluations (no dependencies, filler work)
+/// last.
+pub const CLASS_PRIORITY: [&str; 9] = [
+    "report",
+    "evaluate/expert",
+    "evaluate/learned",
+    "train",
+    "solve",
+    "rollouts",
+    "transitions",
+    "evaluate/baseline",
+    "noop",
+];
+
+/// The lease classes of a worker that runs `kinds` (and `policies` for evaluate), in
+/// [`CLASS_PRIORITY`] order.
+pub fn lease_classes(kinds: &[v1::JobKind], policies: &[v1::EvalPolicy]) -> Vec<String> {
+    let mut wanted: Vec<String> = Vec::new();
+    for k in kinds {
+        if *k == v1::JobKind::Evaluate {
+            for p in policies {
+                wanted.push(format!("evaluate/{}", p.name()));
+            }
+        } else {
+            wanted.push(k.name().to_string());
+        }
+    }
+    CLASS_PRIORITY
+        .iter()
+        .filter(|c| wanted.iter().any(|w| w == *c))
+        .map(|c| c.to_string())
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smoke_dag_has_the_contracts_shape() {
+        let spec = CampaignSpec::smoke();
+        let jobs = plan(&spec);
+        assert_eq!(jobs.len(), spec.job_count());
+        let key = |i: usize| jobs[i].params.key_stem();
+        let find = |stem: &str| {
+            jobs.iter()
+                .position(|j| j.params.key_stem() == stem)
+                .unwrap()
+        };
+        let solve = find("experts/6x14/expert");
+        assert_eq!(jobs[solve].deps.len(), 4);
+        assert!(
+            jobs[solve]
+                .deps
+                .iter()
+                .all(|&d| key(d).starts_with("transitions/6x14/"))
+        );
+        let r = find("shards/6x14/000004-000008");
+        assert_eq!(jobs[r].deps, vec![solve]);
+        let train = find("checkpoints");
+        assert_eq!(jobs[train].deps.len(), 2);
+        assert!(jobs[find("eval/baseline/5x13")].deps.is_empty());
+        assert_eq!(jobs[find("eval/expert/6x14")].deps, vec![solve]);
+        assert_eq!(jobs[find("eval/learned/5x13")].deps, vec![train]);
+        let report = find("report");
+        assert_eq!(report, jobs.len() - 1);
+        assert_eq!(jobs[report].deps.len(), 5);
+        for (i, j) in jobs.iter().enumerate() {
+            assert!(j.deps.iter().all(|&d| d < i), "{} depends forward", key(i));
+        }
+    }
+
+    #[test]
+    fn data_only_dag_has_no_train_or_learned() {
+        let jobs = plan(&CampaignSpec::quick().with_no_train());
+        assert!(jobs.iter().all(|j| j.params.kind() != v1::JobKind::Train));
+        assert!(
+            jobs.iter()
+                .all(|j| class_of(&j.params) != "evaluate/learned")
+        );
+        let report = jobs.last().unwrap();
+        // baseline on 5 sizes + expert on 3.
+        assert_eq!(report.deps.len(), 8);
+    }
+
+    #[test]
+    fn lease_classes_follow_priority() {
+        let c = lease_classes(
+            &[
+                v1::JobKind::Transitions,
+                v1::JobKind::Evaluate,
+                v1::JobKind::Report,
+            ],
+            &[v1::EvalPolicy::Baseline, v1::EvalPolicy::Expert],
+        );
+        assert_eq!(
+            c,
+            [
+                "report",
+                "evaluate/expert",
+                "transitions",
+                "evaluate/baseline"
+            ]
+        );
+    }
+}

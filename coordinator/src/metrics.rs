@@ -1,0 +1,329 @@
+//! Metrics on their own HTTP port: Prometheus text at `/metrics`, JSON at `/status`.
+//!
+//! Counters and histograms are kept in memory as events happen (leases granted and expired,
+//! retries, failures, completions, samples and bytes written, job durations, store batch
+//! sizes); the gauges of jobs by kind and state and of live workers are read from the store
+//! and the worker registry at scrape time, so they are exact after a restart.
+
+use crate::server::Core;
+use crate::store::Completed;
+use axum::Router;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use axum::routing::get;
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+use pushgen_proto::v1;
+use std::sync::Arc;
+use std::sync::Mutex;
+
+/// Label set of per-class metrics.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ClassLabels {
+    /// Job kind.
+    pub kind: String,
+    /// Lease class (stage).
+    pub class: String,
+}
+
+/// Label set of the jobs gauge.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct JobLabels {
+    /// Job kind.
+    pub kind: String,
+    /// Lease class (stage).
+    pub class: String,
+    /// Job state.
+    pub state: String,
+}
+
+/// Label set of the batch-size histogram.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct OpLabels {
+    /// `lease` or `complete`.
+    pub op: String,
+}
+
+fn duration_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(0.001, 4.0, 12))
+}
+
+fn batch_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(1.0, 2.0, 8))
+}
+
+/// The coordinator's metrics.
+pub struct Metrics {
+    registry: Mutex<Registry>,
+    jobs: Family<JobLabels, Gauge>,
+    live_workers: Gauge,
+    campaigns_submitted: Counter,
+    leases_granted: Family<ClassLabels, Counter>,
+    leases_expired: Family<ClassLabels, Counter>,
+    retries: Family<ClassLabels, Counter>,
+    jobs_failed: Family<ClassLabels, Counter>,
+    jobs_completed: Family<ClassLabels, Counter>,
+    samples_written: Family<ClassLabels, Counter>,
+    bytes_written: Family<ClassLabels, Counter>,
+    artifacts_published: Counter,
+    job_duration: Family<ClassLabels, Histogram, fn() -> Histogram>,
+    batch_size: Family<OpLabels, Histogram, fn() -> Histogram>,
+}
+
+fn kind_of(class: &str) -> String {
+    class.split('/').next().unwrap_or(class).to_string()
+}
+
+fn labels(kind: &str, class: &str) -> ClassLabels {
+    ClassLabels {
+        kind: kind.to_string(),
+        class: class.to_string(),
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Metrics {
+    /// Registers every metric.
+    pub fn new() -> Self {
+        let m = Self {
+            registry: Mutex::new(Registry::with_prefix("pushgen")),
+            jobs: Family::default(),
+            live_workers: Gauge::default(),
+            campaigns_submitted: Counter::default(),
+            leases_granted: Family::default(),
+            leases_expired: Family::default(),
+            retries: Family::default(),
+            jobs_failed: Family::default(),
+            jobs_completed: Family::default(),
+            samples_written: Family::default(),
+            bytes_written: Family::default(),
+            artifacts_published: Counter::default(),
+            job_duration: Family::new_with_constructor(duration_histogram),
+            batch_size: Family::new_with_constructor(batch_histogram),
+        };
+        {
+            let mut r = m.registry.lock().unwrap_or_else(|e| e.into_inner());
+            r.register("jobs", "Jobs by kind, stage and state", m.jobs.clone());
+            r.register(
+                "live_workers",
+                "Workers seen within three heartbeat intervals",
+                m.live_workers.clone(),
+            );
+            r.register(
+                "campaigns_submitted",
+                "Campaigns submitted",
+                m.campaigns_submitted.clone(),
+            );
+            r.register("leases_granted", "Leases granted", m.leases_granted.clone());
+            r.register(
+                "leases_expired",
+                "Leases that expired without a heartbeat",
+                m.leases_expired.clone(),
+            );
+            r.register(
+                "retries",
+                "Job attempts that failed or expired and were requeued",
+                m.retries.clone(),
+            );
+            r.register(
+                "jobs_failed",
+                "Jobs that failed for good",
+                m.jobs_failed.clone(),
+            );
+            r.register("jobs_completed", "Jobs completed", m.jobs_completed.clone());
+            r.register(
+                "samples_written",
+                "Records in completed jobs' outputs",
+                m.samples_written.clone(),
+            );
+            r.register(
+                "bytes_written",
+                "Bytes of completed jobs' outputs",
+                m.bytes_written.clone(),
+            );
+            r.register(
+                "artifacts_published",
+                "Artifacts published by running jobs (checkpoints)",
+                m.artifacts_published.clone(),
+            );
+            r.register(
+                "job_duration_seconds",
+                "From lease to completion",
+                m.job_duration.clone(),
+            );
+            r.register(
+                "store_batch_size",
+                "Calls served by one store transaction",
+                m.batch_size.clone(),
+            );
+        }
+        m
+    }
+
+    pub(crate) fn campaign_submitted(&self) {
+        self.campaigns_submitted.inc();
+    }
+
+    pub(crate) fn lease_granted(&self, kind: &str, class: &str) {
+        self.leases_granted
+            .get_or_create(&labels(kind, class))
+            .inc();
+    }
+
+    pub(crate) fn lease_expired(&self, class: &str, requeued: bool) {
+        let l = labels(&kind_of(class), class);
+        self.leases_expired.get_or_create(&l).inc();
+        if requeued {
+            self.retries.get_or_create(&l).inc();
+        } else {
+            self.jobs_failed.get_or_create(&l).inc();
+        }
+    }
+
+    pub(crate) fn job_failed(&self, class: &str, retried: bool) {
+        let l = labels(&kind_of(class), class);
+        if retried {
+            self.retries.get_or_create(&l).inc();
+        } else {
+            self.jobs_failed.get_or_create(&l).inc();
+        }
+    }
+
+    pub(crate) fn job_completed(&self, done: &Completed, outputs: &[v1::ArtifactRef]) {
+        let l = labels(&kind_of(&done.class), &done.class);
+        self.jobs_completed.get_or_create(&l).inc();
+        let records: u64 = outputs.iter().map(|a| a.records).sum();
+        let bytes: u64 = outputs.iter().map(|a| a.size_bytes).sum();
+        self.samples_written.get_or_create(&l).inc_by(records);
+        self.bytes_written.get_or_create(&l).inc_by(bytes);
+        self.job_duration
+            .get_or_create(&l)
+            .observe(done.duration_ms.max(0) as f64 / 1000.0);
+    }
+
+    pub(crate) fn artifact_published(&self, _a: &v1::ArtifactRef) {
+        self.artifacts_published.inc();
+    }
+
+    pub(crate) fn observe_batch(&self, op: &str, n: usize) {
+        self.batch_size
+            .get_or_create(&OpLabels { op: op.to_string() })
+            .observe(n as f64);
+    }
+
+    fn encode(&self) -> String {
+        let mut out = String::new();
+        let r = self.registry.lock().unwrap_or_else(|e| e.into_inner());
+        if let Err(e) = prometheus_client::encoding::text::encode(&mut out, &r) {
+            tracing::error!(error = %e, "encoding metrics");
+        }
+        out
+    }
+}
+
+/// The metrics router (`/metrics`, `/status`).
+pub(crate) fn router(core: Arc<Core>) -> Router {
+    Router::new()
+        .route("/metrics", get(metrics_handler))
+        .route("/status", get(status_handler))
+        .with_state(core)
+}
+
+async fn metrics_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
+    match core.store.job_counts().await {
+        Ok(counts) => {
+            core.metrics.jobs.clear();
+            for c in counts {
+                core.metrics
+                    .jobs
+                    .get_or_create(&JobLabels {
+                        kind: c.kind,
+                        class: c.class,
+                        state: c.state.name().to_string(),
+                    })
+                    .set(c.count);
+            }
+        }
+        Err(e) => {
+            return (
+                StatusCode::SERVICE_UNAVAILABLE,
+                [(header::CONTENT_TYPE, "text/plain; charset=utf-8")],
+                format!("job store unavailable: {e}\n"),
+            );
+        }
+    }
+    core.metrics.live_workers.set(core.live_workers() as i64);
+    (
+        StatusCode::OK,
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        core.metrics.encode(),
+    )
+}
+
+async fn status_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
+    let mut campaigns = Vec::new();
+    let rows = match core.store.list_campaigns(20).await {
+        Ok(r) => r,
+        Err(e) => {
+            return (
+                StatusCode::SERVICE_UNAVAILABLE,
+                axum::Json(serde_json::json!({ "error": e.to_string() })),
+            );
+        }
+    };
+    for row in rows {
+        if let Ok(c) = core.campaign_message(row, false).await {
+            let t = c.totals.unwrap_or_default();
+            campaigns.push(serde_json::json!({
+                "id": c.id,
+                "name": c.name,
+                "state": v1::CampaignState::try_from(c.state).unwrap_or_default().name(),
+                "error": c.error,
+                "jobs": {
+                    "blocked": t.blocked, "ready": t.ready, "leased": t.leased,
+                    "succeeded": t.succeeded, "failed": t.failed, "cancelled": t.cancelled,
+                    "total": t.total,
+                },
+            }));
+        }
+    }
+    let workers: Vec<serde_json::Value> = {
+        let w = core.workers.lock().unwrap_or_else(|e| e.into_inner());
+        let mut v: Vec<_> = w
+            .iter()
+            .map(|(id, w)| {
+                serde_json::json!({
+                    "id": id,
+                    "name": w.name,
+                    "kinds": w.kinds.iter().map(|k| k.name()).collect::<Vec<_>>(),
+                    "seen_ms_ago": w.last_seen.elapsed().as_millis() as u64,
+                })
+            })
+            .collect();
+        v.sort_by(|a, b| a["id"].as_str().cmp(&b["id"].as_str()));
+        v
+    };
+    (
+        StatusCode::OK,
+        axum::Json(serde_json::json!({
+            "backend": core.store.backend(),
+            "uptime_s": core.started.elapsed().as_secs_f64(),
+            "live_workers": core.live_workers(),
+            "workers": workers,
+            "campaigns": campaigns,
+        })),
+    )
+}

@@ -1,0 +1,628 @@
+//! The coordinator over real gRPC on loopback (port 0): auth refusals, spec validation, the
+//! smoke campaign driven through the real client in DAG order to success, WatchCampaign
+//! events, a zombie's CompleteJob refused after its lease expired and was re-granted, the
+//! report, the metrics endpoints, the health service, and TLS.
+
+use pushgen_coordinator::{Config, RetryPolicy, TlsFiles, store};
+use pushgen_proto::v1::campaigns_client::CampaignsClient;
+use pushgen_proto::v1::{self, campaign_event::Event};
+use pushgen_proto::{AuthChannel, CampaignSpec, ClientTls};
+use std::collections::{HashMap, HashSet};
+use std::net::SocketAddr;
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::oneshot;
+use tonic::Code;
+
+const TOKEN: &str = "s3cret-token";
+
+struct Running {
+    grpc: SocketAddr,
+    metrics: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<(), pushgen_coordinator::ServerError>>,
+    _dir: tempfile::TempDir,
+}
+
+impl Running {
+    async fn shutdown(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        tokio::time::timeout(Duration::from_secs(10), self.task)
+            .await
+            .expect("server stops within 10 s")
+            .unwrap()
+            .unwrap();
+    }
+}
+
+async fn start(tls: Option<TlsFiles>) -> Running {
+    let dir = tempfile::tempdir().unwrap();
+    let url = format!("sqlite://{}", dir.path().join("c.db").display());
+    let store = store::open(&url).await.unwrap();
+    let mut config = Config::new(store, TOKEN, "file:///tmp/pushgen-artifacts");
+    config.lease_ttl = Duration::from_millis(400);
+    config.heartbeat_interval = Duration::from_millis(100);
+    config.retry = RetryPolicy {
+        max_attempts: 3,
+        backoff_base_ms: 10,
+        backoff_max_ms: 100,
+    };
+    config.tls = tls;
+    let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (g, m) = (grpc.local_addr().unwrap(), metrics.local_addr().unwrap());
+    let (tx, rx) = oneshot::channel::<()>();
+    let task = tokio::spawn(pushgen_coordinator::run(
+        grpc,
+        Some(metrics),
+        config,
+        async {
+            let _ = rx.await;
+        },
+    ));
+    Running {
+        grpc: g,
+        metrics: m,
+        stop: Some(tx),
+        task,
+        _dir: dir,
+    }
+}
+
+async fn http_get(addr: SocketAddr, path: &str) -> String {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.unwrap();
+    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+    out.split_once("\r\n\r\n").unwrap().1.to_string()
+}
+
+fn all_kinds() -> Vec<i32> {
+    [
+        v1::JobKind::Transitions,
+        v1::JobKind::Solve,
+        v1::JobKind::Rollouts,
+        v1::JobKind::Train,
+        v1::JobKind::Evaluate,
+        v1::JobKind::Report,
+    ]
+    .iter()
+    .map(|k| *k as i32)
+    .collect()
+}
+
+fn all_policies() -> Vec<i32> {
+    [
+        v1::EvalPolicy::Baseline,
+        v1::EvalPolicy::Expert,
+        v1::EvalPolicy::Learned,
+    ]
+    .iter()
+    .map(|p| *p as i32)
+    .collect()
+}
+
+type Workers = pushgen_proto::v1::workers_client::WorkersClient<AuthChannel>;
+
+async fn register(w: &mut Workers, name: &str) -> v1::RegisterWorkerResponse {
+    w.register_worker(v1::RegisterWorkerRequest {
+        name: name.into(),
+        kinds: all_kinds(),
+        eval_policies: all_policies(),
+    })
+    .await
+    .unwrap()
+    .into_inner()
+}
+
+async fn lease_one(w: &mut Workers, worker: &str, wait_ms: u32) -> Option<v1::LeasedJob> {
+    w.lease_jobs(v1::LeaseJobsRequest {
+        worker_id: worker.into(),
+        kinds: vec![],
+        eval_policies: vec![],
+        max_jobs: 1,
+        wait_ms,
+    })
+    .await
+    .unwrap()
+    .into_inner()
+    .jobs
+    .pop()
+}
+
+fn output_of(j: &v1::LeasedJob) -> v1::ArtifactRef {
+    let records = if j.kind == v1::JobKind::Rollouts as i32 {
+        40
+    } else {
+        0
+    };
+    v1::ArtifactRef {
+        key: format!("{}{}.out", j.key_prefix, j.key),
+        kind: v1::JobKind::try_from(j.kind).unwrap().name().into(),
+        size_bytes: 1000,
+        records,
+        sha256: format!("{:064x}", j.job_id),
+    }
+}
+
+async fn auth_refusals(addr: SocketAddr) {
+    let channel = pushgen_proto::connect(&addr.to_string(), None)
+        .await
+        .unwrap();
+    let mut bare = CampaignsClient::new(channel.clone());
+    let e = bare
+        .list_campaigns(v1::ListCampaignsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    assert!(
+        e.message().contains("missing bearer token"),
+        "{}",
+        e.message()
+    );
+    let mut wrong = pushgen_proto::campaigns_client(channel.clone(), "nope").unwrap();
+    let e = wrong
+        .list_campaigns(v1::ListCampaignsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    assert!(
+        e.message().contains("wrong bearer token"),
+        "{}",
+        e.message()
+    );
+    let mut wrong_w = pushgen_proto::workers_client(channel.clone(), "nope").unwrap();
+    let e = wrong_w
+        .register_worker(v1::RegisterWorkerRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    // The health service answers without a token (for probes).
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "pushgen.v1.Workers".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_end_to_end() {
+    tokio::time::timeout(Duration::from_secs(90), end_to_end())
+        .await
+        .expect("the gRPC test took over 90 s");
+}
+
+async fn end_to_end() {
+    let srv = start(None).await;
+    let ep = format!("http://{}", srv.grpc);
+    auth_refusals(srv.grpc).await;
+    let mut c = pushgen_proto::connect_campaigns(&ep, TOKEN, None)
+        .await
+        .unwrap();
+    let mut w = pushgen_proto::connect_workers(&ep, TOKEN, None)
+        .await
+        .unwrap();
+
+    // A bad spec names its field.
+    let mut bad = CampaignSpec::smoke().to_proto();
+    bad.mdp.as_mut().unwrap().ori_bins = 18;
+    let e = c
+        .submit_campaign(v1::SubmitCampaignRequest { spec: Some(bad) })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("mdp.ori_bins"), "{}", e.message());
+    let e = c
+        .get_campaign(v1::GetCampaignRequest {
+            campaign_id: "nope".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    // A worker that runs evaluate must name its policies.
+    let e = w
+        .register_worker(v1::RegisterWorkerRequest {
+            name: "x".into(),
+            kinds: vec![v1::JobKind::Evaluate as i32],
+            eval_policies: vec![],
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("eval_policies"), "{}", e.message());
+
+    // Submit the smoke spec and watch it.
+    let spec = CampaignSpec::smoke();
+    let sub = c
+        .submit_campaign(v1::SubmitCampaignRequest {
+            spec: Some(spec.to_proto()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(sub.jobs as usize, spec.job_count());
+    let id = sub.campaign_id.clone();
+    let mut stream = c
+        .watch_campaign(v1::WatchCampaignRequest {
+            campaign_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let watcher = tokio::spawn(async move {
+        let mut events = Vec::new();
+        while let Some(e) = stream.message().await.unwrap() {
+            events.push(e.event.unwrap());
+        }
+        events
+    });
+
+    let reg = register(&mut w, "test-worker").await;
+    assert_eq!(reg.lease_ttl_ms, 400);
+    assert_eq!(reg.artifact_root, "file:///tmp/pushgen-artifacts");
+
+    // Drive it in DAG order: lease one, check its dependencies are done, complete it.
+    let jobs = c
+        .list_jobs(v1::ListJobsRequest {
+            campaign_id: id.clone(),
+            state: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    let deps: HashMap<u64, Vec<u64>> = jobs
+        .iter()
+        .map(|j| (j.job_id, j.depends_on.clone()))
+        .collect();
+    let mut done: HashSet<u64> = HashSet::new();
+    let mut outputs: HashMap<u64, v1::ArtifactRef> = HashMap::new();
+    while done.len() < jobs.len() {
+        let j = lease_one(&mut w, &reg.worker_id, 2_000)
+            .await
+            .expect("a job is leasable while the campaign is unfinished");
+        assert_eq!(j.campaign_id, id);
+        assert_eq!(j.seed, pushgen_proto::derive_seed(spec.seed, &j.key));
+        assert_eq!(j.key_prefix, format!("campaigns/{id}/"));
+        assert_eq!(j.spec.as_ref().unwrap().name, "smoke");
+        let p = pushgen_proto::JobParams::from_proto(j.params.as_ref().unwrap()).unwrap();
+        assert_eq!(p.key_stem(), j.key);
+        for d in &deps[&j.job_id] {
+            assert!(
+                done.contains(d),
+                "job {} leased before its dependency {d}",
+                j.key
+            );
+        }
+        // Inputs: the outputs of its dependencies (report: every artifact).
+        let mut want: Vec<String> = if j.kind == v1::JobKind::Report as i32 {
+            outputs.values().map(|a| a.key.clone()).collect()
+        } else {
+            deps[&j.job_id]
+                .iter()
+                .map(|d| outputs[d].key.clone())
+                .collect()
+        };
+        want.sort();
+        let got: Vec<String> = j.inputs.iter().map(|a| a.key.clone()).collect();
+        assert_eq!(got, want, "inputs of {}", j.key);
+        w.heartbeat(v1::HeartbeatRequest {
+            worker_id: reg.worker_id.clone(),
+            leases: vec![v1::LeaseProgress {
+                job_id: j.job_id,
+                lease_token: j.lease_token.clone(),
+                progress: 0.5,
+                samples: 3,
+            }],
+        })
+        .await
+        .unwrap();
+        let summary = match v1::JobKind::try_from(j.kind).unwrap() {
+            v1::JobKind::Report => {
+                serde_json::json!({"markdown": "# Table I", "json": {"rows": 3}}).to_string()
+            }
+            v1::JobKind::Evaluate => serde_json::json!({"success_rate": 1.0}).to_string(),
+            _ => String::new(),
+        };
+        let out = output_of(&j);
+        w.complete_job(v1::CompleteJobRequest {
+            job_id: j.job_id,
+            lease_token: j.lease_token.clone(),
+            outputs: vec![out.clone()],
+            summary_json: summary,
+        })
+        .await
+        .unwrap();
+        // Completing twice is refused.
+        let e = w
+            .complete_job(v1::CompleteJobRequest {
+                job_id: j.job_id,
+                lease_token: j.lease_token.clone(),
+                outputs: vec![],
+                summary_json: String::new(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition);
+        done.insert(j.job_id);
+        outputs.insert(j.job_id, out);
+    }
+    let events = tokio::time::timeout(Duration::from_secs(20), watcher)
+        .await
+        .expect("the watch stream ends once the campaign is done")
+        .unwrap();
+    let states: Vec<i32> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::State(s) => Some(s.state),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(states.first(), Some(&(v1::CampaignState::Queued as i32)));
+    assert_eq!(states.last(), Some(&(v1::CampaignState::Succeeded as i32)));
+    let artifacts = events
+        .iter()
+        .filter(|e| matches!(e, Event::Artifact(_)))
+        .count();
+    assert_eq!(artifacts, jobs.len(), "one artifact event per output");
+    let mut last_stage: HashMap<String, v1::StageStatus> = HashMap::new();
+    for e in &events {
+        if let Event::Stage(s) = e {
+            last_stage.insert(s.stage.clone(), s.clone());
+        }
+    }
+    assert_eq!(last_stage.len(), 8, "{:?}", last_stage.keys());
+    for s in last_stage.values() {
+        let n = s.counts.as_ref().unwrap();
+        assert_eq!(n.succeeded, n.total, "stage {}", s.stage);
+        assert_eq!(s.progress, 1.0);
+    }
+    assert_eq!(last_stage["rollouts"].samples, 80);
+
+    let camp = c
+        .get_campaign(v1::GetCampaignRequest {
+            campaign_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(camp.state, v1::CampaignState::Succeeded as i32);
+    assert_eq!(camp.totals.unwrap().succeeded as usize, jobs.len());
+    let report = c
+        .get_report(v1::GetReportRequest {
+            campaign_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(report.markdown, "# Table I");
+    assert_eq!(report.json, "{\"rows\":3}");
+    assert_eq!(report.evaluations.len(), spec.evaluations().len());
+    let arts = c
+        .list_artifacts(v1::ListArtifactsRequest {
+            campaign_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .artifacts;
+    assert_eq!(arts.len(), jobs.len());
+    assert!(arts.iter().all(|a| a.r#final));
+
+    zombie(&mut c, &mut w, &ep).await;
+
+    // Metrics.
+    let text = http_get(srv.metrics, "/metrics").await;
+    assert!(
+        text.contains("pushgen_jobs{kind=\"rollouts\",class=\"rollouts\",state=\"succeeded\"} 2"),
+        "{text}"
+    );
+    assert!(text.contains("pushgen_leases_granted_total{kind=\"solve\",class=\"solve\"}"));
+    assert!(
+        text.contains("pushgen_samples_written_total{kind=\"rollouts\",class=\"rollouts\"} 80")
+    );
+    assert!(text.contains("pushgen_leases_expired_total"), "{text}");
+    assert!(text.contains("pushgen_job_duration_seconds_bucket"));
+    assert!(text.contains("pushgen_live_workers "), "{text}");
+    let status: serde_json::Value =
+        serde_json::from_str(&http_get(srv.metrics, "/status").await).unwrap();
+    assert_eq!(status["backend"], "sqlite");
+    assert!(
+        status["campaigns"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c["id"] == id.as_str() && c["state"] == "succeeded")
+    );
+
+    srv.shutdown().await;
+}
+
+/// Worker A leases a job and goes silent; its lease expires and worker B gets the job;
+/// A's CompleteJob is then refused and B's accepted.
+async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str) {
+    let spec = CampaignSpec::smoke().with_no_train();
+    let id = c
+        .submit_campaign(v1::SubmitCampaignRequest {
+            spec: Some(spec.to_proto()),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .campaign_id;
+    let a = register(w, "zombie").await.worker_id;
+    let mut w2 = pushgen_proto::connect_workers(ep, TOKEN, None)
+        .await
+        .unwrap();
+    let b = register(&mut w2, "healthy").await.worker_id;
+    let ja = lease_one(w, &a, 0).await.unwrap();
+    assert_eq!(ja.attempt, 1);
+    // B waits for work: the other ready jobs first, then A's job once its lease expires.
+    let jb = loop {
+        let j = lease_one(&mut w2, &b, 5_000).await.expect("B gets work");
+        if j.job_id == ja.job_id {
+            break j;
+        }
+        w2.complete_job(v1::CompleteJobRequest {
+            job_id: j.job_id,
+            lease_token: j.lease_token.clone(),
+            outputs: vec![output_of(&j)],
+            summary_json: String::new(),
+        })
+        .await
+        .unwrap();
+    };
+    assert_eq!(jb.attempt, 2);
+    assert_ne!(jb.lease_token, ja.lease_token);
+    let lost = w
+        .heartbeat(v1::HeartbeatRequest {
+            worker_id: a.clone(),
+            leases: vec![v1::LeaseProgress {
+                job_id: ja.job_id,
+                lease_token: ja.lease_token.clone(),
+                progress: 0.9,
+                samples: 1,
+            }],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lost;
+    assert_eq!(lost.len(), 1);
+    assert_eq!(lost[0].reason, v1::LeaseLoss::Expired as i32);
+    let e = w
+        .complete_job(v1::CompleteJobRequest {
+            job_id: ja.job_id,
+            lease_token: ja.lease_token.clone(),
+            outputs: vec![output_of(&ja)],
+            summary_json: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains("stale lease token"), "{}", e.message());
+    let e = w
+        .publish_artifact(v1::PublishArtifactRequest {
+            job_id: ja.job_id,
+            lease_token: ja.lease_token.clone(),
+            artifact: Some(output_of(&ja)),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    w2.complete_job(v1::CompleteJobRequest {
+        job_id: jb.job_id,
+        lease_token: jb.lease_token.clone(),
+        outputs: vec![output_of(&jb)],
+        summary_json: String::new(),
+    })
+    .await
+    .unwrap();
+    let job = c
+        .list_jobs(v1::ListJobsRequest {
+            campaign_id: id.clone(),
+            state: v1::JobState::Succeeded as i32,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .into_iter()
+        .find(|j| j.job_id == ja.job_id)
+        .expect("B's completion stands");
+    assert_eq!(job.attempt, 2);
+    // Bad outputs are refused with INVALID_ARGUMENT, naming the field.
+    let j = lease_one(&mut w2, &b, 2_000).await.unwrap();
+    let mut bad = output_of(&j);
+    bad.sha256 = "xyz".into();
+    let e = w2
+        .complete_job(v1::CompleteJobRequest {
+            job_id: j.job_id,
+            lease_token: j.lease_token.clone(),
+            outputs: vec![bad],
+            summary_json: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("outputs[0]"), "{}", e.message());
+    // Cancel: B's lease is reported gone.
+    let cc = c
+        .cancel_campaign(v1::CancelCampaignRequest {
+            campaign_id: id.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(cc.state, v1::CampaignState::Cancelled as i32);
+    let lost = w2
+        .heartbeat(v1::HeartbeatRequest {
+            worker_id: b.clone(),
+            leases: vec![v1::LeaseProgress {
+                job_id: j.job_id,
+                lease_token: j.lease_token.clone(),
+                progress: 0.1,
+                samples: 0,
+            }],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lost;
+    assert_eq!(lost[0].reason, v1::LeaseLoss::Cancelled as i32);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_over_tls() {
+    let cert = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let cert_pem = cert.cert.pem();
+    let key_pem = cert.signing_key.serialize_pem();
+    let srv = start(Some(TlsFiles {
+        cert_pem: cert_pem.clone().into_bytes(),
+        key_pem: key_pem.into_bytes(),
+    }))
+    .await;
+    let ep = format!("https://{}", srv.grpc);
+    let tls = ClientTls {
+        ca_pem: Some(cert_pem.into_bytes()),
+        domain: Some("localhost".into()),
+    };
+    let mut c = tokio::time::timeout(
+        Duration::from_secs(20),
+        pushgen_proto::connect_campaigns(&ep, TOKEN, Some(tls)),
+    )
+    .await
+    .unwrap()
+    .unwrap();
+    let r = c
+        .list_campaigns(v1::ListCampaignsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(r.campaigns.is_empty());
+    // A plain-text client cannot talk to it.
+    let plain = tokio::time::timeout(
+        Duration::from_secs(20),
+        pushgen_proto::connect_campaigns(&format!("http://{}", srv.grpc), TOKEN, None),
+    )
+    .await
+    .unwrap();
+    if let Ok(mut p) = plain {
+        assert!(
+            p.list_campaigns(v1::ListCampaignsRequest::default())
+                .await
+                .is_err()
+        );
+    }
+    srv.shutdown().await;
+}

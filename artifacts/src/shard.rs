@@ -150,18 +150,28 @@ impl Columns {
         self.step_ids.push(r.step_id);
     }
 
-    /// Little-endian bytes of tensor `name`.
-    fn tensor_bytes(&self, name: &str) -> Vec<u8> {
-        let f = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let i = |v: &[i64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    /// Appends the little-endian bytes of tensor `name` to `out`.
+    fn append_tensor(&self, name: &str, out: &mut Vec<u8>) {
+        fn f(v: &[f32], out: &mut Vec<u8>) {
+            out.reserve(v.len() * 4);
+            for x in v {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        fn i(v: &[i64], out: &mut Vec<u8>) {
+            out.reserve(v.len() * 8);
+            for x in v {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
         match name {
-            "sequence_ids" => i(&self.sequence_ids),
-            "state_index" => i(&self.state_index),
-            "step_ids" => i(&self.step_ids),
-            "actions" => f(&self.actions),
-            "observations" => f(&self.observations),
-            "q_values" => f(&self.q_values),
-            _ => f(&self.states),
+            "sequence_ids" => i(&self.sequence_ids, out),
+            "state_index" => i(&self.state_index, out),
+            "step_ids" => i(&self.step_ids, out),
+            "actions" => f(&self.actions, out),
+            "observations" => f(&self.observations, out),
+            "q_values" => f(&self.q_values, out),
+            _ => f(&self.states, out),
         }
     }
 }
@@ -279,20 +289,18 @@ impl ShardWriter {
         header.push_str(&items.join(","));
         header.push('}');
         let mut offset = 0usize;
-        let mut data: Vec<Vec<u8>> = Vec::with_capacity(LAYOUT.len());
         for (name, dtype) in LAYOUT {
             let shape = shape_of(name, n);
-            let bytes = self.cols.tensor_bytes(name);
+            let len = shape.iter().product::<usize>() * dtype.bitsize() / 8;
             let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
             header.push_str(&format!(
                 ",{}:{{\"dtype\":\"{dtype}\",\"shape\":[{}],\"data_offsets\":[{},{}]}}",
                 quoted(name),
                 dims.join(","),
                 offset,
-                offset + bytes.len()
+                offset + len
             ));
-            offset += bytes.len();
-            data.push(bytes);
+            offset += len;
         }
         header.push('}');
         while header.len() % 8 != 0 {
@@ -301,9 +309,10 @@ impl ShardWriter {
         let mut out = Vec::with_capacity(8 + header.len() + offset);
         out.extend_from_slice(&(header.len() as u64).to_le_bytes());
         out.extend_from_slice(header.as_bytes());
-        for d in data {
-            out.extend_from_slice(&d);
+        for (name, _) in LAYOUT {
+            self.cols.append_tensor(name, &mut out);
         }
+        debug_assert_eq!(out.len(), 8 + header.len() + offset);
         Bytes::from(out)
     }
 
@@ -616,7 +625,11 @@ mod tests {
         let n = w.len();
         let owned: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = LAYOUT
             .iter()
-            .map(|(name, dt)| (*name, *dt, shape_of(name, n), w.cols.tensor_bytes(name)))
+            .map(|(name, dt)| {
+                let mut bytes = vec![];
+                w.cols.append_tensor(name, &mut bytes);
+                (*name, *dt, shape_of(name, n), bytes)
+            })
             .collect();
         let tensors: Vec<(&str, safetensors::tensor::TensorView<'_>)> = owned
             .iter()

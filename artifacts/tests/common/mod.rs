@@ -86,6 +86,13 @@ pub async fn exercise_store(store: &ArtifactStore, campaign: &str) {
     let keys: Vec<&str> = listed.iter().map(|o| o.key.as_str()).collect();
     assert_eq!(keys, vec![ek.as_str(), ra.key.as_str(), rb.key.as_str()]);
     assert_eq!(listed[1].size_bytes, ra.size_bytes);
+    assert!(
+        store
+            .list(&format!("campaigns/{campaign}/none"))
+            .await
+            .unwrap()
+            .is_empty()
+    );
     let shards = store
         .list(&format!("campaigns/{campaign}/shards"))
         .await

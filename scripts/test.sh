@@ -1,13 +1,33 @@
 #!/usr/bin/env bash
-# The project's test command (README, `.ci/run`): formatting, lints, then every test.
-# Installs nothing yet: the pushing world needs only cargo. Exits non-zero on any failure.
+# The project's test command (README, `.ci/run`). Installs what the tests need when it is
+# missing (the project-local .venv with numpy, safetensors, moto[server] and torch==2.15.0 for
+# tch), starts a throwaway PostgreSQL 15 and an S3 test server (moto) on loopback, then runs
+# formatting, lints, the build of every binary and every test, with the PostgreSQL, S3 and
+# Python tests required (a missing server is a failure, not a skip). Exits non-zero on any
+# failure; the servers stop when it exits.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+echo "== setup: .venv (numpy, safetensors, moto, torch)"
+scripts/setup-python.sh
+if [[ -f scripts/setup-torch.sh ]]; then
+    scripts/setup-torch.sh
+fi
+
+echo "== PostgreSQL 15 and moto (S3) on loopback"
+# shellcheck source=scripts/postgres-test.sh
+source scripts/postgres-test.sh
+# shellcheck source=scripts/moto-server.sh
+source scripts/moto-server.sh
+trap 'pushgen_moto_stop; pushgen_postgres_stop' EXIT
+export PUSHGEN_REQUIRE_POSTGRES=1 PUSHGEN_REQUIRE_S3=1 PUSHGEN_REQUIRE_PYTHON=1
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --workspace --all-targets --locked -- -D warnings
+echo "== cargo build (every binary: the whole-system tests start them)"
+cargo build --workspace --bins --locked
 echo "== cargo test"
 cargo test --workspace --locked
 echo "== all tests passed"

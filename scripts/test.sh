@@ -26,8 +26,7 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --workspace --all-targets --locked -- -D warnings
-echo "== cargo build (every binary: the whole-system tests start them)"
-cargo build --workspace --bins --locked
-echo "== cargo test"
+echo "== cargo test (builds every binary too: each crate with one has integration tests, and
+#    the whole-system tests in tests/ start them)"
 cargo test --workspace --locked
 echo "== all tests passed"

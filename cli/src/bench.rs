@@ -13,6 +13,18 @@ use std::time::{Duration, Instant};
 pub enum BenchCommand {
     /// Pushes and observations per second of the pushing world, single thread.
     Sim(SimBenchArgs),
+    /// Jobs per second through a loopback coordinator (runs `pushgen-coordinator bench`;
+    /// `pushgen bench coordinator --help` lists its flags: --backend sqlite|postgres,
+    /// --workers 64, --jobs N, --json).
+    #[command(disable_help_flag = true)]
+    Coordinator(CoordinatorBenchArgs),
+}
+
+#[derive(Args)]
+pub struct CoordinatorBenchArgs {
+    /// Flags for `pushgen-coordinator bench`.
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    args: Vec<String>,
 }
 
 #[derive(Args)]
@@ -31,7 +43,29 @@ pub struct SimBenchArgs {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Sim(a) => sim(a),
+        BenchCommand::Coordinator(a) => coordinator(a),
     }
+}
+
+/// Runs the coordinator's own benchmark binary with the same flags, so both commands measure
+/// one thing in one place.
+fn coordinator(a: CoordinatorBenchArgs) -> anyhow::Result<()> {
+    let program = crate::launcher::binary("pushgen-coordinator");
+    let status = std::process::Command::new(&program)
+        .arg("bench")
+        .args(&a.args)
+        .status()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "running {}: {e}; build it with `cargo build --release`",
+                program.display()
+            )
+        })?;
+    anyhow::ensure!(
+        status.success(),
+        "pushgen-coordinator bench failed ({status})"
+    );
+    Ok(())
 }
 
 /// Runs `op` in timed batches and returns the median rate in operations per second.

@@ -60,7 +60,7 @@ pub struct Service {
 }
 
 /// Finds a sibling binary of this executable (cargo puts them side by side), else on PATH.
-fn binary(name: &str) -> PathBuf {
+pub fn binary(name: &str) -> PathBuf {
     if let Ok(exe) = std::env::current_exe()
         && let Some(dir) = exe.parent()
     {

@@ -8,7 +8,9 @@
 //! - `evaluate(expert, size)` for every training size, after its `solve`;
 //! - if the spec trains: `train` after every `rollouts`, and `evaluate(learned, size)` for
 //!   every size of both splits after `train`;
-//! - `report` after every `evaluate`.
+//! - `report` after every `evaluate`, and in a data-only campaign after every `rollouts`
+//!   too (nothing else waits for them there, and the report's manifest must list every
+//!   shard).
 //!
 //! [`plan`] is a pure function of the spec; the coordinator stores its result in one
 //! transaction.
@@ -87,7 +89,11 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
         };
         evaluations.push(push(&mut jobs, e, deps));
     }
-    push(&mut jobs, JobParams::Report, evaluations);
+    let mut report_deps = evaluations;
+    if train.is_none() {
+        report_deps.extend(rollouts);
+    }
+    push(&mut jobs, JobParams::Report, report_deps);
     jobs
 }
 
@@ -191,8 +197,14 @@ mod tests {
                 .all(|j| class_of(&j.params) != "evaluate/learned")
         );
         let report = jobs.last().unwrap();
-        // baseline on 5 sizes + expert on 3.
-        assert_eq!(report.deps.len(), 8);
+        // baseline on 5 sizes + expert on 3, and the 3 x 4 rollouts that nothing else awaits.
+        assert_eq!(report.deps.len(), 8 + 12);
+        assert!(
+            jobs.iter()
+                .enumerate()
+                .filter(|(_, j)| j.params.kind() == v1::JobKind::Rollouts)
+                .all(|(i, _)| report.deps.contains(&i))
+        );
     }
 
     #[test]

@@ -2,8 +2,9 @@
 //! that are killed when the test ends, waiting on files and campaigns with deadlines, and a
 //! minimal HTTP GET for the metrics endpoint.
 //!
-//! The binaries are the ones `cargo build --workspace --bins` (run by `scripts/test.sh` before
-//! the tests) puts next to the test executable's `deps/` directory.
+//! The binaries are the ones `cargo test --workspace` builds (every crate with a binary has
+//! integration tests, so cargo builds its binary before any test runs) next to the test
+//! executable's `deps/` directory.
 
 use anyhow::Context;
 use std::io::{Read, Write};
@@ -21,7 +22,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = dir.join(name);
     assert!(
         p.is_file(),
-        "{} is missing: run `cargo build --workspace --bins` first (scripts/test.sh does)",
+        "{} is missing: run the tests with `cargo test --workspace` (scripts/test.sh does), which builds every binary",
         p.display()
     );
     p

@@ -1,0 +1,637 @@
+//! Training data: where shards come from ([`ShardSource`]), checksum verification, the
+//! train/validation split by sequence, the normalisation statistics, and the batch stream
+//! (a background prefetch thread with a seeded shuffle buffer) with bounded memory.
+//!
+//! Memory: an observation is 80 kB dense but holds only the few hundred pixels that see the
+//! cuboid, so records are kept sparse ([`SparseImage`], ~10 bytes a set pixel) everywhere
+//! except in the batch being assembled. What is resident is one shard being decoded, the
+//! shuffle buffer ([`DataConfig::shuffle_buffer`] records), the prefetched batches
+//! ([`DataConfig::prefetch_batches`]) and the validation records (at most
+//! [`DataConfig::max_validation_records`]), whatever the size of the dataset.
+//!
+//! Order: epoch `e` visits the shards in a permutation drawn from ChaCha8 stream `e` of the
+//! seed and shuffles records through the buffer with the same stream; the last partial batch
+//! of an epoch is dropped. So the batch sequence is a pure function of (shards, seed), and a
+//! resumed run can skip to (epoch, batch) and see exactly the batches it would have seen.
+
+use crate::model::{IMAGE_LEN, Normalisation};
+use crate::shard::{ShardError, ShardRecords};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
+
+/// Why training data could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// The source could not deliver a shard's bytes.
+    #[error("shard {key}: {reason}")]
+    Read {
+        /// The shard's key.
+        key: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A shard's bytes do not match the size or sha256 its listing promised.
+    #[error(
+        "shard {key} is corrupt: {what} is {got}, the manifest says {expected}; \
+         regenerate it (rerun its rollouts job)"
+    )]
+    Checksum {
+        /// The shard's key.
+        key: String,
+        /// `sha256` or `size`.
+        what: &'static str,
+        /// What the bytes give.
+        got: String,
+        /// What the listing says.
+        expected: String,
+    },
+    /// A shard is not in the contract's format.
+    #[error("shard {key}: {source}")]
+    Format {
+        /// The shard's key.
+        key: String,
+        /// What is wrong.
+        source: ShardError,
+    },
+    /// The listing of the dataset is unusable.
+    #[error("dataset: {0}")]
+    Dataset(String),
+}
+
+/// One shard as listed by its source (from the manifest or the job's input artifacts).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// Artifact key, e.g. `shards/6x14/000000-000050.safetensors`.
+    pub key: String,
+    /// Size of the file, bytes.
+    pub size_bytes: u64,
+    /// sha256 of the file, lowercase hex.
+    pub sha256: String,
+    /// Number of records.
+    pub records: u64,
+}
+
+/// Where shards come from: a local directory, the artifact store, memory in tests.
+///
+/// The loader verifies every shard's size and sha256 against [`ShardSource::shards`] after
+/// each [`ShardSource::read`], so an implementation need not.
+pub trait ShardSource: Send + Sync {
+    /// The shards of the dataset.
+    fn shards(&self) -> Vec<ShardInfo>;
+    /// The bytes of one shard.
+    fn read(&self, shard: &ShardInfo) -> Result<Vec<u8>, DataError>;
+    /// sha256 (hex) identifying the dataset, stored in checkpoints. Defaults to
+    /// [`dataset_sha256`] of the listing.
+    fn dataset_sha256(&self) -> String {
+        dataset_sha256(&self.shards())
+    }
+}
+
+/// sha256 of the canonical JSON of the shard listing sorted by key (`[{"key", "records",
+/// "sha256", "size_bytes"}, ...]`): the identity of a dataset.
+pub fn dataset_sha256(shards: &[ShardInfo]) -> String {
+    let mut sorted = shards.to_vec();
+    sorted.sort_by(|a, b| a.key.cmp(&b.key));
+    let v: Vec<serde_json::Value> = sorted
+        .iter()
+        .map(|s| {
+            serde_json::json!({
+                "key": s.key, "records": s.records, "sha256": s.sha256, "size_bytes": s.size_bytes
+            })
+        })
+        .collect();
+    hex(&Sha256::digest(serde_json::to_vec(&v).unwrap_or_default()))
+}
+
+/// Lowercase hex of bytes.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// A campaign directory laid out like the artifact store: `manifest.json` (the contract's
+/// manifest: `artifacts` with `key`, `size_bytes`, `records`, `sha256`) and the shard files
+/// under their keys. Artifacts whose key starts with `shards/` are the dataset.
+#[derive(Debug, Clone)]
+pub struct DirShardSource {
+    root: PathBuf,
+    shards: Vec<ShardInfo>,
+    manifest_sha256: String,
+}
+
+impl DirShardSource {
+    /// Reads `root/manifest.json`.
+    pub fn open(root: &Path) -> Result<Self, DataError> {
+        let path = root.join("manifest.json");
+        let bytes = std::fs::read(&path).map_err(|e| {
+            DataError::Dataset(format!(
+                "cannot read {}: {e} (generate data with `pushgen-trainer gen-data --out {}`)",
+                path.display(),
+                root.display()
+            ))
+        })?;
+        #[derive(Deserialize)]
+        struct Manifest {
+            artifacts: Vec<ShardInfo>,
+        }
+        let m: Manifest = serde_json::from_slice(&bytes)
+            .map_err(|e| DataError::Dataset(format!("{}: {e}", path.display())))?;
+        let shards: Vec<ShardInfo> = m
+            .artifacts
+            .into_iter()
+            .filter(|a| a.key.starts_with("shards/"))
+            .collect();
+        if shards.is_empty() {
+            return Err(DataError::Dataset(format!(
+                "{} lists no shards/ artifacts",
+                path.display()
+            )));
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            shards,
+            manifest_sha256: hex(&Sha256::digest(&bytes)),
+        })
+    }
+
+    /// Writes `manifest.json` for `shards` under `root` (the layout [`DirShardSource::open`]
+    /// reads), sorted by key.
+    pub fn write_manifest(root: &Path, shards: &[ShardInfo]) -> std::io::Result<()> {
+        let mut sorted = shards.to_vec();
+        sorted.sort_by(|a, b| a.key.cmp(&b.key));
+        let artifacts: Vec<serde_json::Value> = sorted
+            .iter()
+            .map(|s| {
+                serde_json::json!({
+                    "key": s.key, "kind": "shard", "size_bytes": s.size_bytes,
+                    "records": s.records, "sha256": s.sha256,
+                })
+            })
+            .collect();
+        let text = serde_json::to_string_pretty(&serde_json::json!({ "artifacts": artifacts }))?;
+        std::fs::write(root.join("manifest.json"), text)
+    }
+}
+
+impl ShardSource for DirShardSource {
+    fn shards(&self) -> Vec<ShardInfo> {
+        self.shards.clone()
+    }
+    fn read(&self, shard: &ShardInfo) -> Result<Vec<u8>, DataError> {
+        std::fs::read(self.root.join(&shard.key)).map_err(|e| DataError::Read {
+            key: shard.key.clone(),
+            reason: e.to_string(),
+        })
+    }
+    /// The sha256 of `manifest.json` itself.
+    fn dataset_sha256(&self) -> String {
+        self.manifest_sha256.clone()
+    }
+}
+
+/// Reads one shard from `source`, verifies its size and sha256, and parses it.
+pub fn read_verified(
+    source: &dyn ShardSource,
+    shard: &ShardInfo,
+) -> Result<ShardRecords, DataError> {
+    let bytes = source.read(shard)?;
+    if bytes.len() as u64 != shard.size_bytes {
+        return Err(DataError::Checksum {
+            key: shard.key.clone(),
+            what: "size",
+            got: bytes.len().to_string(),
+            expected: shard.size_bytes.to_string(),
+        });
+    }
+    let sha = hex(&Sha256::digest(&bytes));
+    if sha != shard.sha256.to_ascii_lowercase() {
+        return Err(DataError::Checksum {
+            key: shard.key.clone(),
+            what: "sha256",
+            got: sha,
+            expected: shard.sha256.clone(),
+        });
+    }
+    ShardRecords::from_bytes(&bytes).map_err(|source| DataError::Format {
+        key: shard.key.clone(),
+        source,
+    })
+}
+
+/// An observation with only its set pixels: pixel index (row * 100 + col) and both channels.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SparseImage {
+    /// Pixel indices, ascending.
+    pub index: Vec<u16>,
+    /// Channel 0 (x) at those pixels.
+    pub x: Vec<f32>,
+    /// Channel 1 (y) at those pixels.
+    pub y: Vec<f32>,
+}
+
+impl SparseImage {
+    /// Keeps the pixels where either channel is non-zero.
+    pub fn from_dense(image: &[f32]) -> Self {
+        let plane = IMAGE_LEN / 2;
+        let mut s = SparseImage::default();
+        for i in 0..plane {
+            let (x, y) = (image[i], image[plane + i]);
+            if x != 0.0 || y != 0.0 {
+                s.index.push(i as u16);
+                s.x.push(x);
+                s.y.push(y);
+            }
+        }
+        s
+    }
+
+    /// Writes the image into a zeroed dense buffer of [`IMAGE_LEN`] floats.
+    pub fn scatter_into(&self, out: &mut [f32]) {
+        let plane = IMAGE_LEN / 2;
+        for ((&i, &x), &y) in self.index.iter().zip(&self.x).zip(&self.y) {
+            out[i as usize] = x;
+            out[plane + i as usize] = y;
+        }
+    }
+
+    /// Approximate heap bytes.
+    pub fn heap_bytes(&self) -> usize {
+        self.index.capacity() * 2 + (self.x.capacity() + self.y.capacity()) * 4
+    }
+}
+
+/// One training pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Record {
+    /// The observation.
+    pub image: SparseImage,
+    /// The expert's push, m.
+    pub action: [f32; 2],
+}
+
+/// How data is split, shuffled and batched.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DataConfig {
+    /// Records per batch.
+    pub batch_size: usize,
+    /// Fraction of sequences held out for validation.
+    pub validation_fraction: f64,
+    /// Validation records kept (the first ones in shard-key order); the rest are ignored.
+    pub max_validation_records: usize,
+    /// Records in the shuffle buffer.
+    pub shuffle_buffer: usize,
+    /// Batches assembled ahead of the training loop.
+    pub prefetch_batches: usize,
+    /// Seed of the split, the shard order and the shuffle.
+    pub seed: u64,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 64,
+            validation_fraction: 0.1,
+            max_validation_records: 4096,
+            shuffle_buffer: 8192,
+            prefetch_batches: 4,
+            seed: 1,
+        }
+    }
+}
+
+/// Whether sequence `sequence` of size `size_cm` is held out for validation: the first
+/// 8 bytes of sha256(seed LE || size_cm || sequence LE) as a fraction of 2^64, below
+/// `fraction`. Whole sequences go to one side, so no frame of a validation rollout is trained on.
+pub fn is_validation(seed: u64, size_cm: &str, sequence: i64, fraction: f64) -> bool {
+    let mut h = Sha256::new();
+    h.update(seed.to_le_bytes());
+    h.update(size_cm.as_bytes());
+    h.update(sequence.to_le_bytes());
+    let d = h.finalize();
+    let v = u64::from_le_bytes(d[..8].try_into().unwrap());
+    (v as f64 / 2f64.powi(64)) < fraction
+}
+
+/// What a pass over the dataset found: counts, normalisation and the validation records.
+#[derive(Debug, Clone)]
+pub struct DatasetScan {
+    /// sha256 identifying the dataset ([`ShardSource::dataset_sha256`]).
+    pub dataset_sha256: String,
+    /// Shards.
+    pub shards: usize,
+    /// Training records.
+    pub train_records: u64,
+    /// Validation records (all, including those beyond the kept ones).
+    pub validation_records: u64,
+    /// Training sequences.
+    pub train_sequences: u64,
+    /// Validation sequences.
+    pub validation_sequences: u64,
+    /// Normalisation fitted on the training records.
+    pub normalisation: Normalisation,
+    /// The kept validation records.
+    pub validation: Vec<Record>,
+}
+
+/// Reads every shard once (verifying each), fits the normalisation on the training split and
+/// keeps the validation records. Fails on the first bad shard, naming it.
+pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan, DataError> {
+    let mut shards = source.shards();
+    if shards.is_empty() {
+        return Err(DataError::Dataset("no shards".into()));
+    }
+    shards.sort_by(|a, b| a.key.cmp(&b.key));
+    let plane = (IMAGE_LEN / 2) as f64;
+    let (mut px_sum, mut px_sq) = ([0f64; 2], [0f64; 2]);
+    let (mut a_sum, mut a_sq) = ([0f64; 2], [0f64; 2]);
+    let mut scan = DatasetScan {
+        dataset_sha256: source.dataset_sha256(),
+        shards: shards.len(),
+        train_records: 0,
+        validation_records: 0,
+        train_sequences: 0,
+        validation_sequences: 0,
+        normalisation: Normalisation::IDENTITY,
+        validation: Vec::new(),
+    };
+    for info in &shards {
+        let shard = read_verified(source, info)?;
+        let mut last_seq = None;
+        for i in 0..shard.len() {
+            let seq = shard.sequence_ids[i];
+            let val = is_validation(config.seed, &shard.size_cm, seq, config.validation_fraction);
+            let new_seq = last_seq != Some(seq);
+            last_seq = Some(seq);
+            let action = [shard.actions[2 * i], shard.actions[2 * i + 1]];
+            if val {
+                scan.validation_records += 1;
+                scan.validation_sequences += new_seq as u64;
+                if scan.validation.len() < config.max_validation_records {
+                    scan.validation.push(Record {
+                        image: SparseImage::from_dense(shard.observation(i)),
+                        action,
+                    });
+                }
+                continue;
+            }
+            scan.train_records += 1;
+            scan.train_sequences += new_seq as u64;
+            let obs = shard.observation(i);
+            for c in 0..2 {
+                for &v in &obs[c * IMAGE_LEN / 2..(c + 1) * IMAGE_LEN / 2] {
+                    let v = v as f64;
+                    px_sum[c] += v;
+                    px_sq[c] += v * v;
+                }
+                let a = action[c] as f64;
+                a_sum[c] += a;
+                a_sq[c] += a * a;
+            }
+        }
+    }
+    if scan.train_records == 0 {
+        return Err(DataError::Dataset(format!(
+            "no training records: all {} records are in the validation split",
+            scan.validation_records
+        )));
+    }
+    let n = scan.train_records as f64;
+    let std = |sum: f64, sq: f64, count: f64| {
+        let mean = sum / count;
+        let var = (sq / count - mean * mean).max(0.0);
+        // A constant channel or component would divide by zero: leave it unscaled.
+        (mean, if var > 1e-20 { var.sqrt() } else { 1.0 })
+    };
+    for c in 0..2 {
+        let (m, s) = std(px_sum[c], px_sq[c], n * plane);
+        scan.normalisation.input_mean[c] = m;
+        scan.normalisation.input_std[c] = s;
+        let (m, s) = std(a_sum[c], a_sq[c], n);
+        scan.normalisation.output_mean[c] = m;
+        scan.normalisation.output_std[c] = s;
+    }
+    Ok(scan)
+}
+
+/// A dense batch ready for the network.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Epoch the batch belongs to.
+    pub epoch: u64,
+    /// Index of the batch within its epoch.
+    pub index: u64,
+    /// [B, 2, 100, 100] images, channel-major.
+    pub images: Vec<f32>,
+    /// [B, 2] pushes, m.
+    pub actions: Vec<f32>,
+}
+
+impl Batch {
+    /// Records in the batch.
+    pub fn len(&self) -> usize {
+        self.actions.len() / 2
+    }
+
+    /// Whether the batch is empty.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+}
+
+/// Densifies records into a batch.
+pub fn densify(records: &[Record], epoch: u64, index: u64) -> Batch {
+    let mut images = vec![0f32; records.len() * IMAGE_LEN];
+    let mut actions = Vec::with_capacity(records.len() * 2);
+    for (r, out) in records.iter().zip(images.chunks_exact_mut(IMAGE_LEN)) {
+        r.image.scatter_into(out);
+        actions.extend_from_slice(&r.action);
+    }
+    Batch {
+        epoch,
+        index,
+        images,
+        actions,
+    }
+}
+
+/// The training batches, produced by a background thread, endless (epoch after epoch).
+/// Dropping the stream stops the thread.
+pub struct BatchStream {
+    rx: Option<Receiver<Result<Batch, DataError>>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl BatchStream {
+    /// Starts the prefetch thread at batch `skip` of epoch `epoch` (batches before it are
+    /// drawn, so the order is the same, but not densified).
+    pub fn start(
+        source: Arc<dyn ShardSource>,
+        config: DataConfig,
+        epoch: u64,
+        skip: u64,
+    ) -> Result<Self, DataError> {
+        if config.batch_size == 0 || config.shuffle_buffer == 0 {
+            return Err(DataError::Dataset(
+                "batch size and shuffle buffer must be positive".into(),
+            ));
+        }
+        let (tx, rx) = sync_channel(config.prefetch_batches.max(1));
+        let handle = std::thread::Builder::new()
+            .name("pushgen-prefetch".into())
+            .spawn(move || producer(&*source, &config, epoch, skip, &tx))
+            .map_err(|e| DataError::Dataset(format!("cannot start the prefetch thread: {e}")))?;
+        Ok(Self {
+            rx: Some(rx),
+            handle: Some(handle),
+        })
+    }
+
+    /// The next batch (blocks until the prefetch thread has one).
+    pub fn next_batch(&mut self) -> Result<Batch, DataError> {
+        self.rx
+            .as_ref()
+            .and_then(|rx| rx.recv().ok())
+            .unwrap_or_else(|| Err(DataError::Dataset("the prefetch thread stopped".into())))
+    }
+}
+
+impl Drop for BatchStream {
+    fn drop(&mut self) {
+        // Closing the channel makes the producer's next send fail, and it returns.
+        self.rx.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// The epoch's RNG: ChaCha8 stream `epoch` of the seed.
+fn epoch_rng(seed: u64, epoch: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(epoch);
+    rng
+}
+
+fn producer(
+    source: &dyn ShardSource,
+    config: &DataConfig,
+    mut epoch: u64,
+    mut skip: u64,
+    tx: &SyncSender<Result<Batch, DataError>>,
+) {
+    let mut shards = source.shards();
+    shards.sort_by(|a, b| a.key.cmp(&b.key));
+    loop {
+        let mut rng = epoch_rng(config.seed, epoch);
+        let mut order = shards.clone();
+        order.shuffle(&mut rng);
+        let mut buffer: Vec<Record> = Vec::with_capacity(config.shuffle_buffer);
+        let mut pending: Vec<Record> = Vec::with_capacity(config.batch_size);
+        let mut index = 0u64;
+        let mut any = false;
+        // Emits `pending` as batch `index` when full; false when the consumer is gone.
+        let emit = |pending: &mut Vec<Record>, index: &mut u64| -> bool {
+            if pending.len() < config.batch_size {
+                return true;
+            }
+            let ok = if *index >= skip {
+                tx.send(Ok(densify(pending, epoch, *index))).is_ok()
+            } else {
+                true
+            };
+            pending.clear();
+            *index += 1;
+            ok
+        };
+        for info in &order {
+            let shard = match read_verified(source, info) {
+                Ok(s) => s,
+                Err(e) => {
+                    let _ = tx.send(Err(e));
+                    return;
+                }
+            };
+            for i in 0..shard.len() {
+                let seq = shard.sequence_ids[i];
+                if is_validation(config.seed, &shard.size_cm, seq, config.validation_fraction) {
+                    continue;
+                }
+                any = true;
+                let record = Record {
+                    image: SparseImage::from_dense(shard.observation(i)),
+                    action: [shard.actions[2 * i], shard.actions[2 * i + 1]],
+                };
+                if buffer.len() < config.shuffle_buffer {
+                    buffer.push(record);
+                    continue;
+                }
+                let j = rng.random_range(0..buffer.len());
+                pending.push(std::mem::replace(&mut buffer[j], record));
+                if !emit(&mut pending, &mut index) {
+                    return;
+                }
+            }
+        }
+        buffer.shuffle(&mut rng);
+        for record in buffer {
+            pending.push(record);
+            if !emit(&mut pending, &mut index) {
+                return;
+            }
+        }
+        if !any {
+            let _ = tx.send(Err(DataError::Dataset("no training records".into())));
+            return;
+        }
+        if index == 0 {
+            let _ = tx.send(Err(DataError::Dataset(format!(
+                "fewer training records than one batch of {}",
+                config.batch_size
+            ))));
+            return;
+        }
+        epoch += 1;
+        skip = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sparse_round_trip() {
+        let mut dense = vec![0f32; IMAGE_LEN];
+        dense[5] = 0.1;
+        dense[IMAGE_LEN / 2 + 5] = -0.2;
+        dense[IMAGE_LEN / 2 + 9_999] = 0.3;
+        let s = SparseImage::from_dense(&dense);
+        assert_eq!(s.index, vec![5, 9_999]);
+        let mut back = vec![0f32; IMAGE_LEN];
+        s.scatter_into(&mut back);
+        assert_eq!(back, dense);
+    }
+
+    #[test]
+    fn split_is_by_sequence_and_near_the_fraction() {
+        let held = (0..10_000)
+            .filter(|&s| is_validation(3, "6x14", s, 0.1))
+            .count();
+        assert!((900..1100).contains(&held), "{held}");
+        // Deterministic, and depends on the size too.
+        assert_eq!(
+            is_validation(3, "6x14", 42, 0.1),
+            is_validation(3, "6x14", 42, 0.1)
+        );
+        let differ = (0..1000)
+            .filter(|&s| is_validation(3, "6x14", s, 0.5) != is_validation(3, "4x10", s, 0.5))
+            .count();
+        assert!(differ > 300, "{differ}");
+    }
+}

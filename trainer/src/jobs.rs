@@ -1,0 +1,152 @@
+//! The trainer's two job kinds as library calls, for the lease loop of the service (which
+//! leases the job, turns its input artifacts into a [`ShardSource`] and its checkpoint
+//! prefix into a [`CheckpointStore`], and stops the job through the progress callback when
+//! its lease is lost):
+//!
+//! - `train`: [`run_train_job`] trains per a [`TrainJobSpec`] and resumes from the store's
+//!   latest checkpoint (a retried or re-leased job continues where the last one stopped);
+//! - `evaluate(learned, size)`: [`run_learned_eval_job`] runs the closed-loop harness on a
+//!   checkpoint and returns the summary (and [`summary_json`], the JSON of `pushgen eval`).
+
+use crate::adam::AdamConfig;
+use crate::arch::ArchConfig;
+use crate::checkpoint::{Checkpoint, CheckpointStore};
+use crate::data::{DataConfig, ShardSource};
+use crate::policy::{EvalError, evaluate_checkpoint};
+use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
+use pushgen_sim::CuboidSize;
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use tch::Device;
+
+/// The parameters of a `train` job (every field has a default, so `{}` is a valid spec).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainJobSpec {
+    /// The CNN, `C1,C2,C3,C4/K1,K2,K3,K4/HIDDEN` (see [`ArchConfig::parse`]).
+    pub architecture: String,
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Records per batch.
+    pub batch_size: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Steps between validations.
+    pub validate_every: u64,
+    /// Fraction of sequences held out.
+    pub validation_fraction: f64,
+    /// Records in the shuffle buffer.
+    pub shuffle_buffer: usize,
+    /// Seed of the weights, the split and the shuffle (derive it from the campaign seed and
+    /// the job key).
+    pub seed: u64,
+}
+
+impl Default for TrainJobSpec {
+    fn default() -> Self {
+        let data = DataConfig::default();
+        Self {
+            architecture: ArchConfig::default().label(),
+            steps: 3000,
+            batch_size: data.batch_size,
+            learning_rate: AdamConfig::default().lr,
+            checkpoint_every: 500,
+            validate_every: 250,
+            validation_fraction: data.validation_fraction,
+            shuffle_buffer: data.shuffle_buffer,
+            seed: 1,
+        }
+    }
+}
+
+impl TrainJobSpec {
+    /// The training configuration it means.
+    pub fn config(&self) -> Result<TrainConfig, TrainError> {
+        let arch = ArchConfig::parse(&self.architecture)
+            .map_err(TrainError::Config)?
+            .build()
+            .map_err(|e| TrainError::Config(e.to_string()))?;
+        let config = TrainConfig {
+            architecture: arch,
+            adam: AdamConfig {
+                lr: self.learning_rate,
+                ..AdamConfig::default()
+            },
+            data: DataConfig {
+                batch_size: self.batch_size,
+                validation_fraction: self.validation_fraction,
+                shuffle_buffer: self.shuffle_buffer,
+                seed: self.seed,
+                ..DataConfig::default()
+            },
+            total_steps: self.steps,
+            checkpoint_every: self.checkpoint_every,
+            validate_every: self.validate_every,
+            init_seed: self.seed,
+        };
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+/// Runs a `train` job: trains on `shards`, checkpointing into `checkpoints` and resuming
+/// from its latest checkpoint. `progress` returning [`Control::Stop`] (lease lost, shutdown)
+/// ends the job without another checkpoint.
+pub fn run_train_job(
+    spec: &TrainJobSpec,
+    shards: Arc<dyn ShardSource>,
+    checkpoints: &mut dyn CheckpointStore,
+    device: Device,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+) -> Result<TrainOutcome, TrainError> {
+    let config = spec.config()?;
+    train(&config, shards, checkpoints, device, progress)
+}
+
+/// Runs an `evaluate(learned, size)` job: `trials` seeded trials of the checkpoint's policy
+/// (libtorch single-threaded per trial; trials in parallel on rayon's pool).
+pub fn run_learned_eval_job(
+    checkpoint: &Checkpoint,
+    size: CuboidSize,
+    protocol: &EvalProtocol,
+) -> Result<EvalSummary, EvalError> {
+    let before = tch::get_num_threads();
+    tch::set_num_threads(1);
+    let out = evaluate_checkpoint(checkpoint, size, protocol);
+    tch::set_num_threads(before);
+    out
+}
+
+/// The JSON object of `pushgen eval --json` for a summary.
+pub fn summary_json(s: &EvalSummary) -> serde_json::Value {
+    serde_json::json!({
+        "policy": s.policy,
+        "size_cm": [s.size_cm.0, s.size_cm.1],
+        "trials": s.trials,
+        "successes": s.successes,
+        "success_rate": s.success_rate,
+        "success_ci95": [s.success_ci95.0, s.success_ci95.1],
+        "mean_travel_m": s.mean_travel_m,
+        "mean_pushes": s.mean_pushes,
+        "failures": s.results.iter().filter(|r| !r.success).map(|r| serde_json::json!({
+            "trial": r.index, "pushes": r.pushes, "final_ori_deg": r.final_ori_deg, "error": r.error,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_spec_is_the_default_and_valid() {
+        let spec: TrainJobSpec = serde_json::from_str("{}").unwrap();
+        assert_eq!(spec, TrainJobSpec::default());
+        spec.config().unwrap();
+        let bad: Result<TrainJobSpec, _> = serde_json::from_str(r#"{"stepz": 3}"#);
+        assert!(bad.is_err());
+    }
+}

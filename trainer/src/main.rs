@@ -1,0 +1,456 @@
+//! `pushgen-trainer`: evaluate a checkpoint, benchmark the model (optionally side by side with
+//! PyTorch from Python), generate expert data locally, and train locally from a directory of
+//! shards. The service's `train` / `evaluate(learned)` jobs call the library's
+//! `jobs::run_train_job` / `jobs::run_learned_eval_job`.
+
+use anyhow::{Context, bail, ensure};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use pushgen_sim::CuboidSize;
+use pushgen_sim::evaluation::EvalProtocol;
+use pushgen_sim::mdp::StateSpace;
+use pushgen_trainer::arch::ArchConfig;
+use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
+use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job, summary_json};
+use pushgen_trainer::rollouts::{GenerateSpec, coarse_space, generate};
+use pushgen_trainer::{Checkpoint, Control, DirCheckpointStore, DirShardSource};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tch::Device;
+
+#[derive(Parser)]
+#[command(
+    name = "pushgen-trainer",
+    version,
+    about = "The pushgen CNN trainer (libtorch)"
+)]
+struct Cli {
+    /// libtorch intra-op threads (and rayon threads for evaluation); default: all cores.
+    #[arg(long, global = true, env = "PUSHGEN_THREADS")]
+    threads: Option<usize>,
+    /// Where tensors live: auto (CUDA if available), cpu, cuda.
+    #[arg(long, global = true, env = "PUSHGEN_DEVICE", value_enum, default_value_t = DeviceArg::Auto)]
+    device: DeviceArg,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeviceArg {
+    Auto,
+    Cpu,
+    Cuda,
+}
+
+impl DeviceArg {
+    fn device(self) -> anyhow::Result<Device> {
+        Ok(match self {
+            DeviceArg::Auto => Device::cuda_if_available(),
+            DeviceArg::Cpu => Device::Cpu,
+            DeviceArg::Cuda => {
+                ensure!(
+                    tch::Cuda::is_available(),
+                    "--device cuda: no CUDA device is available"
+                );
+                Device::Cuda(0)
+            }
+        })
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Closed-loop evaluation of a checkpoint's learned policy (same JSON as `pushgen eval`).
+    Eval(EvalArgs),
+    /// Training throughput (Adam, MSE) and batch-1 inference latency of the model.
+    Bench(BenchArgs),
+    /// Build MDP experts and write expert rollouts as shards + manifest.json (local data).
+    GenData(GenDataArgs),
+    /// Train from a directory of shards (as `gen-data` writes), resuming from its checkpoints.
+    Train(TrainArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// The checkpoint's JSON metadata (its .safetensors beside it).
+    #[arg(long, env = "PUSHGEN_CHECKPOINT")]
+    checkpoint: PathBuf,
+    /// Footprint in cm, e.g. 6x14.
+    #[arg(long, env = "PUSHGEN_SIZE")]
+    size: String,
+    /// Number of seeded trials.
+    #[arg(long, env = "PUSHGEN_TRIALS", default_value_t = 50)]
+    trials: usize,
+    /// Seed of the initial poses.
+    #[arg(long, env = "PUSHGEN_SEED", default_value_t = 1)]
+    seed: u64,
+    /// Pushes allowed per trial.
+    #[arg(long, env = "PUSHGEN_PUSH_BUDGET", default_value_t = 50)]
+    push_budget: usize,
+    /// Print one JSON object.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    json: bool,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// The CNN, C1,C2,C3,C4/K1,K2,K3,K4/HIDDEN (default: the chosen one).
+    #[arg(long, env = "PUSHGEN_ARCH")]
+    arch: Option<String>,
+    /// Training batch size.
+    #[arg(long, env = "PUSHGEN_BATCH", default_value_t = 64)]
+    batch: usize,
+    /// Timed training steps per round.
+    #[arg(long, env = "PUSHGEN_BENCH_STEPS", default_value_t = 20)]
+    steps: usize,
+    /// Rounds (median reported).
+    #[arg(long, env = "PUSHGEN_BENCH_ROUNDS", default_value_t = 3)]
+    rounds: usize,
+    /// Also measure the same model in PyTorch from Python, rounds interleaved, and print the
+    /// ratio.
+    #[arg(long, env = "PUSHGEN_COMPARE_PYTHON")]
+    compare_python: bool,
+    /// Python with torch (default: the workspace's .venv/bin/python).
+    #[arg(long, env = "PUSHGEN_PYTHON")]
+    python: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    json: bool,
+}
+
+#[derive(Args)]
+struct GenDataArgs {
+    /// Output directory (campaign layout: shards/SIZE/..., manifest.json).
+    #[arg(long, env = "PUSHGEN_OUT")]
+    out: PathBuf,
+    /// Sizes in cm, comma separated.
+    #[arg(
+        long,
+        env = "PUSHGEN_SIZES",
+        default_value = "4x10,4x12,4x14,6x10,6x14,8x14,8x16,8x18"
+    )]
+    sizes: String,
+    /// Sequences (rollouts) per size.
+    #[arg(long, env = "PUSHGEN_SEQUENCES", default_value_t = 1000)]
+    sequences: u64,
+    /// Sequences per shard.
+    #[arg(long, env = "PUSHGEN_SEQUENCES_PER_SHARD", default_value_t = 50)]
+    sequences_per_shard: u64,
+    /// Use the coarse expert (2 cm cells) instead of the default 1 cm grid.
+    #[arg(long, env = "PUSHGEN_COARSE")]
+    coarse: bool,
+    /// Transition samples per state-action.
+    #[arg(long, env = "PUSHGEN_SAMPLES", default_value_t = 4)]
+    samples: usize,
+    /// Seed of the initial scenes (the expert's transitions use seed 1).
+    #[arg(long, env = "PUSHGEN_SEED", default_value_t = 1000)]
+    seed: u64,
+    /// Pushes allowed per sequence.
+    #[arg(long, env = "PUSHGEN_MAX_STEPS", default_value_t = 50)]
+    max_steps: usize,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Directory with manifest.json and the shards.
+    #[arg(long, env = "PUSHGEN_DATA")]
+    data: PathBuf,
+    /// Checkpoint directory (resumes from its latest checkpoint).
+    #[arg(long, env = "PUSHGEN_CHECKPOINTS")]
+    checkpoints: PathBuf,
+    /// The job spec as JSON (fields of TrainJobSpec); flags below override it.
+    #[arg(long, env = "PUSHGEN_TRAIN_SPEC", default_value = "{}")]
+    spec: String,
+    /// The CNN, C1,C2,C3,C4/K1,K2,K3,K4/HIDDEN.
+    #[arg(long, env = "PUSHGEN_ARCH")]
+    arch: Option<String>,
+    /// Optimiser steps.
+    #[arg(long, env = "PUSHGEN_STEPS")]
+    steps: Option<u64>,
+    /// Batch size.
+    #[arg(long, env = "PUSHGEN_BATCH")]
+    batch: Option<usize>,
+    /// Learning rate.
+    #[arg(long, env = "PUSHGEN_LR")]
+    lr: Option<f64>,
+    /// Seed.
+    #[arg(long, env = "PUSHGEN_SEED")]
+    seed: Option<u64>,
+    /// Print the outcome as one JSON object.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    json: bool,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    if let Some(t) = cli.threads {
+        ensure!(t >= 1, "--threads must be at least 1");
+        tch::set_num_threads(t as i32);
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+            .context("setting the thread count")?;
+    }
+    let device = cli.device.device()?;
+    match cli.command {
+        Command::Eval(a) => eval(a),
+        Command::Bench(a) => bench_cmd(a, device),
+        Command::GenData(a) => gen_data(a),
+        Command::Train(a) => train_cmd(a, device),
+    }
+}
+
+fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    let size = CuboidSize::parse_cm(&a.size)?;
+    ensure!(
+        (1..=100_000).contains(&a.trials),
+        "--trials must be between 1 and 100000, got {}",
+        a.trials
+    );
+    ensure!(
+        (1..=1000).contains(&a.push_budget),
+        "--push-budget must be between 1 and 1000"
+    );
+    let ck = Checkpoint::read(&a.checkpoint)
+        .with_context(|| format!("loading the checkpoint {}", a.checkpoint.display()))?;
+    let protocol = EvalProtocol {
+        trials: a.trials,
+        seed: a.seed,
+        push_budget: a.push_budget,
+        ..EvalProtocol::default()
+    };
+    let s = run_learned_eval_job(&ck, size, &protocol)?;
+    if a.json {
+        println!("{}", summary_json(&s));
+    } else {
+        let travel = s
+            .mean_travel_m
+            .map_or("-".to_string(), |t| format!("{t:.2}"));
+        let pushes = s.mean_pushes.map_or("-".to_string(), |p| format!("{p:.1}"));
+        println!(
+            "({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
+            s.size_cm.0,
+            s.size_cm.1,
+            s.policy,
+            s.success_rate,
+            s.success_ci95.0,
+            s.success_ci95.1,
+            travel,
+            pushes,
+            s.trials
+        );
+    }
+    Ok(())
+}
+
+fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap_or(Path::new("."))
+        .to_path_buf()
+}
+
+fn bench_cmd(a: BenchArgs, device: Device) -> anyhow::Result<()> {
+    let arch = match &a.arch {
+        Some(l) => ArchConfig::parse(l).map_err(anyhow::Error::msg)?,
+        None => ArchConfig::default(),
+    }
+    .build()?;
+    let config = BenchConfig {
+        batch: a.batch,
+        steps: a.steps,
+        rounds: if a.compare_python { 1 } else { a.rounds },
+        ..BenchConfig::default()
+    };
+    if !a.compare_python {
+        let r = bench(&arch, &config, device)?;
+        if a.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            print_bench("tch", &r);
+        }
+        return Ok(());
+    }
+    ensure!(
+        device == Device::Cpu,
+        "--compare-python compares CPU throughput: add --device cpu"
+    );
+    let python = a
+        .python
+        .clone()
+        .unwrap_or_else(|| workspace_root().join(".venv/bin/python"));
+    let script = workspace_root().join("trainer/python/bench_torch.py");
+    let arch_file =
+        std::env::temp_dir().join(format!("pushgen-bench-arch-{}.json", std::process::id()));
+    std::fs::write(&arch_file, serde_json::to_vec(&arch)?)?;
+    let (mut rust, mut py) = (Vec::new(), Vec::new());
+    let mut last_rust = None;
+    let mut last_py = serde_json::Value::Null;
+    for _ in 0..a.rounds.max(1) {
+        let r = bench(&arch, &config, device)?;
+        rust.push(r.train_images_per_s);
+        last_rust = Some(r);
+        let out = std::process::Command::new(&python)
+            .arg(&script)
+            .arg("--arch")
+            .arg(&arch_file)
+            .args([
+                "--batch",
+                &a.batch.to_string(),
+                "--steps",
+                &a.steps.to_string(),
+            ])
+            .args(["--threads", &tch::get_num_threads().to_string()])
+            .output()
+            .with_context(|| format!("running {} {}", python.display(), script.display()))?;
+        if !out.status.success() {
+            bail!(
+                "{} failed: {}",
+                script.display(),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        last_py = serde_json::from_slice(&out.stdout)
+            .with_context(|| format!("parsing the output of {}", script.display()))?;
+        py.push(last_py["train_images_per_s"].as_f64().unwrap_or(f64::NAN));
+    }
+    let _ = std::fs::remove_file(&arch_file);
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mr, mp) = (med(&mut rust.clone()), med(&mut py.clone()));
+    let r = last_rust.context("no round ran")?;
+    let report = json!({
+        "train_images_per_s": mr,
+        "python_train_images_per_s": mp,
+        "ratio": mr / mp,
+        "rust_rounds": rust,
+        "python_rounds": py,
+        "infer_ms_batch1": r.infer_ms_batch1,
+        "python_infer_ms_batch1": last_py["infer_ms_batch1"],
+        "batch": r.batch,
+        "threads": r.threads,
+        "torch_version": last_py["torch_version"],
+        "architecture": r.architecture,
+    });
+    if a.json {
+        println!("{report}");
+    } else {
+        println!(
+            "train images/s: tch {mr:.1}, PyTorch {mp:.1}, ratio {:.3} (batch {}, {} threads, {} rounds interleaved)\n\
+             batch-1 inference: tch {:.3} ms, PyTorch {} ms",
+            mr / mp,
+            r.batch,
+            r.threads,
+            rust.len(),
+            r.infer_ms_batch1,
+            last_py["infer_ms_batch1"]
+        );
+    }
+    Ok(())
+}
+
+fn print_bench(label: &str, r: &BenchResult) {
+    println!(
+        "{label}: train {:.1} images/s (batch {}, {} threads, {}), batch-1 inference {:.3} ms (p90 {:.3}); {} parameters, {:.1} M MACs/image",
+        r.train_images_per_s,
+        r.batch,
+        r.threads,
+        r.device,
+        r.infer_ms_batch1,
+        r.infer_ms_batch1_p90,
+        r.parameters,
+        r.macs_per_image as f64 / 1e6
+    );
+}
+
+fn gen_data(a: GenDataArgs) -> anyhow::Result<()> {
+    let sizes = a
+        .sizes
+        .split(',')
+        .map(|s| CuboidSize::parse_cm(s.trim()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let spec = GenerateSpec {
+        sizes,
+        sequences: a.sequences,
+        sequences_per_shard: a.sequences_per_shard,
+        space: if a.coarse {
+            coarse_space()
+        } else {
+            StateSpace::default()
+        },
+        samples: a.samples,
+        expert_seed: 1,
+        data_seed: a.seed,
+        max_steps: a.max_steps,
+    };
+    std::fs::create_dir_all(&a.out)?;
+    let shards = generate(&a.out, &spec, &mut |line| eprintln!("{line}"))?;
+    let records: u64 = shards.iter().map(|s| s.records).sum();
+    println!(
+        "{} shards, {records} pairs -> {}",
+        shards.len(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
+    let mut spec: TrainJobSpec = serde_json::from_str(&a.spec).context("--spec")?;
+    if let Some(v) = a.arch {
+        spec.architecture = v;
+    }
+    if let Some(v) = a.steps {
+        spec.steps = v;
+    }
+    if let Some(v) = a.batch {
+        spec.batch_size = v;
+    }
+    if let Some(v) = a.lr {
+        spec.learning_rate = v;
+    }
+    if let Some(v) = a.seed {
+        spec.seed = v;
+    }
+    let source = Arc::new(DirShardSource::open(&a.data)?);
+    let mut store = DirCheckpointStore::new(&a.checkpoints);
+    let t0 = std::time::Instant::now();
+    let outcome = run_train_job(&spec, source, &mut store, device, &mut |p| {
+        if let Some(v) = p.validation_loss {
+            eprintln!(
+                "step {}/{} epoch {} loss {:.4} validation {v:.4} ({:.0} images/s)",
+                p.step, p.total_steps, p.epoch, p.loss, p.images_per_s
+            );
+        }
+        Control::Continue
+    })?;
+    let ck = outcome
+        .checkpoint
+        .as_ref()
+        .context("no checkpoint was taken")?;
+    let summary = json!({
+        "step": outcome.step,
+        "resumed_from": outcome.resumed_from,
+        "train_loss": ck.meta.train_loss,
+        "validation_loss": ck.meta.validation_loss,
+        "images_per_s": outcome.images_per_s,
+        "wall_s": t0.elapsed().as_secs_f64(),
+        "dataset": outcome.dataset,
+        "checkpoint": store.dir().join(format!("{}.json", pushgen_trainer::checkpoint::checkpoint_stem(ck.meta.step))),
+        "architecture": spec.architecture,
+    });
+    if a.json {
+        println!("{summary}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(())
+}

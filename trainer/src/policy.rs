@@ -1,0 +1,100 @@
+//! The learned policy: the CNN maps the observation to the push, behind the same
+//! [`Policy`] trait as the expert and the baseline, and its closed-loop evaluation with
+//! `pushgen_sim::evaluation::evaluate`.
+
+use crate::checkpoint::{Checkpoint, CheckpointError};
+use crate::model::PushNet;
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate};
+use pushgen_sim::{
+    CuboidParams, CuboidSize, Observation, PhysicsParams, Policy, PolicyError, PolicyStep,
+    PushWorld, SceneState, SimError, Vec2,
+};
+use std::sync::Arc;
+use tch::Device;
+
+/// The CNN as a push policy: needs the observation; pushes from where the fingertip is by the
+/// network's output displacement.
+#[derive(Debug)]
+pub struct LearnedPolicy {
+    net: PushNet,
+}
+
+impl LearnedPolicy {
+    /// The policy of a network.
+    pub fn new(net: PushNet) -> Self {
+        Self { net }
+    }
+
+    /// The policy of a checkpoint's model, on the CPU.
+    pub fn from_checkpoint(checkpoint: &Checkpoint) -> Result<Self, CheckpointError> {
+        Ok(Self::new(checkpoint.model(Device::Cpu)?))
+    }
+
+    /// The network.
+    pub fn net(&self) -> &PushNet {
+        &self.net
+    }
+}
+
+impl Policy for LearnedPolicy {
+    fn name(&self) -> &str {
+        "learned"
+    }
+    fn needs_observation(&self) -> bool {
+        true
+    }
+    fn act(
+        &mut self,
+        observation: Option<&Observation>,
+        _scene: &SceneState,
+    ) -> Result<PolicyStep, PolicyError> {
+        let cannot = |reason: String| PolicyError::CannotAct {
+            policy: "learned".into(),
+            reason,
+        };
+        let obs = observation.ok_or_else(|| cannot("no observation was rendered".into()))?;
+        let push = self
+            .net
+            .predict(&obs.data, 1)
+            .map_err(|e| cannot(e.to_string()))?[0];
+        let push = Vec2::new(push[0] as f64, push[1] as f64);
+        if !(push.x.is_finite() && push.y.is_finite()) {
+            return Err(cannot(format!("the network output {push:?}")));
+        }
+        Ok(PolicyStep::push(push))
+    }
+}
+
+/// Why a learned-policy evaluation could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// The checkpoint could not be turned into a model.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// The cuboid or physics is invalid.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+}
+
+/// Evaluates the checkpoint's policy on `size` with the closed-loop harness: trials run in
+/// parallel on rayon's pool, each with its own copy of the network on the CPU. Set
+/// libtorch's intra-op threads to 1 first (`tch::set_num_threads(1)`) so the two pools do
+/// not oversubscribe the cores.
+pub fn evaluate_checkpoint(
+    checkpoint: &Checkpoint,
+    size: CuboidSize,
+    protocol: &EvalProtocol,
+) -> Result<EvalSummary, EvalError> {
+    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default())?;
+    // Build once to surface errors here rather than inside a trial.
+    LearnedPolicy::from_checkpoint(checkpoint)?;
+    let shared = Arc::new(checkpoint.clone());
+    Ok(evaluate(
+        &world,
+        || {
+            LearnedPolicy::from_checkpoint(&shared)
+                .expect("the checkpoint built a model a moment ago")
+        },
+        protocol,
+    ))
+}

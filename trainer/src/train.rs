@@ -1,0 +1,335 @@
+//! Training as a library: [`train`] streams batches from a [`ShardSource`], minimises the
+//! mean squared error of the normalised push with Adam, validates periodically, takes
+//! checkpoints into a [`CheckpointStore`] and resumes from the store's latest one.
+//!
+//! Resuming restores the weights, Adam's moments and step count, and the data position
+//! (epoch, batch within the epoch), and the batch order is a pure function of the seed; so a
+//! run stopped after a checkpoint and restarted computes the same updates as one that was
+//! never stopped (on the same device and thread count; `tests/train.rs` checks the weights
+//! are bit-identical on the CPU).
+
+use crate::adam::{Adam, AdamConfig};
+use crate::arch::{Architecture, IMAGE_CHANNELS, IMAGE_SIDE, OUTPUT_DIM};
+use crate::checkpoint::{
+    Checkpoint, CheckpointError, CheckpointMeta, CheckpointStore, DatasetInfo, LossPoint,
+    TrainSettings,
+};
+use crate::data::{BatchStream, DataConfig, DataError, DatasetScan, ShardSource, densify, scan};
+use crate::model::{ModelError, PushNet};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use std::time::Instant;
+use tch::{Device, Reduction, Tensor};
+
+/// Why training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// Reading the data failed (a corrupt shard is named here).
+    #[error(transparent)]
+    Data(#[from] DataError),
+    /// A checkpoint could not be stored or restored.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// The model could not be built.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// libtorch failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// The latest checkpoint belongs to another run.
+    #[error("cannot resume from the checkpoint at step {step}: {reason}")]
+    Incompatible {
+        /// Its step.
+        step: u64,
+        /// What differs.
+        reason: String,
+    },
+    /// The configuration is unusable.
+    #[error("training configuration: {0}")]
+    Config(String),
+    /// The loss became NaN or infinite.
+    #[error("the training loss is {loss} at step {step}: lower the learning rate")]
+    Diverged {
+        /// The step.
+        step: u64,
+        /// The loss.
+        loss: f64,
+    },
+}
+
+/// Everything a training run is configured with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// The network.
+    pub architecture: Architecture,
+    /// Adam's hyper-parameters.
+    pub adam: AdamConfig,
+    /// Batching, split and shuffle.
+    pub data: DataConfig,
+    /// Optimiser steps in total (a resumed run stops at the same step).
+    pub total_steps: u64,
+    /// Steps between checkpoints (a final one is always taken).
+    pub checkpoint_every: u64,
+    /// Steps between validations (and loss-curve points).
+    pub validate_every: u64,
+    /// Seed of the initial weights.
+    pub init_seed: u64,
+}
+
+impl TrainConfig {
+    /// Checks the numbers.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        self.architecture
+            .shapes()
+            .map_err(|e| TrainError::Config(e.to_string()))?;
+        let bad = |m: &str| Err(TrainError::Config(m.into()));
+        if self.data.batch_size == 0 {
+            return bad("batch size must be positive");
+        }
+        if self.checkpoint_every == 0 || self.validate_every == 0 {
+            return bad("checkpoint and validation intervals must be positive");
+        }
+        if !(0.0..1.0).contains(&self.data.validation_fraction) {
+            return bad("the validation fraction must be in [0, 1)");
+        }
+        if !(self.adam.lr > 0.0 && self.adam.lr.is_finite()) {
+            return bad("the learning rate must be positive");
+        }
+        Ok(())
+    }
+
+    /// The settings recorded in checkpoints.
+    pub fn settings(&self) -> TrainSettings {
+        TrainSettings {
+            adam: self.adam,
+            data: self.data,
+            total_steps: self.total_steps,
+            checkpoint_every: self.checkpoint_every,
+            validate_every: self.validate_every,
+            init_seed: self.init_seed,
+        }
+    }
+}
+
+/// What the progress callback is told after each step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Progress {
+    /// Steps done.
+    pub step: u64,
+    /// Total steps of the run.
+    pub total_steps: u64,
+    /// Epoch of the batch just trained on.
+    pub epoch: u64,
+    /// This step's training loss.
+    pub loss: f64,
+    /// Validation loss, when this step validated.
+    pub validation_loss: Option<f64>,
+    /// The step of the checkpoint taken after this step, if one was.
+    pub checkpoint: Option<u64>,
+    /// Training images per second since the run (or resume) started.
+    pub images_per_s: f64,
+}
+
+/// What the callback wants next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    /// Keep training.
+    Continue,
+    /// Stop now without another checkpoint (a lost lease, a shutdown, a test's "kill").
+    Stop,
+}
+
+/// How a run ended.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    /// The last checkpoint taken (the final one unless the run was stopped).
+    pub checkpoint: Option<Checkpoint>,
+    /// Step the run resumed from, if it did.
+    pub resumed_from: Option<u64>,
+    /// Steps done when it returned.
+    pub step: u64,
+    /// Whether the callback stopped it before `total_steps`.
+    pub stopped: bool,
+    /// Training images per second over this invocation (0 when no step ran).
+    pub images_per_s: f64,
+    /// The dataset pass's findings.
+    pub dataset: DatasetInfo,
+}
+
+/// Mean normalised MSE of `net` over `records`, in batches of `batch` (0 for no records).
+pub fn validation_loss(net: &PushNet, records: &[crate::data::Record], batch: usize) -> f64 {
+    if records.is_empty() {
+        return f64::NAN;
+    }
+    let _guard = tch::no_grad_guard();
+    let mut sum = 0.0;
+    for chunk in records.chunks(batch.max(1)) {
+        let b = densify(chunk, 0, 0);
+        let (x, y) = batch_tensors(&b.images, &b.actions, net.device());
+        let loss = net
+            .forward(&x)
+            .mse_loss(&net.normalise_output(&y), Reduction::Sum);
+        sum += loss.double_value(&[]);
+    }
+    sum / (records.len() as f64 * OUTPUT_DIM as f64)
+}
+
+/// Dense host buffers -> ([B, 2, 100, 100], [B, 2]) tensors on `device`.
+pub fn batch_tensors(images: &[f32], actions: &[f32], device: Device) -> (Tensor, Tensor) {
+    let b = (actions.len() / 2) as i64;
+    let x = Tensor::from_slice(images)
+        .reshape([b, IMAGE_CHANNELS, IMAGE_SIDE, IMAGE_SIDE])
+        .to_device(device);
+    let y = Tensor::from_slice(actions)
+        .reshape([b, OUTPUT_DIM])
+        .to_device(device);
+    (x, y)
+}
+
+/// One optimiser step on a batch: forward, normalised MSE, backward, Adam. Returns the loss.
+pub fn train_step(net: &PushNet, adam: &mut Adam, x: &Tensor, y: &Tensor) -> f64 {
+    let params = net.parameters();
+    Adam::zero_grad(params);
+    let loss = net
+        .forward(x)
+        .mse_loss(&net.normalise_output(y), Reduction::Mean);
+    loss.backward();
+    adam.step(params);
+    loss.double_value(&[])
+}
+
+/// Trains per `config` on `source`, resuming from `store`'s latest checkpoint if there is one.
+/// `progress` is called after every step and may stop the run.
+pub fn train(
+    config: &TrainConfig,
+    source: Arc<dyn ShardSource>,
+    store: &mut dyn CheckpointStore,
+    device: Device,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+) -> Result<TrainOutcome, TrainError> {
+    config.validate()?;
+    let scanned: DatasetScan = scan(&*source, &config.data)?;
+    let dataset = DatasetInfo {
+        manifest_sha256: scanned.dataset_sha256.clone(),
+        shards: scanned.shards as u64,
+        train_records: scanned.train_records,
+        validation_records: scanned.validation_records,
+        train_sequences: scanned.train_sequences,
+        validation_sequences: scanned.validation_sequences,
+    };
+    tracing::info!(
+        shards = dataset.shards,
+        train_records = dataset.train_records,
+        validation_records = dataset.validation_records,
+        dataset = %dataset.manifest_sha256,
+        "dataset scanned"
+    );
+    let latest = store.latest()?;
+    let (net, mut adam, mut meta, resumed_from) = match latest {
+        Some(ck) => {
+            let step = ck.meta.step;
+            let check = |ok: bool, what: &str| {
+                if ok {
+                    Ok(())
+                } else {
+                    Err(TrainError::Incompatible {
+                        step,
+                        reason: format!("its {what} differs from this run's"),
+                    })
+                }
+            };
+            check(ck.meta.architecture == config.architecture, "architecture")?;
+            check(
+                ck.meta.dataset.manifest_sha256 == dataset.manifest_sha256,
+                "dataset (manifest sha256)",
+            )?;
+            check(ck.meta.training == config.settings(), "training settings")?;
+            let (net, adam) = ck.model_and_optimiser(device, config.adam)?;
+            tracing::info!(step, epoch = ck.meta.epoch, "resuming from checkpoint");
+            (net, adam, ck.meta, Some(step))
+        }
+        None => {
+            let net = PushNet::new(
+                &config.architecture,
+                scanned.normalisation,
+                device,
+                config.init_seed,
+            )?;
+            let adam = Adam::new(config.adam, net.parameters());
+            let meta = CheckpointMeta::new(config.settings(), dataset.clone());
+            (net, adam, meta, None)
+        }
+    };
+    let mut outcome = TrainOutcome {
+        checkpoint: None,
+        resumed_from,
+        step: meta.step,
+        stopped: false,
+        images_per_s: 0.0,
+        dataset,
+    };
+    if meta.step >= config.total_steps {
+        outcome.checkpoint = store.latest()?;
+        return Ok(outcome);
+    }
+    let mut stream = BatchStream::start(source, config.data, meta.epoch, meta.batch_in_epoch)?;
+    let started = Instant::now();
+    let mut images = 0u64;
+    let (mut window_sum, mut window_n) = (meta.pending_loss_sum, meta.pending_loss_steps);
+    while meta.step < config.total_steps {
+        let batch = stream.next_batch()?;
+        let (x, y) = batch_tensors(&batch.images, &batch.actions, device);
+        let loss = train_step(&net, &mut adam, &x, &y);
+        meta.step += 1;
+        meta.epoch = batch.epoch;
+        meta.batch_in_epoch = batch.index + 1;
+        images += batch.len() as u64;
+        if !loss.is_finite() {
+            return Err(TrainError::Diverged {
+                step: meta.step,
+                loss,
+            });
+        }
+        window_sum += loss;
+        window_n += 1;
+        let last = meta.step == config.total_steps;
+        let mut report = Progress {
+            step: meta.step,
+            total_steps: config.total_steps,
+            epoch: batch.epoch,
+            loss,
+            validation_loss: None,
+            checkpoint: None,
+            images_per_s: images as f64 / started.elapsed().as_secs_f64().max(1e-9),
+        };
+        if meta.step % config.validate_every == 0 || last {
+            let v = (!scanned.validation.is_empty())
+                .then(|| validation_loss(&net, &scanned.validation, config.data.batch_size));
+            let train = window_sum / window_n as f64;
+            meta.losses.push(LossPoint {
+                step: meta.step,
+                train,
+                validation: v,
+            });
+            meta.train_loss = Some(train);
+            meta.validation_loss = v;
+            report.validation_loss = v;
+            (window_sum, window_n) = (0.0, 0);
+            tracing::info!(step = meta.step, train, validation = ?v, "validation");
+        }
+        if meta.step % config.checkpoint_every == 0 || last {
+            (meta.pending_loss_sum, meta.pending_loss_steps) = (window_sum, window_n);
+            let ck = Checkpoint::capture(&net, Some(&adam), meta.clone())?;
+            store.save(&ck)?;
+            report.checkpoint = Some(meta.step);
+            outcome.checkpoint = Some(ck);
+        }
+        outcome.step = meta.step;
+        outcome.images_per_s = report.images_per_s;
+        if progress(&report) == Control::Stop && !last {
+            outcome.stopped = true;
+            break;
+        }
+    }
+    Ok(outcome)
+}

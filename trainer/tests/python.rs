@@ -1,0 +1,102 @@
+//! The Python module `trainer/python/pushgen_model.py` rebuilds the network from a checkpoint's
+//! metadata and gives the Rust model's outputs on the same input (needs `.venv`, from
+//! `scripts/setup-torch.sh`).
+
+use pushgen_trainer::arch::ArchConfig;
+use pushgen_trainer::bench::synthetic_records;
+use pushgen_trainer::checkpoint::{Checkpoint, CheckpointMeta, DatasetInfo, TrainSettings};
+use pushgen_trainer::data::{DataConfig, densify};
+use pushgen_trainer::{Normalisation, PushNet};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::path::PathBuf;
+use std::process::Command;
+use tch::Device;
+
+fn python() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
+    assert!(
+        p.exists(),
+        "{} is missing: run scripts/setup-torch.sh",
+        p.display()
+    );
+    p
+}
+
+fn meta() -> CheckpointMeta {
+    let training = TrainSettings {
+        adam: Default::default(),
+        data: DataConfig::default(),
+        total_steps: 0,
+        checkpoint_every: 1,
+        validate_every: 1,
+        init_seed: 11,
+    };
+    let dataset = DatasetInfo {
+        manifest_sha256: "0".repeat(64),
+        shards: 0,
+        train_records: 0,
+        validation_records: 0,
+        train_sequences: 0,
+        validation_sequences: 0,
+    };
+    CheckpointMeta::new(training, dataset)
+}
+
+#[test]
+fn python_rebuild_matches_the_rust_model() {
+    let arch = ArchConfig::default().build().unwrap();
+    let norm = Normalisation {
+        input_mean: [0.001, 0.004],
+        input_std: [0.02, 0.03],
+        output_mean: [-0.002, 0.012],
+        output_std: [0.011, 0.009],
+    };
+    let net = PushNet::new(&arch, norm, Device::Cpu, 11).unwrap();
+    let ck = Checkpoint::capture(&net, None, meta()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let json = ck.write_to_dir(dir.path()).unwrap();
+
+    let n = 6;
+    let batch = densify(&synthetic_records(n, 3), 0, 0);
+    let bytes: Vec<u8> = batch.images.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let images = dir.path().join("images.safetensors");
+    let view = TensorView::new(Dtype::F32, vec![n, 2, 100, 100], &bytes).unwrap();
+    std::fs::write(
+        &images,
+        safetensors::serialize([("images", view)], None).unwrap(),
+    )
+    .unwrap();
+    let out = dir.path().join("pushes.safetensors");
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/pushgen_model.py");
+    let status = Command::new(python())
+        .arg(&script)
+        .arg(&json)
+        .arg(&images)
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success(), "{} failed", script.display());
+    let out_bytes = std::fs::read(&out).unwrap();
+    let st = SafeTensors::deserialize(&out_bytes).unwrap();
+    let t = st.tensor("pushes").unwrap();
+    assert_eq!(t.shape(), [n, 2]);
+    let py: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let rust: Vec<f32> = net
+        .predict(&batch.images, n)
+        .unwrap()
+        .into_iter()
+        .flatten()
+        .collect();
+    for (a, b) in rust.iter().zip(&py) {
+        assert!(
+            (a - b).abs() <= 1e-6 + 1e-4 * b.abs(),
+            "rust {rust:?}\npython {py:?}"
+        );
+    }
+    // The outputs vary with the input, so matching is not an accident of a constant output.
+    assert!((rust[0] - rust[2]).abs() > 1e-6, "{rust:?}");
+}

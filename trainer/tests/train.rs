@@ -1,0 +1,244 @@
+//! Training on real expert rollouts: the loss goes down, a stopped run resumes from its last
+//! checkpoint to the same weights, a corrupted shard is refused by name, and a checkpoint
+//! saved and loaded gives identical outputs.
+
+mod common;
+
+use pushgen_trainer::checkpoint::{Checkpoint, MemoryCheckpointStore};
+use pushgen_trainer::data::{DataError, DirShardSource, ShardSource, read_verified};
+use pushgen_trainer::model::IMAGE_LEN;
+use pushgen_trainer::{CheckpointStore, Control, DirCheckpointStore, TrainError, train};
+use std::sync::Arc;
+use tch::Device;
+
+fn source(dir: &std::path::Path) -> Arc<dyn ShardSource> {
+    Arc::new(DirShardSource::open(dir).unwrap())
+}
+
+#[test]
+fn a_few_hundred_steps_drive_the_loss_down() {
+    let data = common::dataset();
+    let mut store = MemoryCheckpointStore::default();
+    let config = common::config(300, 100);
+    let out = train(&config, source(data), &mut store, Device::Cpu, &mut |_| {
+        Control::Continue
+    })
+    .unwrap();
+    assert_eq!(out.step, 300);
+    assert!(!out.stopped);
+    assert!(out.dataset.train_records > 200, "{:?}", out.dataset);
+    assert!(out.dataset.validation_sequences > 0, "{:?}", out.dataset);
+    let ck = out.checkpoint.unwrap();
+    let losses = &ck.meta.losses;
+    assert_eq!(losses.len(), 12);
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    // The first point averages steps 1-25; an untrained network's loss is about 1 (the
+    // targets are normalised), a network that learnt nothing stays there.
+    let (v0, v1) = (first.validation.unwrap(), last.validation.unwrap());
+    assert!(
+        last.train < 0.7 * first.train && v1 < 0.9 * v0,
+        "train loss {} -> {}, validation loss {v0} -> {v1}: {losses:?}",
+        first.train,
+        last.train
+    );
+    // Checkpoints at 100, 200, 300.
+    let steps: Vec<u64> = store.saved.iter().map(|c| c.meta.step).collect();
+    assert_eq!(steps, [100, 200, 300]);
+    // The metadata is complete.
+    assert_eq!(ck.meta.dataset.manifest_sha256.len(), 64);
+    assert_eq!(ck.meta.architecture, common::small_arch());
+    assert!(ck.meta.normalisation.input_std[0] > 0.0);
+    assert_eq!(ck.meta.training.total_steps, 300);
+}
+
+#[test]
+fn a_stopped_run_resumes_from_its_last_checkpoint_to_the_same_weights() {
+    let data = common::dataset();
+    let config = common::config(40, 10);
+    // Uninterrupted reference.
+    let mut reference = MemoryCheckpointStore::default();
+    let full = train(
+        &config,
+        source(data),
+        &mut reference,
+        Device::Cpu,
+        &mut |_| Control::Continue,
+    )
+    .unwrap();
+    // Stopped ("killed") at step 25, after the checkpoint at step 20.
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = DirCheckpointStore::new(dir.path());
+    let first = train(&config, source(data), &mut store, Device::Cpu, &mut |p| {
+        if p.step == 25 {
+            Control::Stop
+        } else {
+            Control::Continue
+        }
+    })
+    .unwrap();
+    assert!(first.stopped);
+    assert_eq!(first.step, 25);
+    assert_eq!(store.steps(), [10, 20]);
+    // A new store object on the same directory, as a restarted process would have.
+    let mut store = DirCheckpointStore::new(dir.path());
+    let mut seen = Vec::new();
+    let second = train(&config, source(data), &mut store, Device::Cpu, &mut |p| {
+        seen.push(p.step);
+        Control::Continue
+    })
+    .unwrap();
+    assert_eq!(second.resumed_from, Some(20));
+    assert_eq!(seen.first(), Some(&21));
+    assert_eq!(second.step, 40);
+    let (a, b) = (full.checkpoint.unwrap(), second.checkpoint.unwrap());
+    // Weights and Adam's moments are bit-identical to the uninterrupted run's.
+    assert_eq!(a.meta.weights_sha256, b.meta.weights_sha256);
+    assert_eq!(a.weights, b.weights);
+    assert_eq!(a.meta.losses, b.meta.losses);
+    // A run that is already complete returns its checkpoint without training.
+    let again = train(&config, source(data), &mut store, Device::Cpu, &mut |_| {
+        panic!("no step should run")
+    })
+    .unwrap();
+    assert_eq!(again.step, 40);
+    assert_eq!(again.checkpoint.unwrap().meta.step, 40);
+}
+
+#[test]
+fn resuming_with_another_configuration_is_refused() {
+    let data = common::dataset();
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = DirCheckpointStore::new(dir.path());
+    train(
+        &common::config(10, 10),
+        source(data),
+        &mut store,
+        Device::Cpu,
+        &mut |_| Control::Continue,
+    )
+    .unwrap();
+    let mut other = common::config(20, 10);
+    other.adam.lr = 1e-4;
+    let e = train(&other, source(data), &mut store, Device::Cpu, &mut |_| {
+        Control::Continue
+    })
+    .unwrap_err();
+    assert!(
+        matches!(e, TrainError::Incompatible { step: 10, .. }),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_corrupted_shard_is_refused_with_its_name() {
+    let copy = common::copy_dataset(common::dataset());
+    let src = DirShardSource::open(copy.path()).unwrap();
+    let victim = src.shards()[2].clone();
+    let path = copy.path().join(&victim.key);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&path, &bytes).unwrap();
+    let e = read_verified(&src, &victim).unwrap_err();
+    assert!(
+        matches!(e, DataError::Checksum { what: "sha256", .. }),
+        "{e}"
+    );
+    let mut store = MemoryCheckpointStore::default();
+    let e = train(
+        &common::config(10, 10),
+        Arc::new(src),
+        &mut store,
+        Device::Cpu,
+        &mut |_| Control::Continue,
+    )
+    .unwrap_err();
+    let msg = e.to_string();
+    assert!(msg.contains(&victim.key), "{msg}");
+    assert!(msg.contains("corrupt"), "{msg}");
+    assert!(store.saved.is_empty());
+    // A truncated shard: the size check names it too.
+    std::fs::write(&path, &bytes[..100]).unwrap();
+    let src = DirShardSource::open(copy.path()).unwrap();
+    let e = read_verified(&src, &victim).unwrap_err();
+    assert!(matches!(e, DataError::Checksum { what: "size", .. }), "{e}");
+    assert!(e.to_string().contains(&victim.key));
+}
+
+#[test]
+fn checkpoint_save_then_load_gives_identical_outputs() {
+    let data = common::dataset();
+    let mut store = MemoryCheckpointStore::default();
+    let out = train(
+        &common::config(20, 20),
+        source(data),
+        &mut store,
+        Device::Cpu,
+        &mut |_| Control::Continue,
+    )
+    .unwrap();
+    let ck = out.checkpoint.unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let json = ck.write_to_dir(dir.path()).unwrap();
+    assert!(json.ends_with("step-00000020.json"));
+    assert!(dir.path().join("step-00000020.safetensors").exists());
+    let back = Checkpoint::read(&json).unwrap();
+    assert_eq!(back, ck);
+    let shard = read_verified(&*source(data), &source(data).shards()[0]).unwrap();
+    let images = &shard.observations[..8 * IMAGE_LEN];
+    let a = ck.model(Device::Cpu).unwrap().predict(images, 8).unwrap();
+    let b = back.model(Device::Cpu).unwrap().predict(images, 8).unwrap();
+    assert_eq!(a, b);
+    assert!(
+        a.iter().any(|p| p[0] != a[0][0] || p[1] != a[0][1]),
+        "{a:?}"
+    );
+    // The weights must match the metadata's sha256.
+    let mut bad = back.weights.clone();
+    bad[100] ^= 1;
+    let e = Checkpoint::from_parts(&back.meta_json(), bad, "test").unwrap_err();
+    assert!(e.to_string().contains("sha256"), "{e}");
+    // The store's latest is this checkpoint.
+    let store = DirCheckpointStore::new(dir.path());
+    assert_eq!(store.latest().unwrap().unwrap().meta.step, 20);
+}
+
+#[test]
+fn the_learned_policy_runs_in_the_closed_loop_harness() {
+    use pushgen_sim::evaluation::EvalProtocol;
+    use pushgen_sim::{CuboidSize, Policy};
+    use pushgen_trainer::jobs::{run_learned_eval_job, summary_json};
+    let data = common::dataset();
+    let mut store = MemoryCheckpointStore::default();
+    let ck = train(
+        &common::config(50, 50),
+        source(data),
+        &mut store,
+        Device::Cpu,
+        &mut |_| Control::Continue,
+    )
+    .unwrap()
+    .checkpoint
+    .unwrap();
+    let policy = pushgen_trainer::LearnedPolicy::from_checkpoint(&ck).unwrap();
+    assert!(policy.needs_observation());
+    assert_eq!(policy.name(), "learned");
+    let protocol = EvalProtocol {
+        trials: 3,
+        push_budget: 8,
+        ..EvalProtocol::default()
+    };
+    let size = CuboidSize::from_cm(6.0, 14.0).unwrap();
+    let s = run_learned_eval_job(&ck, size, &protocol).unwrap();
+    assert_eq!(s.policy, "learned");
+    assert_eq!(s.trials, 3);
+    assert_eq!(s.size_cm, (6.0, 14.0));
+    for r in &s.results {
+        assert!(r.pushes >= 1, "{r:?}");
+        assert!(r.travel_m > 0.0, "{r:?}");
+        assert_eq!(r.error, None);
+    }
+    let j = summary_json(&s);
+    assert_eq!(j["policy"], "learned");
+    assert_eq!(j["trials"], 3);
+}

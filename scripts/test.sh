@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # The project's test command (README, `.ci/run`): formatting, lints, then every test.
-# Installs nothing yet: the pushing world needs only cargo. Exits non-zero on any failure.
+# Installs PyTorch for the trainer into .venv when it is missing (scripts/setup-torch.sh);
+# everything else needs only cargo. Exits non-zero on any failure.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+echo "== setup-torch (libtorch for pushgen-trainer)"
+bash scripts/setup-torch.sh
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -1,15 +1,14 @@
 #!/usr/bin/env bash
-# The README's main job, until the service exists: build the tools, picture a seeded scene,
-# build the MDP expert for one training size and evaluate it against the baseline (Table I
-# rows), then measure the simulator. Everything lands under ./pushgen-data.
+# The README's main job: installs libtorch for the trainer when it is missing (PyPI
+# torch==2.15.0 into the project-local .venv), builds the release binaries, and runs the
+# `quick` campaign (PUSHGEN_PRESET to pick another) end to end on the embedded default: a
+# coordinator with a SQLite job store, 2 workers and 1 trainer as local processes, artifacts
+# under ./pushgen-data/artifacts. It ends by printing Table I; the report (Markdown, JSON,
+# PNG plots) and every shard and checkpoint stay under pushgen-data.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-size=${PUSHGEN_SIZE:-6x14}
-cargo build --release --locked -p pushgen-cli
-pg=./target/release/pushgen
-$pg render --size "$size" --seed 7 --pushes 11 --out pushgen-data/render
-$pg push --size "$size" --ori 0 --fingertip 0.049,-0.0405 --dir 0,1 --dist 0.03
-$pg expert build --size "$size" --out "pushgen-data/expert-$size"
-$pg eval --policy baseline --size "$size" --trials 50 --seed 1
-$pg eval --policy expert --size "$size" --trials 50 --seed 1 --expert "pushgen-data/expert-$size"
-$pg bench sim --json
+preset=${PUSHGEN_PRESET:-quick}
+scripts/setup-torch.sh
+cargo build --release --locked -p pushgen-cli -p pushgen-coordinator -p pushgen-worker -p pushgen-trainer
+exec ./target/release/pushgen run --preset "$preset" --workers 2 --trainers 1 \
+    --worker-threads 1 --trainer-threads 1 --data "${PUSHGEN_DATA:-pushgen-data}"

@@ -10,9 +10,7 @@ cd "$(dirname "$0")/.."
 
 echo "== setup: .venv (numpy, safetensors, moto, torch)"
 scripts/setup-python.sh
-if [[ -f scripts/setup-torch.sh ]]; then
-    scripts/setup-torch.sh
-fi
+scripts/setup-torch.sh
 
 echo "== PostgreSQL 15 and moto (S3) on loopback"
 # shellcheck source=scripts/postgres-test.sh
@@ -26,7 +24,8 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --workspace --all-targets --locked -- -D warnings
-echo "== cargo test (builds every binary too: each crate with one has integration tests, and
-#    the whole-system tests in tests/ start them)"
+# Builds every binary too (each crate with one has integration tests), before any test runs:
+# the whole-system tests in tests/ start them.
+echo "== cargo test"
 cargo test --workspace --locked
 echo "== all tests passed"

@@ -332,3 +332,64 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
     assert_eq!(shard_digests(&m), shard_digests(&undisturbed));
     assert_eq!(m.dataset_counts(), undisturbed.dataset_counts());
 }
+
+/// The smoke campaign with training: a trainer process leases `train`, publishes checkpoints
+/// as it goes (the artifact list shows them before the campaign ends), and the report has the
+/// learned policy's rows next to the baseline's and the expert's.
+#[test]
+fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let data_s = data.to_str().unwrap().to_string();
+    let _up = Proc::start(
+        "up",
+        &bin("pushgen"),
+        &[
+            "up",
+            "--data",
+            &data_s,
+            "--workers",
+            "1",
+            "--trainers",
+            "1",
+            "--worker-threads",
+            "1",
+            "--trainer-threads",
+            "1",
+        ],
+        &dir.path().join("up.log"),
+    );
+    wait_for("endpoint.json", Duration::from_secs(60), || {
+        data.join("endpoint.json").exists().then_some(())
+    });
+    let d = ["--data", data_s.as_str()];
+    let id = submit_and_watch(&d, &["--preset", "smoke"]);
+    let spec = CampaignSpec::smoke();
+    let train = spec.train.unwrap();
+    let m = verified_manifest(&data.join("artifacts"), &id);
+    // A checkpoint every `checkpoint_every` steps, weights and metadata each.
+    let steps: Vec<String> = m
+        .of_kind(ArtifactKind::CheckpointMeta)
+        .map(|e| e.key.rsplit('/').next().unwrap().to_string())
+        .collect();
+    let expected: Vec<String> = (1..=train.steps / train.checkpoint_every)
+        .map(|k| format!("step-{:08}.json", k * train.checkpoint_every))
+        .collect();
+    assert_eq!(steps, expected);
+    assert_eq!(m.of_kind(ArtifactKind::Checkpoint).count(), expected.len());
+    let report = json_of(&pushgen(&["report", &id, "--json", "--data", &data_s]));
+    let learned: Vec<_> = report["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["policy"] == "learned" && !r["size_cm"].is_null())
+        .collect();
+    assert_eq!(
+        learned.len(),
+        spec.training_sizes.len() + spec.novel_sizes.len(),
+        "{report:#}"
+    );
+    for r in learned {
+        assert_eq!(r["trials"], spec.eval.trials_per_size);
+    }
+}

@@ -43,6 +43,9 @@ pub struct UpArgs {
     /// Threads per worker (default: all cores; workers share them).
     #[arg(long, env = "PUSHGEN_WORKER_THREADS")]
     pub worker_threads: Option<usize>,
+    /// libtorch threads per trainer (default: all cores).
+    #[arg(long, env = "PUSHGEN_TRAINER_THREADS")]
+    pub trainer_threads: Option<usize>,
     /// Lease time to live handed to the coordinator, seconds.
     #[arg(long, env = "PUSHGEN_LEASE_TTL_S", default_value_t = 30.0)]
     pub lease_ttl_s: f64,
@@ -188,7 +191,7 @@ impl Service {
             service.children.push((format!("worker-{i}"), child));
         }
         for i in 0..a.trainers {
-            let args = vec![
+            let mut args = vec![
                 "serve".to_string(),
                 "--endpoint".into(),
                 service.endpoint.grpc.clone(),
@@ -197,6 +200,9 @@ impl Service {
                 "--name".into(),
                 format!("trainer-{i}"),
             ];
+            if let Some(t) = a.trainer_threads {
+                args.extend(["--threads".into(), t.to_string()]);
+            }
             let child = spawn_logged(
                 &format!("trainer-{i}"),
                 &binary("pushgen-trainer"),

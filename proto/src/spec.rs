@@ -422,10 +422,10 @@ impl CampaignSpec {
                 push_budget: 30,
             },
             train: Some(TrainSpec {
-                steps: 200,
+                steps: 100,
                 batch_size: 32,
                 learning_rate: 1e-3,
-                checkpoint_every: 100,
+                checkpoint_every: 50,
                 validation_fraction: 0.1,
                 threads: 0,
             }),
@@ -450,11 +450,13 @@ impl CampaignSpec {
                 trials_per_size: 20,
                 push_budget: 50,
             },
+            // ~38k images: about 5 minutes at the ~130 images/s one trainer thread gives here
+            // (BENCHMARKS.md), so the whole campaign fits in 10 minutes on 2 cores.
             train: Some(TrainSpec {
-                steps: 2_000,
+                steps: 600,
                 batch_size: 64,
                 learning_rate: 1e-3,
-                checkpoint_every: 500,
+                checkpoint_every: 200,
                 validation_fraction: 0.1,
                 threads: 0,
             }),

@@ -1,0 +1,345 @@
+//! The trainer as a service process: `pushgen-trainer serve` runs the worker crate's agent
+//! loop with a [`TrainerExecutor`], which runs the campaign's `train` job (shards read from
+//! the artifact store, checkpoints written there and registered with the coordinator as they
+//! are taken, resuming from the last one a previous lease published) and its
+//! `evaluate(learned, size)` jobs (the same closed-loop harness and trials as the baseline's
+//! and the expert's).
+
+use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointStore};
+use crate::data::{DataError, ShardInfo, ShardSource};
+use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
+use crate::train::Control;
+use pushgen_artifacts::keys::{checkpoint_meta_key, checkpoint_weights_key};
+use pushgen_artifacts::{ArtifactKind, ArtifactRef, ArtifactStore, EvalRecord};
+use pushgen_proto::{JobParams, derive_seed, v1};
+use pushgen_worker::jobs::split_of;
+use pushgen_worker::seeds::evaluation_protocol;
+use pushgen_worker::{JobContext, JobError, JobExecutor, JobOutcome};
+use serde_json::json;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use tch::Device;
+use tokio::runtime::Handle;
+
+/// Runs `train` and `evaluate(learned)` jobs.
+#[derive(Debug, Clone)]
+pub struct TrainerExecutor {
+    /// Where training runs (`Device::cuda_if_available()` by default).
+    pub device: Device,
+}
+
+/// The job kinds and evaluation policies a [`TrainerExecutor`] runs.
+pub fn trainer_job_kinds() -> (Vec<v1::JobKind>, Vec<v1::EvalPolicy>) {
+    (
+        vec![v1::JobKind::Train, v1::JobKind::Evaluate],
+        vec![v1::EvalPolicy::Learned],
+    )
+}
+
+impl JobExecutor for TrainerExecutor {
+    async fn run(&self, ctx: JobContext) -> Result<JobOutcome, JobError> {
+        match ctx.params {
+            JobParams::Train => train_job(&ctx, self.device).await,
+            JobParams::Evaluate {
+                policy: v1::EvalPolicy::Learned,
+                size,
+                split,
+            } => learned_eval_job(&ctx, size, split).await,
+            other => Err(JobError::permanent(format!(
+                "a pushgen-trainer does not run {} jobs (a pushgen-worker does)",
+                other.stage()
+            ))),
+        }
+    }
+}
+
+/// The train job's settings from the campaign spec; the seed derives from the campaign seed
+/// and the job's key stem (`checkpoints`).
+pub fn train_job_spec(spec: &pushgen_proto::CampaignSpec) -> Result<TrainJobSpec, JobError> {
+    let t = spec
+        .train
+        .ok_or_else(|| JobError::permanent("the campaign spec has no [train] section"))?;
+    Ok(TrainJobSpec {
+        steps: t.steps,
+        batch_size: t.batch_size as usize,
+        learning_rate: t.learning_rate,
+        checkpoint_every: t.checkpoint_every,
+        validation_fraction: t.validation_fraction,
+        seed: derive_seed(spec.seed, &JobParams::Train.key_stem()),
+        ..TrainJobSpec::default()
+    })
+}
+
+/// Shards of the job's inputs, read from the artifact store (the data loader verifies sizes
+/// and checksums).
+struct StoreShards {
+    store: ArtifactStore,
+    handle: Handle,
+    shards: Vec<ShardInfo>,
+}
+
+impl ShardSource for StoreShards {
+    fn shards(&self) -> Vec<ShardInfo> {
+        self.shards.clone()
+    }
+    fn read(&self, shard: &ShardInfo) -> Result<Vec<u8>, DataError> {
+        self.handle
+            .block_on(self.store.get_unverified(&shard.key))
+            .map(|b| b.to_vec())
+            .map_err(|e| DataError::Read {
+                key: shard.key.clone(),
+                reason: e.to_string(),
+            })
+    }
+}
+
+/// Checkpoints in the artifact store, each registered with the coordinator when saved; the
+/// latest is the highest step among those published under this job's leases.
+struct StoreCheckpoints {
+    ctx: JobContext,
+    handle: Handle,
+    published: Vec<ArtifactRef>,
+    written: Vec<ArtifactRef>,
+}
+
+fn store_error(what: &str, e: impl std::fmt::Display) -> CheckpointError {
+    CheckpointError::Metadata {
+        path: what.to_string(),
+        reason: e.to_string(),
+    }
+}
+
+impl StoreCheckpoints {
+    fn pair(&self, step: u64) -> Option<(ArtifactRef, ArtifactRef)> {
+        let (wk, mk) = (
+            checkpoint_weights_key(self.ctx.campaign_id(), step),
+            checkpoint_meta_key(self.ctx.campaign_id(), step),
+        );
+        let find = |k: &str| {
+            self.published
+                .iter()
+                .chain(&self.written)
+                .find(|r| r.key == k)
+                .cloned()
+        };
+        Some((find(&wk)?, find(&mk)?))
+    }
+}
+
+/// The step in a checkpoint key (`.../checkpoints/step-00000500.json`).
+fn step_of(key: &str) -> Option<u64> {
+    key.rsplit('/')
+        .next()?
+        .strip_prefix("step-")?
+        .split('.')
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// Reads the checkpoint `(weights, meta)` back, verified.
+fn read_checkpoint(
+    handle: &Handle,
+    store: &ArtifactStore,
+    weights: &ArtifactRef,
+    meta: &ArtifactRef,
+) -> Result<Checkpoint, CheckpointError> {
+    let w = handle
+        .block_on(store.get_verified(weights))
+        .map_err(|e| store_error(&weights.key, e))?;
+    let m = handle
+        .block_on(store.get_verified(meta))
+        .map_err(|e| store_error(&meta.key, e))?;
+    Checkpoint::from_parts(&m, w.to_vec(), &meta.key)
+}
+
+impl CheckpointStore for StoreCheckpoints {
+    fn latest(&self) -> Result<Option<Checkpoint>, CheckpointError> {
+        let mut steps: Vec<u64> = self
+            .published
+            .iter()
+            .chain(&self.written)
+            .filter(|r| r.kind == ArtifactKind::CheckpointMeta)
+            .filter_map(|r| step_of(&r.key))
+            .collect();
+        steps.sort_unstable();
+        for step in steps.into_iter().rev() {
+            if let Some((w, m)) = self.pair(step) {
+                return read_checkpoint(&self.handle, &self.ctx.store, &w, &m).map(Some);
+            }
+        }
+        Ok(None)
+    }
+
+    fn save(&mut self, c: &Checkpoint) -> Result<(), CheckpointError> {
+        let step = c.meta.step;
+        let cid = self.ctx.campaign_id().to_string();
+        let store = self.ctx.store.clone();
+        let (weights, meta) = self
+            .handle
+            .block_on(async {
+                let w = store
+                    .put(
+                        &checkpoint_weights_key(&cid, step),
+                        c.weights.clone(),
+                        ArtifactKind::Checkpoint,
+                        step,
+                    )
+                    .await?;
+                let m = store
+                    .put(
+                        &checkpoint_meta_key(&cid, step),
+                        c.meta_json(),
+                        ArtifactKind::CheckpointMeta,
+                        step,
+                    )
+                    .await?;
+                Ok::<_, pushgen_artifacts::Error>((w, m))
+            })
+            .map_err(|e| store_error("checkpoint", e))?;
+        for r in [&weights, &meta] {
+            self.handle
+                .block_on(self.ctx.publish(r))
+                .map_err(|e| store_error(&r.key, e))?;
+        }
+        self.written.extend([weights, meta]);
+        Ok(())
+    }
+}
+
+async fn train_job(ctx: &JobContext, device: Device) -> Result<JobOutcome, JobError> {
+    let spec = train_job_spec(&ctx.spec)?;
+    if let Some(t) = ctx.spec.train
+        && t.threads > 0
+    {
+        tch::set_num_threads(t.threads as i32);
+    }
+    let shards: Vec<ShardInfo> = ctx
+        .inputs(ArtifactKind::Shard)?
+        .into_iter()
+        .map(|r| ShardInfo {
+            key: r.key,
+            size_bytes: r.size_bytes,
+            sha256: r.sha256,
+            records: r.records,
+        })
+        .collect();
+    if shards.is_empty() {
+        return Err(JobError::permanent("the train job got no shards"));
+    }
+    let handle = Handle::current();
+    let source = Arc::new(StoreShards {
+        store: ctx.store.clone(),
+        handle: handle.clone(),
+        shards,
+    });
+    let mut checkpoints = StoreCheckpoints {
+        ctx: ctx.clone(),
+        handle,
+        published: ctx.published()?,
+        written: Vec::new(),
+    };
+    let report = ctx.progress_reporter();
+    let lost = ctx.lost_flag();
+    let outcome = tokio::task::spawn_blocking(move || {
+        let r = run_train_job(&spec, source, &mut checkpoints, device, &mut |p| {
+            report(p.step as f64 / p.total_steps.max(1) as f64, p.step);
+            if lost.load(Ordering::Relaxed) {
+                Control::Stop
+            } else {
+                Control::Continue
+            }
+        });
+        (r, checkpoints)
+    })
+    .await
+    .map_err(|e| JobError::permanent(format!("training panicked: {e}")))?;
+    let (result, checkpoints) = outcome;
+    let outcome = result.map_err(|e| JobError::Retryable(anyhow::Error::new(e)))?;
+    if outcome.stopped {
+        return Err(JobError::LeaseLost);
+    }
+    let last = outcome
+        .checkpoint
+        .as_ref()
+        .ok_or_else(|| JobError::permanent("training ended without a checkpoint"))?;
+    let (w, m) = checkpoints.pair(last.meta.step).ok_or_else(|| {
+        JobError::permanent("the final checkpoint was not written to the artifact store")
+    })?;
+    Ok(JobOutcome {
+        outputs: vec![w, m],
+        summary_json: json!({
+            "step": outcome.step,
+            "resumed_from": outcome.resumed_from,
+            "images_per_s": outcome.images_per_s,
+            "losses": last.meta.losses,
+        })
+        .to_string(),
+    })
+}
+
+async fn learned_eval_job(
+    ctx: &JobContext,
+    size: pushgen_sim::CuboidSize,
+    split: v1::SizeSplit,
+) -> Result<JobOutcome, JobError> {
+    let split = split_of(split)?;
+    let metas = ctx.inputs(ArtifactKind::CheckpointMeta)?;
+    let weights = ctx.inputs(ArtifactKind::Checkpoint)?;
+    let meta = metas
+        .iter()
+        .max_by_key(|r| step_of(&r.key))
+        .ok_or_else(|| JobError::permanent("evaluate(learned) got no checkpoint"))?
+        .clone();
+    let step = step_of(&meta.key);
+    let w = weights
+        .iter()
+        .find(|r| step_of(&r.key) == step)
+        .ok_or_else(|| JobError::permanent(format!("no weights for {}", meta.key)))?
+        .clone();
+    let store = ctx.store.clone();
+    let protocol = evaluation_protocol(&ctx.spec, size);
+    let handle = Handle::current();
+    let summary = tokio::task::spawn_blocking(move || {
+        let c = read_checkpoint(&handle, &store, &w, &meta)
+            .map_err(|e| JobError::Retryable(anyhow::Error::new(e)))?;
+        run_learned_eval_job(&c, size, &protocol)
+            .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))
+    })
+    .await
+    .map_err(|e| JobError::permanent(format!("evaluation panicked: {e}")))??;
+    let record = EvalRecord::new(split, summary);
+    let out = record.write(&ctx.store, ctx.campaign_id()).await?;
+    Ok(JobOutcome {
+        outputs: vec![out],
+        summary_json: String::from_utf8(record.to_json_bytes())
+            .map_err(|e| JobError::permanent(format!("eval JSON: {e}")))?,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checkpoint_keys_give_their_step() {
+        assert_eq!(
+            step_of("campaigns/c/checkpoints/step-00000500.json"),
+            Some(500)
+        );
+        assert_eq!(
+            step_of("campaigns/c/checkpoints/step-00001000.safetensors"),
+            Some(1000)
+        );
+        assert_eq!(step_of("campaigns/c/report/table1.json"), None);
+    }
+
+    #[test]
+    fn the_train_settings_come_from_the_spec() {
+        let spec = pushgen_proto::CampaignSpec::smoke();
+        let t = train_job_spec(&spec).unwrap();
+        assert_eq!(t.steps, spec.train.unwrap().steps);
+        assert_eq!(t.seed, derive_seed(spec.seed, "checkpoints"));
+        assert!(train_job_spec(&spec.with_no_train()).is_err());
+    }
+}

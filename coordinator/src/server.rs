@@ -28,7 +28,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
 use tokio::sync::{Notify, mpsc, oneshot, watch};
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::Interceptor;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Response, Status};
@@ -292,8 +292,14 @@ where
         let _ = rx.wait_for(|s| *s).await;
     };
 
-    tokio::spawn(lease_batcher(core.clone(), lease_rx));
-    tokio::spawn(complete_batcher(core.clone(), complete_rx));
+    // SQLite has one writer: one batcher per queue. PostgreSQL commits concurrent
+    // transactions in parallel (and flushes their WAL together): a few batchers per queue.
+    let lease_rx = Arc::new(tokio::sync::Mutex::new(lease_rx));
+    let complete_rx = Arc::new(tokio::sync::Mutex::new(complete_rx));
+    for _ in 0..config.store.parallel_batches().max(1) {
+        tokio::spawn(lease_batcher(core.clone(), lease_rx.clone()));
+        tokio::spawn(complete_batcher(core.clone(), complete_rx.clone()));
+    }
     let reaper = tokio::spawn(reaper(core.clone(), stop_rx.clone()));
 
     let metrics_task = match metrics {
@@ -341,7 +347,12 @@ where
         .add_service(tonic::service::interceptor::InterceptedService::new(
             workers, auth,
         ))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), stopped(stop_rx.clone()))
+        .serve_with_incoming_shutdown(
+            // TCP_NODELAY on every accepted connection: without it, Nagle's algorithm and
+            // delayed ACKs hold small responses back for ~40 ms.
+            tonic::transport::server::TcpIncoming::from(grpc).with_nodelay(Some(true)),
+            stopped(stop_rx.clone()),
+        )
         .await;
     reaper.abort();
     if let Some(m) = metrics_task {
@@ -355,17 +366,30 @@ where
 }
 
 /// Waits for one call, then takes whatever else is already queued, up to [`MAX_BATCH`].
-async fn next_batch<T>(rx: &mut mpsc::Receiver<T>) -> Option<Vec<T>> {
+async fn next_batch<T>(rx: &tokio::sync::Mutex<mpsc::Receiver<T>>) -> Option<Vec<T>> {
+    let mut rx = rx.lock().await;
     let first = rx.recv().await?;
     let mut calls = vec![first];
-    while calls.len() < MAX_BATCH {
-        match rx.try_recv() {
-            Ok(c) => calls.push(c),
-            Err(_) => break,
+    // Let the handlers that are already runnable enqueue their calls too (group commit):
+    // yielding costs nothing when nothing else is runnable, and under load it turns many
+    // one-call transactions into a few large ones.
+    let mut quiet = 0;
+    while calls.len() < MAX_BATCH && quiet < LINGER_YIELDS {
+        let before = calls.len();
+        while calls.len() < MAX_BATCH {
+            match rx.try_recv() {
+                Ok(c) => calls.push(c),
+                Err(_) => break,
+            }
         }
+        quiet = if calls.len() == before { quiet + 1 } else { 0 };
+        tokio::task::yield_now().await;
     }
     Some(calls)
 }
+
+/// Consecutive yields without a new call after which a batch is closed.
+const LINGER_YIELDS: u32 = 3;
 
 /// Sends one error to every caller of a failed batch.
 fn fail_batch<T, R>(calls: Vec<(T, oneshot::Sender<Result<R, Status>>)>, e: StoreError) {
@@ -375,8 +399,10 @@ fn fail_batch<T, R>(calls: Vec<(T, oneshot::Sender<Result<R, Status>>)>, e: Stor
     }
 }
 
-async fn lease_batcher(core: Arc<Core>, mut rx: mpsc::Receiver<(LeaseRequest, LeaseReply)>) {
-    while let Some(calls) = next_batch(&mut rx).await {
+type Queue<T> = Arc<tokio::sync::Mutex<mpsc::Receiver<T>>>;
+
+async fn lease_batcher(core: Arc<Core>, rx: Queue<(LeaseRequest, LeaseReply)>) {
+    while let Some(calls) = next_batch(&rx).await {
         core.metrics.observe_batch("lease", calls.len());
         let reqs: Vec<LeaseRequest> = calls.iter().map(|(r, _)| r.clone()).collect();
         match core.store.lease(&reqs, now_ms()).await {
@@ -398,20 +424,22 @@ async fn lease_batcher(core: Arc<Core>, mut rx: mpsc::Receiver<(LeaseRequest, Le
     }
 }
 
-async fn complete_batcher(core: Arc<Core>, mut rx: mpsc::Receiver<(Completion, CompleteReply)>) {
-    while let Some(calls) = next_batch(&mut rx).await {
+async fn complete_batcher(core: Arc<Core>, rx: Queue<(Completion, CompleteReply)>) {
+    while let Some(calls) = next_batch(&rx).await {
         core.metrics.observe_batch("complete", calls.len());
         let batch: Vec<Completion> = calls.iter().map(|(c, _)| c.clone()).collect();
         match core.store.complete(&batch, now_ms()).await {
             Ok(results) => {
                 let mut unblocked = false;
+                let mut finished: Vec<String> = Vec::new();
                 for ((c, reply), r) in calls.into_iter().zip(results) {
                     let r = match r {
                         Ok(done) => {
                             unblocked |= done.unblocked > 0;
                             core.metrics.job_completed(&done, &c.outputs);
-                            if done.campaign_succeeded {
+                            if done.campaign_succeeded && !finished.contains(&done.campaign_id) {
                                 tracing::info!(campaign = %done.campaign_id, "campaign succeeded");
+                                finished.push(done.campaign_id.clone());
                             }
                             Ok(done)
                         }

@@ -42,7 +42,9 @@ CREATE TABLE jobs (
 CREATE INDEX jobs_ready ON jobs (class, id) WHERE state = 'ready';
 -- The reaper's index: only leased rows.
 CREATE INDEX jobs_leased ON jobs (lease_expires_ms) WHERE state = 'leased';
-CREATE INDEX jobs_campaign ON jobs (campaign_id, state);
+-- Not (campaign_id, state): every state change would move an entry of it (measured: 3x
+-- slower lease + complete on SQLite). A campaign's jobs are few enough to filter.
+CREATE INDEX jobs_campaign ON jobs (campaign_id);
 
 CREATE TABLE job_deps (
     dep_id  INTEGER NOT NULL,               -- the job depended on

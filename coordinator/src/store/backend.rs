@@ -20,14 +20,28 @@ pub(crate) use job_cols;
 
 /// Expands the `JobStore` implementation for one backend.
 ///
-/// - `$store`: the store type, with fields `write: Pool<$db>` and `read: Pool<$db>`;
+/// - `$store`: the store type, with fields `write: Pool<$db>`, `read: Pool<$db>` and
+///   `running: Arc<Mutex<HashSet<String>>>` (campaigns known to be past `queued`) and
+///   `parallel: usize` (write transactions to run at once);
 /// - `$db`: the sqlx database;
 /// - `$q`: `fn(&'static str) -> &'static str`, the placeholder rewrite;
-/// - `$claim`: the claim statement (`?1` expiry, `?2` worker, `?3` now, `?4` class, `?5` limit);
+/// - `$claim`: the claim statement (`?1` expiry, `?2` a JSON array of the worker of each row to
+///   come, in id order, `?3` now, `?4` class, `?5` limit);
+/// - `$complete_many`: completes every job of a JSON array `?2` of `{jid, tok, summ}` at
+///   `?1`, returning `id, campaign_id, class, started_ms, n_dependants` of those it completed;
 /// - `$for_update`: the row-lock suffix of a `SELECT` (`""` for SQLite);
 /// - `$skip_locked`: the suffix of the reaper's `SELECT` (`""` for SQLite).
 macro_rules! impl_job_store {
-    ($store:ty, $db:ty, $name:literal, $q:path, $claim:expr, $for_update:literal, $skip_locked:literal) => {
+    (
+        $store:ty,
+        $db:ty,
+        $name:literal,
+        $q:path,
+        $claim:expr,
+        $complete_many:expr,
+        $for_update:literal,
+        $skip_locked:literal
+    ) => {
         use $crate::store::backend::job_cols;
         use $crate::store::*;
         use pushgen_proto::v1;
@@ -196,6 +210,26 @@ macro_rules! impl_job_store {
             Ok(failed)
         }
 
+        /// Counts down the dependants of a completed job; returns how many became ready.
+        async fn unblock(conn: &mut Conn, job_id: i64) -> StoreResult<u32> {
+            let rows = sqlx::query($q(
+                "UPDATE jobs SET deps_left = deps_left - 1, state = CASE \
+                 WHEN deps_left = 1 THEN 'ready' ELSE state END \
+                 WHERE state = 'blocked' AND id IN \
+                 (SELECT job_id FROM job_deps WHERE dep_id = ?1) RETURNING state",
+            ))
+            .bind(job_id)
+            .fetch_all(&mut *conn)
+            .await?;
+            let mut n = 0;
+            for row in rows {
+                if row.try_get::<String, _>("state")? == "ready" {
+                    n += 1;
+                }
+            }
+            Ok(n)
+        }
+
         /// One completion on `conn`; `Ok(Err(_))` is a refusal (fenced, conflict).
         async fn complete_one(
             conn: &mut Conn,
@@ -232,23 +266,11 @@ macro_rules! impl_job_store {
                     Err(e) => return Err(e),
                 }
             }
-            let mut unblocked = 0u32;
-            if n_dependants > 0 {
-                let rows = sqlx::query($q(
-                    "UPDATE jobs SET deps_left = deps_left - 1, state = CASE \
-                     WHEN deps_left = 1 THEN 'ready' ELSE state END \
-                     WHERE state = 'blocked' AND id IN \
-                     (SELECT job_id FROM job_deps WHERE dep_id = ?1) RETURNING state",
-                ))
-                .bind(c.job_id)
-                .fetch_all(&mut *conn)
-                .await?;
-                for row in rows {
-                    if row.try_get::<String, _>("state")? == "ready" {
-                        unblocked += 1;
-                    }
-                }
-            }
+            let unblocked = if n_dependants > 0 {
+                unblock(conn, c.job_id).await?
+            } else {
+                0
+            };
             Ok(Ok(Completed {
                 campaign_id,
                 class,
@@ -288,6 +310,10 @@ macro_rules! impl_job_store {
         impl JobStore for $store {
             fn backend(&self) -> &'static str {
                 $name
+            }
+
+            fn parallel_batches(&self) -> usize {
+                self.parallel
             }
 
             async fn create_campaign(&self, c: NewCampaign, now: i64) -> StoreResult<()> {
@@ -469,81 +495,127 @@ macro_rules! impl_job_store {
                 requests: &[LeaseRequest],
                 now: i64,
             ) -> StoreResult<Vec<Vec<Lease>>> {
+                // One claim statement per class for the whole batch (each statement is a
+                // round trip to the database): the rows go round-robin to the requests that
+                // lease that class and still have room.
                 let mut tx = self.write.begin().await?;
-                let mut out = Vec::with_capacity(requests.len());
-                let mut campaigns: Vec<String> = Vec::new();
-                for req in requests {
-                    let mut leases = Vec::new();
-                    for class in &req.classes {
-                        let want = req.max as i64 - leases.len() as i64;
-                        if want <= 0 {
-                            break;
-                        }
-                        let rows = sqlx::query($q($claim))
-                            .bind(now + req.ttl_ms)
-                            .bind(&req.worker_id)
-                            .bind(now)
-                            .bind(class)
-                            .bind(want)
-                            .fetch_all(&mut *tx)
-                            .await?;
-                        for r in rows {
-                            let job = row_to_job(&r)?;
-                            let token: String = r.try_get("lease_token")?;
-                            let n_deps: i64 = r.try_get("n_deps")?;
-                            let n_published: i64 = r.try_get("n_published")?;
-                            let inputs = if job.class == "report" {
-                                sqlx::query($q(
-                                    "SELECT a.key, a.kind, a.size_bytes, a.records, a.sha256 \
-                                     FROM artifacts a JOIN jobs j ON j.id = a.job_id \
-                                     WHERE a.campaign_id = ?1 AND j.state = 'succeeded' \
-                                     ORDER BY a.key",
-                                ))
-                                .bind(&job.campaign_id)
-                                .fetch_all(&mut *tx)
-                                .await?
-                            } else if n_deps > 0 {
-                                sqlx::query($q(
-                                    "SELECT a.key, a.kind, a.size_bytes, a.records, a.sha256 \
-                                     FROM job_deps d JOIN artifacts a ON a.job_id = d.dep_id \
-                                     WHERE d.job_id = ?1 ORDER BY a.key",
-                                ))
-                                .bind(job.id)
-                                .fetch_all(&mut *tx)
-                                .await?
-                            } else {
-                                Vec::new()
-                            };
-                            let published = if n_published > 0 {
-                                sqlx::query($q(
-                                    "SELECT key, kind, size_bytes, records, sha256 \
-                                     FROM artifacts WHERE job_id = ?1 ORDER BY key",
-                                ))
-                                .bind(job.id)
-                                .fetch_all(&mut *tx)
-                                .await?
-                            } else {
-                                Vec::new()
-                            };
-                            if !campaigns.contains(&job.campaign_id) {
-                                campaigns.push(job.campaign_id.clone());
-                            }
-                            leases.push(Lease {
-                                token,
-                                inputs: inputs
-                                    .iter()
-                                    .map(row_to_artifact)
-                                    .collect::<StoreResult<_>>()?,
-                                published: published
-                                    .iter()
-                                    .map(row_to_artifact)
-                                    .collect::<StoreResult<_>>()?,
-                                job,
-                            });
+                let mut out: Vec<Vec<Lease>> = requests.iter().map(|_| Vec::new()).collect();
+                let mut classes: Vec<&String> = Vec::new();
+                for r in requests {
+                    for c in &r.classes {
+                        if !classes.contains(&c) {
+                            classes.push(c);
                         }
                     }
-                    out.push(leases);
                 }
+                let ttl = requests.iter().map(|r| r.ttl_ms).max().unwrap_or(0);
+                let room = |out: &Vec<Vec<Lease>>, i: usize| {
+                    requests[i].max as i64 - out[i].len() as i64
+                };
+                let mut campaigns: Vec<String> = Vec::new();
+                for class in classes {
+                    let takers: Vec<usize> = (0..requests.len())
+                        .filter(|&i| requests[i].classes.contains(class) && room(&out, i) > 0)
+                        .collect();
+                    let want: i64 = takers.iter().map(|&i| room(&out, i)).sum();
+                    if want <= 0 {
+                        continue;
+                    }
+                    // The owners of the rows to come, round-robin over the takers' room; the
+                    // claim writes row k's worker from this list, so one statement serves all.
+                    let mut owners: Vec<usize> = Vec::with_capacity(want as usize);
+                    let mut left: Vec<i64> = takers.iter().map(|&i| room(&out, i)).collect();
+                    while (owners.len() as i64) < want {
+                        for (t, &i) in takers.iter().enumerate() {
+                            if left[t] > 0 {
+                                left[t] -= 1;
+                                owners.push(i);
+                            }
+                        }
+                    }
+                    let workers = serde_json::Value::Array(
+                        owners
+                            .iter()
+                            .map(|&i| requests[i].worker_id.clone().into())
+                            .collect(),
+                    )
+                    .to_string();
+                    let rows = sqlx::query($q($claim))
+                        .bind(now + ttl)
+                        .bind(workers)
+                        .bind(now)
+                        .bind(class)
+                        .bind(want)
+                        .fetch_all(&mut *tx)
+                        .await?;
+                    let mut rows: Vec<_> = rows
+                        .iter()
+                        .map(|r| Ok((r.try_get::<i64, _>("id")?, r)))
+                        .collect::<StoreResult<_>>()?;
+                    rows.sort_by_key(|(id, _)| *id);
+                    for (k, (_, r)) in rows.into_iter().enumerate() {
+                        let job = row_to_job(r)?;
+                        let token: String = r.try_get("lease_token")?;
+                        let n_deps: i64 = r.try_get("n_deps")?;
+                        let n_published: i64 = r.try_get("n_published")?;
+                        let inputs = if job.class == "report" {
+                            sqlx::query($q(
+                                "SELECT a.key, a.kind, a.size_bytes, a.records, a.sha256 \
+                                 FROM artifacts a JOIN jobs j ON j.id = a.job_id \
+                                 WHERE a.campaign_id = ?1 AND j.state = 'succeeded' \
+                                 ORDER BY a.key",
+                            ))
+                            .bind(&job.campaign_id)
+                            .fetch_all(&mut *tx)
+                            .await?
+                        } else if n_deps > 0 {
+                            sqlx::query($q(
+                                "SELECT a.key, a.kind, a.size_bytes, a.records, a.sha256 \
+                                 FROM job_deps d JOIN artifacts a ON a.job_id = d.dep_id \
+                                 WHERE d.job_id = ?1 ORDER BY a.key",
+                            ))
+                            .bind(job.id)
+                            .fetch_all(&mut *tx)
+                            .await?
+                        } else {
+                            Vec::new()
+                        };
+                        let published = if n_published > 0 {
+                            sqlx::query($q(
+                                "SELECT key, kind, size_bytes, records, sha256 \
+                                 FROM artifacts WHERE job_id = ?1 ORDER BY key",
+                            ))
+                            .bind(job.id)
+                            .fetch_all(&mut *tx)
+                            .await?
+                        } else {
+                            Vec::new()
+                        };
+                        if !campaigns.contains(&job.campaign_id) {
+                            campaigns.push(job.campaign_id.clone());
+                        }
+                        let owner = owners[k];
+                        out[owner].push(Lease {
+                            token,
+                            inputs: inputs
+                                .iter()
+                                .map(row_to_artifact)
+                                .collect::<StoreResult<_>>()?,
+                            published: published
+                                .iter()
+                                .map(row_to_artifact)
+                                .collect::<StoreResult<_>>()?,
+                            job,
+                        });
+                    }
+                }
+                campaigns.retain(|c| {
+                    !self
+                        .running
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .contains(c)
+                });
                 for c in &campaigns {
                     sqlx::query($q(
                         "UPDATE campaigns SET state = 'running', updated_ms = ?1 \
@@ -555,6 +627,10 @@ macro_rules! impl_job_store {
                     .await?;
                 }
                 tx.commit().await?;
+                self.running
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .extend(campaigns);
                 Ok(out)
             }
 
@@ -612,10 +688,67 @@ macro_rules! impl_job_store {
                 now: i64,
             ) -> StoreResult<Vec<StoreResult<Completed>>> {
                 let mut tx = self.write.begin().await?;
-                let mut out: Vec<StoreResult<Completed>> = Vec::with_capacity(batch.len());
-                for c in batch {
+                let mut slots: Vec<Option<StoreResult<Completed>>> =
+                    batch.iter().map(|_| None).collect();
+                // Completions without outputs (most of them by count) in one statement: each
+                // statement is a round trip to the database.
+                let fast: Vec<usize> = (0..batch.len())
+                    .filter(|&i| batch[i].outputs.is_empty())
+                    .collect();
+                if !fast.is_empty() {
+                    let json = serde_json::Value::Array(
+                        fast.iter()
+                            .map(|&i| {
+                                serde_json::json!({
+                                    "jid": batch[i].job_id,
+                                    "tok": batch[i].token,
+                                    "summ": batch[i].summary_json,
+                                })
+                            })
+                            .collect(),
+                    )
+                    .to_string();
+                    let rows = sqlx::query($q($complete_many))
+                        .bind(now)
+                        .bind(json)
+                        .fetch_all(&mut *tx)
+                        .await?;
+                    let mut done: std::collections::HashMap<i64, (String, String, i64, i64)> =
+                        std::collections::HashMap::with_capacity(rows.len());
+                    for r in rows {
+                        done.insert(
+                            r.try_get("id")?,
+                            (
+                                r.try_get("campaign_id")?,
+                                r.try_get("class")?,
+                                r.try_get("started_ms")?,
+                                r.try_get("n_dependants")?,
+                            ),
+                        );
+                    }
+                    for &i in &fast {
+                        let c = &batch[i];
+                        slots[i] = Some(match done.remove(&c.job_id) {
+                            Some((campaign_id, class, started, n_dependants)) => {
+                                let unblocked = if n_dependants > 0 {
+                                    unblock(&mut tx, c.job_id).await?
+                                } else {
+                                    0
+                                };
+                                Ok(Completed {
+                                    campaign_id,
+                                    class,
+                                    unblocked,
+                                    campaign_succeeded: false,
+                                    duration_ms: now - started,
+                                })
+                            }
+                            None => Err(fence(&mut tx, c.job_id, &c.token).await),
+                        });
+                    }
+                }
+                for (i, c) in batch.iter().enumerate() {
                     if c.outputs.is_empty() {
-                        out.push(complete_one(&mut tx, c, now).await?);
                         continue;
                     }
                     // A savepoint: an artifact conflict undoes only this completion.
@@ -626,8 +759,12 @@ macro_rules! impl_job_store {
                     } else {
                         sp.rollback().await?;
                     }
-                    out.push(r);
+                    slots[i] = Some(r);
                 }
+                let mut out: Vec<StoreResult<Completed>> = slots
+                    .into_iter()
+                    .map(|s| s.unwrap_or_else(|| Err(StoreError::Corrupt("lost completion".into()))))
+                    .collect();
                 // One campaign update per campaign in the batch (a hot row under load).
                 let mut done: Vec<(String, i64)> = Vec::new();
                 for c in out.iter().flatten() {

@@ -353,6 +353,10 @@ pub trait JobStore: Send + Sync + 'static {
     /// Which backend (`sqlite`, `postgres`).
     fn backend(&self) -> &'static str;
 
+    /// How many write transactions the coordinator should run at once (1 for SQLite's single
+    /// writer).
+    fn parallel_batches(&self) -> usize;
+
     /// Creates a campaign and its whole job DAG in one transaction; jobs without dependencies
     /// are `ready`, the others `blocked`.
     async fn create_campaign(&self, campaign: NewCampaign, now_ms: i64) -> StoreResult<()>;

@@ -14,6 +14,8 @@ use std::time::Duration;
 pub struct PostgresStore {
     write: Pool<Postgres>,
     read: Pool<Postgres>,
+    running: std::sync::Arc<std::sync::Mutex<std::collections::HashSet<String>>>,
+    parallel: usize,
 }
 
 /// `?N` -> `$N`, cached (the result lives as long as the process, like the `&'static str`
@@ -47,13 +49,23 @@ fn to_dollar(sql: &str) -> String {
 const CLAIM: &str = concat!(
     "UPDATE jobs SET state = 'leased', attempt = attempt + 1, \
      lease_token = replace(gen_random_uuid()::text, '-', ''), lease_expires_ms = ?1, \
-     worker_id = ?2, started_ms = ?3, progress = 0, samples = 0 \
-     WHERE id IN (SELECT id FROM jobs WHERE state = 'ready' AND class = ?4 \
-     AND run_after_ms <= ?3 ORDER BY id LIMIT ?5 FOR UPDATE SKIP LOCKED) \
+     worker_id = (?2::json) ->> (p.rn - 1)::int, started_ms = ?3, progress = 0, samples = 0 \
+     FROM (SELECT pid, row_number() OVER (ORDER BY pid) AS rn FROM \
+           (SELECT id AS pid FROM jobs WHERE state = 'ready' AND class = ?4 \
+            AND run_after_ms <= ?3 ORDER BY id LIMIT ?5 FOR UPDATE SKIP LOCKED) s) AS p \
+     WHERE jobs.id = p.pid \
      RETURNING ",
     crate::store::backend::job_cols!(),
     ", lease_token, n_deps, n_published"
 );
+
+/// Completes the jobs of a JSON array of `{jid, tok, summ}` (PostgreSQL:
+/// `json_to_recordset`).
+const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = ?1, \
+     summary_json = v.summ, progress = 1.0, samples = 0, error = '' \
+     FROM json_to_recordset(?2::json) AS v(jid BIGINT, tok TEXT, summ TEXT) \
+     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING id, campaign_id, class, started_ms, n_dependants";
 
 impl PostgresStore {
     /// Connects to `postgres://...` and runs the migrations.
@@ -67,6 +79,8 @@ impl PostgresStore {
         Ok(Self {
             read: write.clone(),
             write,
+            running: Default::default(),
+            parallel: 4,
         })
     }
 
@@ -96,6 +110,7 @@ crate::store::backend::impl_job_store!(
     "postgres",
     dollar,
     CLAIM,
+    COMPLETE_MANY,
     " FOR UPDATE",
     " FOR UPDATE SKIP LOCKED"
 );

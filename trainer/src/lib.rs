@@ -16,7 +16,6 @@ pub mod jobs;
 pub mod model;
 pub mod policy;
 pub mod rollouts;
-pub mod shard;
 pub mod train;
 
 pub use arch::{ArchConfig, Architecture, Layer};

@@ -11,7 +11,9 @@
 //! observation before the push.
 
 use crate::data::{DirShardSource, ShardInfo, hex};
-use crate::shard::{ShardError, ShardRecords};
+use pushgen_artifacts::keys::size_label;
+use pushgen_artifacts::shard::state_vector;
+use pushgen_artifacts::{ShardRecord, ShardWriter};
 use pushgen_sim::evaluation::{EvalProtocol, initial_scene};
 use pushgen_sim::geometry::in_goal_region;
 use pushgen_sim::mdp::{self, ExpertPolicy, MdpError, Solution, StateSpace, TransitionParams};
@@ -33,9 +35,9 @@ pub enum RolloutError {
     /// The world refused a push.
     #[error(transparent)]
     Sim(#[from] SimError),
-    /// Writing a shard failed.
+    /// A record was refused by the shard writer.
     #[error(transparent)]
-    Shard(#[from] ShardError),
+    Shard(#[from] pushgen_artifacts::Error),
     /// A file could not be written.
     #[error("{path}: {source}")]
     Io {
@@ -74,18 +76,14 @@ pub fn build_expert(
     Ok(mdp::value_iteration(&table)?)
 }
 
-/// The paper's way of writing a size, `6x14` (cm, short side first).
-pub fn size_label(size: CuboidSize) -> String {
-    let (a, b) = size.cm();
-    let r = |v: f64| {
-        let v = (v * 1e6).round() / 1e6;
-        if v.fract() == 0.0 {
-            format!("{}", v as i64)
-        } else {
-            format!("{v}")
-        }
-    };
-    format!("{}x{}", r(a), r(b))
+/// One recorded step of a sequence (owned, so sequences can be rolled out in parallel).
+struct Step {
+    observation: Vec<f32>,
+    action: [f32; 2],
+    state: [f32; 5],
+    state_index: i64,
+    q_values: [f32; mdp::ACTIONS],
+    step: i64,
 }
 
 /// Rolls the expert out for sequences `begin..end` and returns them as one shard.
@@ -95,45 +93,37 @@ pub fn rollout_shard(
     begin: u64,
     end: u64,
     max_steps: usize,
-) -> Result<ShardRecords, RolloutError> {
+) -> Result<ShardWriter, RolloutError> {
     let cuboid = solution.params.cuboid;
     let world = PushWorld::new(cuboid, PhysicsParams::default())?;
     let protocol = EvalProtocol {
         seed,
         ..EvalProtocol::default()
     };
-    let sequences: Vec<ShardRecords> = (begin..end)
+    let space = solution.params.space;
+    let sequences: Vec<Vec<Step>> = (begin..end)
         .into_par_iter()
         .map(|seq| {
-            let mut out = ShardRecords::default();
+            let mut out = Vec::new();
             let expert = ExpertPolicy::new(solution.clone());
             let mut renderer = Renderer::new(DepthCamera::default(), cuboid);
             let mut obs = Observation::empty(0, 0);
             let mut scene = initial_scene(&world, &protocol, seq as usize);
-            let space = solution.params.space;
             for step in 0..max_steps {
                 renderer.observe_into(&scene, None, &mut obs);
-                let action = expert.action(&scene);
-                let d = action.displacement(cuboid.size, &scene);
+                let d = expert.action(&scene).displacement(cuboid.size, &scene);
                 let rel = scene.fingertip - scene.cuboid.centre();
                 let (s, _) = space.discretise(rel, scene.cuboid.ori_deg());
-                out.observations.extend_from_slice(&obs.data);
-                out.actions.extend([d.x as f32, d.y as f32]);
-                out.states.extend(
-                    [
-                        scene.cuboid.x,
-                        scene.cuboid.y,
-                        scene.cuboid.theta,
-                        scene.fingertip.x,
-                        scene.fingertip.y,
-                    ]
-                    .map(|v| v as f32),
-                );
-                out.state_index.push(s as i64);
-                out.q_values
-                    .extend_from_slice(&solution.q[s * mdp::ACTIONS..(s + 1) * mdp::ACTIONS]);
-                out.sequence_ids.push(seq as i64);
-                out.step_ids.push(step as i64);
+                let mut q_values = [0f32; mdp::ACTIONS];
+                q_values.copy_from_slice(&solution.q[s * mdp::ACTIONS..(s + 1) * mdp::ACTIONS]);
+                out.push(Step {
+                    observation: obs.data.clone(),
+                    action: [d.x as f32, d.y as f32],
+                    state: state_vector(&scene),
+                    state_index: s as i64,
+                    q_values,
+                    step: step as i64,
+                });
                 // A push the world refuses (the fingertip starting too deep inside the
                 // cuboid) ends the sequence; the records before it are still the expert's.
                 match world.push(&scene, d) {
@@ -147,31 +137,32 @@ pub fn rollout_shard(
             out
         })
         .collect();
-    let mut shard = ShardRecords {
-        size_cm: size_label(cuboid.size),
-        sequence_begin: begin,
-        sequence_end: end,
-        ..ShardRecords::default()
-    };
-    for s in sequences {
-        shard.observations.extend(s.observations);
-        shard.actions.extend(s.actions);
-        shard.states.extend(s.states);
-        shard.state_index.extend(s.state_index);
-        shard.q_values.extend(s.q_values);
-        shard.sequence_ids.extend(s.sequence_ids);
-        shard.step_ids.extend(s.step_ids);
+    let mut shard = ShardWriter::new(cuboid.size, begin, end);
+    for (seq, steps) in (begin..end).zip(&sequences) {
+        for st in steps {
+            shard.push(&ShardRecord {
+                observation: &st.observation,
+                action: st.action,
+                state: st.state,
+                state_index: st.state_index,
+                q_values: st.q_values,
+                sequence_id: seq as i64,
+                step_id: st.step,
+            })?;
+        }
     }
     Ok(shard)
 }
 
-/// Writes `shard` under `root` at its contract key and returns its listing.
-pub fn write_shard(root: &Path, shard: &ShardRecords) -> Result<ShardInfo, RolloutError> {
+/// Writes `shard` under `root` at its contract key (relative to the campaign prefix:
+/// `shards/{size}/{begin:06}-{end:06}.safetensors`) and returns its listing.
+pub fn write_shard(root: &Path, shard: &ShardWriter) -> Result<ShardInfo, RolloutError> {
+    let m = shard.meta();
     let key = format!(
         "shards/{}/{:06}-{:06}.safetensors",
-        shard.size_cm, shard.sequence_begin, shard.sequence_end
+        m.size_label, m.sequence_begin, m.sequence_end
     );
-    let bytes = shard.to_bytes()?;
+    let bytes = shard.to_bytes();
     let path = root.join(&key);
     let io = |source| RolloutError::Io {
         path: path.display().to_string(),

@@ -15,7 +15,7 @@
 //! resumed run can skip to (epoch, batch) and see exactly the batches it would have seen.
 
 use crate::model::{IMAGE_LEN, Normalisation};
-use crate::shard::{ShardError, ShardRecords};
+use pushgen_artifacts::ShardReader;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -52,14 +52,9 @@ pub enum DataError {
         /// What the listing says.
         expected: String,
     },
-    /// A shard is not in the contract's format.
-    #[error("shard {key}: {source}")]
-    Format {
-        /// The shard's key.
-        key: String,
-        /// What is wrong.
-        source: ShardError,
-    },
+    /// A shard is not in the contract's format (the error names the shard).
+    #[error(transparent)]
+    Format(#[from] pushgen_artifacts::Error),
     /// The listing of the dataset is unusable.
     #[error("dataset: {0}")]
     Dataset(String),
@@ -195,11 +190,12 @@ impl ShardSource for DirShardSource {
     }
 }
 
-/// Reads one shard from `source`, verifies its size and sha256, and parses it.
+/// Reads one shard from `source`, verifies its size and sha256, and parses it with
+/// `pushgen-artifacts`' reader (which checks the format, the shapes and the record order).
 pub fn read_verified(
     source: &dyn ShardSource,
     shard: &ShardInfo,
-) -> Result<ShardRecords, DataError> {
+) -> Result<ShardReader, DataError> {
     let bytes = source.read(shard)?;
     if bytes.len() as u64 != shard.size_bytes {
         return Err(DataError::Checksum {
@@ -218,10 +214,21 @@ pub fn read_verified(
             expected: shard.sha256.clone(),
         });
     }
-    ShardRecords::from_bytes(&bytes).map_err(|source| DataError::Format {
-        key: shard.key.clone(),
-        source,
-    })
+    let parsed = ShardReader::parse(&shard.key, &bytes)?;
+    if parsed.len() as u64 != shard.records {
+        return Err(DataError::Dataset(format!(
+            "shard {} holds {} records, its listing says {}",
+            shard.key,
+            parsed.len(),
+            shard.records
+        )));
+    }
+    Ok(parsed)
+}
+
+/// Image `i` of a shard, channel-major.
+fn observation(shard: &ShardReader, i: usize) -> &[f32] {
+    &shard.observations()[i * IMAGE_LEN..(i + 1) * IMAGE_LEN]
 }
 
 /// An observation with only its set pixels: pixel index (row * 100 + col) and both channels.
@@ -363,18 +370,20 @@ pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan
     for info in &shards {
         let shard = read_verified(source, info)?;
         let mut last_seq = None;
+        let (seqs, actions) = (shard.sequence_ids(), shard.actions());
+        let size = &shard.meta().size_label;
         for i in 0..shard.len() {
-            let seq = shard.sequence_ids[i];
-            let val = is_validation(config.seed, &shard.size_cm, seq, config.validation_fraction);
+            let seq = seqs[i];
+            let val = is_validation(config.seed, size, seq, config.validation_fraction);
             let new_seq = last_seq != Some(seq);
             last_seq = Some(seq);
-            let action = [shard.actions[2 * i], shard.actions[2 * i + 1]];
+            let action = [actions[2 * i], actions[2 * i + 1]];
             if val {
                 scan.validation_records += 1;
                 scan.validation_sequences += new_seq as u64;
                 if scan.validation.len() < config.max_validation_records {
                     scan.validation.push(Record {
-                        image: SparseImage::from_dense(shard.observation(i)),
+                        image: SparseImage::from_dense(observation(&shard, i)),
                         action,
                     });
                 }
@@ -382,7 +391,7 @@ pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan
             }
             scan.train_records += 1;
             scan.train_sequences += new_seq as u64;
-            let obs = shard.observation(i);
+            let obs = observation(&shard, i);
             for c in 0..2 {
                 for &v in &obs[c * IMAGE_LEN / 2..(c + 1) * IMAGE_LEN / 2] {
                     let v = v as f64;
@@ -557,15 +566,16 @@ fn producer(
                     return;
                 }
             };
+            let (seqs, actions) = (shard.sequence_ids(), shard.actions());
+            let size = &shard.meta().size_label;
             for i in 0..shard.len() {
-                let seq = shard.sequence_ids[i];
-                if is_validation(config.seed, &shard.size_cm, seq, config.validation_fraction) {
+                if is_validation(config.seed, size, seqs[i], config.validation_fraction) {
                     continue;
                 }
                 any = true;
                 let record = Record {
-                    image: SparseImage::from_dense(shard.observation(i)),
-                    action: [shard.actions[2 * i], shard.actions[2 * i + 1]],
+                    image: SparseImage::from_dense(observation(&shard, i)),
+                    action: [actions[2 * i], actions[2 * i + 1]],
                 };
                 if buffer.len() < config.shuffle_buffer {
                     buffer.push(record);

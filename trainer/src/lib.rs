@@ -17,7 +17,6 @@ pub mod model;
 pub mod policy;
 pub mod rollouts;
 pub mod service;
-pub mod shard;
 pub mod train;
 
 pub use arch::{ArchConfig, Architecture, Layer};

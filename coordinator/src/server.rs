@@ -334,6 +334,7 @@ where
         .max_encoding_message_size(limit);
     let mut builder = Server::builder().tcp_nodelay(true);
     if let Some(tls) = &config.tls {
+        pushgen_proto::client::install_crypto_provider();
         builder = builder.tls_config(
             ServerTlsConfig::new().identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem)),
         )?;

@@ -20,6 +20,13 @@ use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
+/// Makes ring rustls's process-wide crypto provider (idempotent). The workspace links two
+/// providers (ring through tonic, aws-lc-rs through object_store), and rustls refuses to pick
+/// one on its own, so every TLS client and server calls this first.
+pub fn install_crypto_provider() {
+    let _ = rustls::crypto::ring::default_provider().install_default();
+}
+
 /// Largest message either side accepts (a report job's inputs list every artifact).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
@@ -105,6 +112,7 @@ pub async fn connect(endpoint: &str, tls: Option<ClientTls>) -> Result<Channel, 
         .tcp_nodelay(true)
         .connect_timeout(std::time::Duration::from_secs(10));
     if let Some(t) = tls {
+        install_crypto_provider();
         let mut cfg = ClientTlsConfig::new();
         if let Some(ca) = t.ca_pem {
             cfg = cfg.ca_certificate(Certificate::from_pem(ca));

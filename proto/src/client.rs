@@ -20,11 +20,11 @@ use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
-/// Makes ring rustls's process-wide crypto provider (idempotent). The workspace links two
+/// Makes aws-lc-rs rustls's process-wide crypto provider (idempotent). The workspace links two
 /// providers (ring through tonic, aws-lc-rs through object_store), and rustls refuses to pick
 /// one on its own, so every TLS client and server calls this first.
 pub fn install_crypto_provider() {
-    let _ = rustls::crypto::ring::default_provider().install_default();
+    let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
 }
 
 /// Largest message either side accepts (a report job's inputs list every artifact).

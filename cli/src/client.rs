@@ -102,6 +102,13 @@ pub fn status_error(what: &str, s: tonic::Status) -> anyhow::Error {
 pub struct SubmitArgs {
     #[command(flatten)]
     pub connect: ConnectArgs,
+    #[command(flatten)]
+    pub spec: SpecArgs,
+}
+
+/// Which campaign: a preset or a spec file (`submit`, `run`).
+#[derive(Args, Debug)]
+pub struct SpecArgs {
     /// A preset: smoke, quick or paper.
     #[arg(
         long,
@@ -118,8 +125,15 @@ pub struct SubmitArgs {
     pub no_train: bool,
 }
 
+impl SpecArgs {
+    /// The spec these flags name.
+    pub fn load(&self) -> anyhow::Result<CampaignSpec> {
+        load_spec(self.preset.as_deref(), self.spec.as_deref(), self.no_train)
+    }
+}
+
 /// The spec a `submit` or `run` names.
-pub fn load_spec(
+fn load_spec(
     preset: Option<&str>,
     spec: Option<&Path>,
     no_train: bool,
@@ -152,7 +166,7 @@ pub async fn submit_spec(
 
 /// `pushgen submit`.
 pub async fn submit(a: SubmitArgs) -> anyhow::Result<()> {
-    let spec = load_spec(a.preset.as_deref(), a.spec.as_deref(), a.no_train)?;
+    let spec = a.spec.load()?;
     let mut client = a.connect.connect().await?;
     println!("{}", submit_spec(&mut client, &spec).await?);
     Ok(())

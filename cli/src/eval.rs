@@ -5,10 +5,9 @@ use crate::expert;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use pushgen_sim::baseline::BaselinePolicy;
-use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate};
+use pushgen_sim::evaluation::{EvalProtocol, evaluate};
 use pushgen_sim::mdp::ExpertPolicy;
 use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld};
-use serde_json::json;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -75,46 +74,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         }
     };
     if a.json {
-        println!("{}", summary_json(&summary));
+        println!("{}", summary.to_json());
     } else {
-        println!("{}", table_row(&summary));
+        println!("{}", summary.table_row());
     }
     Ok(())
-}
-
-/// The JSON object of `pushgen eval --json` (and of the reports).
-pub fn summary_json(s: &EvalSummary) -> serde_json::Value {
-    json!({
-        "policy": s.policy,
-        "size_cm": [s.size_cm.0, s.size_cm.1],
-        "trials": s.trials,
-        "successes": s.successes,
-        "success_rate": s.success_rate,
-        "success_ci95": [s.success_ci95.0, s.success_ci95.1],
-        "mean_travel_m": s.mean_travel_m,
-        "mean_pushes": s.mean_pushes,
-        "failures": s.results.iter().filter(|r| !r.success).map(|r| json!({
-            "trial": r.index, "pushes": r.pushes, "final_ori_deg": r.final_ori_deg, "error": r.error,
-        })).collect::<Vec<_>>(),
-    })
-}
-
-/// A Table I row: `(L, W)  policy  success [ci] / travel m (pushes)`.
-pub fn table_row(s: &EvalSummary) -> String {
-    let travel = s
-        .mean_travel_m
-        .map_or("-".to_string(), |t| format!("{t:.2}"));
-    let pushes = s.mean_pushes.map_or("-".to_string(), |p| format!("{p:.1}"));
-    format!(
-        "({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
-        s.size_cm.0,
-        s.size_cm.1,
-        s.policy,
-        s.success_rate,
-        s.success_ci95.0,
-        s.success_ci95.1,
-        travel,
-        pushes,
-        s.trials
-    )
 }

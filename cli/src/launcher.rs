@@ -341,20 +341,8 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
 pub struct RunArgs {
     #[command(flatten)]
     pub up: UpArgs,
-    /// A preset: smoke, quick or paper.
-    #[arg(
-        long,
-        env = "PUSHGEN_PRESET",
-        conflicts_with = "spec",
-        required_unless_present = "spec"
-    )]
-    pub preset: Option<String>,
-    /// A campaign spec file (TOML).
-    #[arg(long, env = "PUSHGEN_SPEC")]
-    pub spec: Option<PathBuf>,
-    /// Leave training out (a data-only campaign).
-    #[arg(long, env = "PUSHGEN_NO_TRAIN")]
-    pub no_train: bool,
+    #[command(flatten)]
+    pub spec: client::SpecArgs,
     /// End by printing the report (or the status where there is none) as one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     pub json: bool,
@@ -362,7 +350,7 @@ pub struct RunArgs {
 
 /// `pushgen run`.
 pub async fn run(a: RunArgs) -> anyhow::Result<()> {
-    let spec = client::load_spec(a.preset.as_deref(), a.spec.as_deref(), a.no_train)?;
+    let spec = a.spec.load()?;
     let mut up = a.up.clone();
     if spec.train.is_none() {
         up.trainers = 0;

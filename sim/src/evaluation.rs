@@ -103,6 +103,47 @@ pub struct EvalSummary {
     pub results: Vec<TrialResult>,
 }
 
+impl EvalSummary {
+    /// The JSON object of `pushgen eval --json` (and of the reports).
+    pub fn to_json(&self) -> serde_json::Value {
+        let s = self;
+        serde_json::json!({
+            "policy": s.policy,
+            "size_cm": [s.size_cm.0, s.size_cm.1],
+            "trials": s.trials,
+            "successes": s.successes,
+            "success_rate": s.success_rate,
+            "success_ci95": [s.success_ci95.0, s.success_ci95.1],
+            "mean_travel_m": s.mean_travel_m,
+            "mean_pushes": s.mean_pushes,
+            "failures": s.results.iter().filter(|r| !r.success).map(|r| serde_json::json!({
+                "trial": r.index, "pushes": r.pushes, "final_ori_deg": r.final_ori_deg, "error": r.error,
+            })).collect::<Vec<_>>(),
+        })
+    }
+
+    /// A Table I row: `(L, W)  policy  success [ci] / travel m (pushes)`.
+    pub fn table_row(&self) -> String {
+        let s = self;
+        let travel = s
+            .mean_travel_m
+            .map_or("-".to_string(), |t| format!("{t:.2}"));
+        let pushes = s.mean_pushes.map_or("-".to_string(), |p| format!("{p:.1}"));
+        format!(
+            "({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
+            s.size_cm.0,
+            s.size_cm.1,
+            s.policy,
+            s.success_rate,
+            s.success_ci95.0,
+            s.success_ci95.1,
+            travel,
+            pushes,
+            s.trials
+        )
+    }
+}
+
 /// The 95% Wilson score interval (z = 1.959964) of a binomial proportion; (0, 1) for no trials.
 pub fn wilson_interval(successes: usize, trials: usize) -> (f64, f64) {
     if trials == 0 {

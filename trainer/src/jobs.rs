@@ -6,7 +6,7 @@
 //! - `train`: [`run_train_job`] trains per a [`TrainJobSpec`] and resumes from the store's
 //!   latest checkpoint (a retried or re-leased job continues where the last one stopped);
 //! - `evaluate(learned, size)`: [`run_learned_eval_job`] runs the closed-loop harness on a
-//!   checkpoint and returns the summary (and [`summary_json`], the JSON of `pushgen eval`).
+//!   checkpoint and returns the summary (`EvalSummary::to_json` gives the JSON of `pushgen eval`).
 
 use crate::adam::AdamConfig;
 use crate::arch::ArchConfig;
@@ -118,23 +118,6 @@ pub fn run_learned_eval_job(
     let out = evaluate_checkpoint(checkpoint, size, protocol);
     tch::set_num_threads(before);
     out
-}
-
-/// The JSON object of `pushgen eval --json` for a summary.
-pub fn summary_json(s: &EvalSummary) -> serde_json::Value {
-    serde_json::json!({
-        "policy": s.policy,
-        "size_cm": [s.size_cm.0, s.size_cm.1],
-        "trials": s.trials,
-        "successes": s.successes,
-        "success_rate": s.success_rate,
-        "success_ci95": [s.success_ci95.0, s.success_ci95.1],
-        "mean_travel_m": s.mean_travel_m,
-        "mean_pushes": s.mean_pushes,
-        "failures": s.results.iter().filter(|r| !r.success).map(|r| serde_json::json!({
-            "trial": r.index, "pushes": r.pushes, "final_ori_deg": r.final_ori_deg, "error": r.error,
-        })).collect::<Vec<_>>(),
-    })
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::mdp::StateSpace;
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
-use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job, summary_json};
+use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
 use pushgen_trainer::rollouts::{GenerateSpec, coarse_space, generate};
 use pushgen_trainer::{Checkpoint, Control, DirCheckpointStore, DirShardSource};
 use serde_json::json;
@@ -301,24 +301,9 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     };
     let s = run_learned_eval_job(&ck, size, &protocol)?;
     if a.json {
-        println!("{}", summary_json(&s));
+        println!("{}", s.to_json());
     } else {
-        let travel = s
-            .mean_travel_m
-            .map_or("-".to_string(), |t| format!("{t:.2}"));
-        let pushes = s.mean_pushes.map_or("-".to_string(), |p| format!("{p:.1}"));
-        println!(
-            "({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
-            s.size_cm.0,
-            s.size_cm.1,
-            s.policy,
-            s.success_rate,
-            s.success_ci95.0,
-            s.success_ci95.1,
-            travel,
-            pushes,
-            s.trials
-        );
+        println!("{}", s.table_row());
     }
     Ok(())
 }

@@ -207,7 +207,7 @@ fn checkpoint_save_then_load_gives_identical_outputs() {
 fn the_learned_policy_runs_in_the_closed_loop_harness() {
     use pushgen_sim::evaluation::EvalProtocol;
     use pushgen_sim::{CuboidSize, Policy};
-    use pushgen_trainer::jobs::{run_learned_eval_job, summary_json};
+    use pushgen_trainer::jobs::run_learned_eval_job;
     let data = common::dataset();
     let mut store = MemoryCheckpointStore::default();
     let ck = train(
@@ -238,7 +238,7 @@ fn the_learned_policy_runs_in_the_closed_loop_harness() {
         assert!(r.travel_m > 0.0, "{r:?}");
         assert_eq!(r.error, None);
     }
-    let j = summary_json(&s);
+    let j = s.to_json();
     assert_eq!(j["policy"], "learned");
     assert_eq!(j["trials"], 3);
 }

@@ -12,7 +12,7 @@ rate() {
     data=$(mktemp -d)
     local t0 t1
     t0=$(date +%s.%N)
-    ./target/release/pushgen run --spec bench/workers.toml --workers "$workers" --trainers 0 \
+    "${CARGO_TARGET_DIR:-target}/release/pushgen" run --spec bench/workers.toml --workers "$workers" --trainers 0 \
         --worker-threads 1 --data "$data" --json > "$data/report.json"
     t1=$(date +%s.%N)
     python3 - "$data/report.json" "$t0" "$t1" "$workers" <<'PY'

@@ -8,7 +8,7 @@ sizes=${1:-"6x14 8x18"}
 cells=${2:-"2 1 0.5"}
 shift 2 || true
 cargo build --release -q -p pushgen-cli
-bin=target/release/pushgen
+bin=${CARGO_TARGET_DIR:-target}/release/pushgen
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 field() { python3 -c "import json,sys; d=json.load(open('$1')); print(d$2)"; }

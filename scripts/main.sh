@@ -10,5 +10,5 @@ cd "$(dirname "$0")/.."
 preset=${PUSHGEN_PRESET:-quick}
 scripts/setup-torch.sh
 cargo build --release --locked -p pushgen-cli -p pushgen-coordinator -p pushgen-worker -p pushgen-trainer
-exec ./target/release/pushgen run --preset "$preset" --workers 2 --trainers 1 \
+exec "${CARGO_TARGET_DIR:-target}/release/pushgen" run --preset "$preset" --workers 2 --trainers 1 \
     --worker-threads 1 --trainer-threads 1 --data "${PUSHGEN_DATA:-pushgen-data}"

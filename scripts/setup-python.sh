@@ -29,7 +29,7 @@ PY
 
 if ! have; then
     echo "setup-python: installing numpy safetensors moto[server] into $venv" >&2
-    "$py" -m pip install --quiet --disable-pip-version-check numpy safetensors "moto[server]"
+    "$py" -m pip install --quiet --disable-pip-version-check --no-cache-dir numpy safetensors "moto[server]"
     have || { echo "setup-python: packages still not importable after pip install" >&2; exit 1; }
 fi
 echo "setup-python: $py has numpy, safetensors and moto[server]" >&2

@@ -3,7 +3,9 @@
 #
 # - Creates the project-local virtual environment `.venv` (ignored by git) if it is missing.
 # - Installs PyPI `torch==2.15.0` (the exact version tch 0.27 expects), numpy and safetensors
-#   into it when they are missing or torch has another version (~75 s, ~5.3 GB the first time).
+#   into it when they are missing or torch has another version: the pinned wheels of
+#   `scripts/torch-requirements.txt`, one at a time, without pip's cache (~4.6 GB; it first
+#   checks that 6 GB are free and says so if not).
 # - Points the stable link `.venv/libtorch` at the venv's `site-packages/torch`, which is where
 #   `.cargo/config.toml` tells torch-sys to find libtorch (`LIBTORCH`, a path relative to the
 #   workspace), so `cargo build` / `cargo test` need no environment variables at all.
@@ -15,6 +17,18 @@
 #                                         and puts the venv first on PATH in this shell
 #                                         (not needed by cargo; handy for running Python)
 # Environment: PUSHGEN_TORCH_VERSION overrides the version (only for trying a new tch).
+
+# Refuses, with the numbers, when the disk holding the venv has too little room for torch.
+_pushgen_check_disk() {
+    local need_mb=6000 have_mb dir
+    dir="$(dirname "$1")"
+    have_mb="$(df --output=avail -BM "$dir" | tail -1 | tr -dc 0-9)"
+    if [[ -n "$have_mb" && "$have_mb" -lt "$need_mb" ]]; then
+        echo "setup-torch: torch needs about ${need_mb} MB free under $dir; only ${have_mb} MB" \
+            "are. Free some space (or put the checkout on a larger disk) and rerun." >&2
+        return 1
+    fi
+}
 
 _pushgen_setup_torch() {
     local version="${PUSHGEN_TORCH_VERSION:-2.15.0}"
@@ -39,9 +53,25 @@ sys.exit(0 if ok else 1)
 PY
     then
         echo "setup-torch: installing torch==$version numpy safetensors into $venv" >&2
-        "$py" -m pip install --disable-pip-version-check --quiet --upgrade pip || return 1
-        "$py" -m pip install --disable-pip-version-check "torch==$version" numpy safetensors \
+        _pushgen_check_disk "$venv" || return 1
+        "$py" -m pip install --disable-pip-version-check --quiet --no-cache-dir --upgrade pip \
             || return 1
+        "$py" -m pip install --disable-pip-version-check --quiet --no-cache-dir numpy safetensors \
+            || return 1
+        if [[ "$version" == "2.15.0" ]]; then
+            # One pinned wheel at a time (see the requirements file for why), and no cache:
+            # pip's cache would keep another 3 GB of wheels after the install.
+            local req
+            while read -r req; do
+                [[ -z "$req" || "$req" == \#* ]] && continue
+                echo "setup-torch: $req" >&2
+                "$py" -m pip install --disable-pip-version-check --quiet --no-cache-dir \
+                    --no-deps "$req" || return 1
+            done < "$root/scripts/torch-requirements.txt"
+        else
+            "$py" -m pip install --disable-pip-version-check --no-cache-dir "torch==$version" \
+                || return 1
+        fi
     fi
 
     local torch_dir

@@ -1,23 +1,32 @@
-//! Typed job parameters, their artifact-key stems and output keys, and seed derivation: the
-//! service contract's "Artifact keys" and "Determinism and seeds" sections as pure functions,
-//! so workers, trainers and the coordinator agree on every key.
+//! Typed job parameters, their key stems, and seed derivation: the service contract's
+//! "Determinism and seeds" section as pure functions, so workers, trainers and the coordinator
+//! agree on every job's name and seed.
 //!
 //! A job's key stem is unique within its campaign, names the job in logs and the store, and is
-//! the `job_key` its seed derives from:
+//! the `job_key` its seed derives from. The storage keys of what a job writes are built in one
+//! place, `pushgen_artifacts::keys`; for the jobs with one output that key is
+//! `campaigns/{id}/` + stem + extension (pinned by a test in the worker crate):
 //!
-//! | job | stem | output keys (under `campaigns/{id}/`) |
+//! | job | stem | output |
 //! | --- | --- | --- |
-//! | transitions | `transitions/{size}/{begin:06}-{end:06}` | stem + `.pgt` |
-//! | solve | `experts/{size}/expert` | stem + `.pge` |
-//! | rollouts | `shards/{size}/{begin:06}-{end:06}` | stem + `.safetensors` |
-//! | evaluate | `eval/{policy}/{size}` | stem + `.json` |
+//! | transitions | `transitions/{size}/{begin:06}-{end:06}` | `.pgt` |
+//! | solve | `experts/{size}/expert` | `.pge` |
+//! | rollouts | `shards/{size}/{begin:06}-{end:06}` | `.safetensors` |
+//! | evaluate | `eval/{policy}/{size}` | `.json` |
 //! | train | `checkpoints` | `checkpoints/step-{step:08}.safetensors` and `.json` |
-//! | report | `report` | `report/table1.md`, `report/table1.json`, `report/*.png`, `manifest.json` |
+//! | report | `report` | `report/table1.*`, `report/*.png`, `manifest.json` |
 
 use crate::spec::{SpecError, size_from_proto, size_to_proto};
 use crate::v1;
 use pushgen_sim::CuboidSize;
 use sha2::{Digest, Sha256};
+
+/// The prefix of every artifact of a campaign, `campaigns/{campaign_id}/`, for the coordinator
+/// (which hands it to jobs and lists artifacts by it, and does not link the artifact store).
+/// `pushgen_artifacts::keys` builds every key under the same prefix (pinned by a worker test).
+pub fn campaign_prefix(campaign_id: &str) -> String {
+    format!("campaigns/{campaign_id}/")
+}
 
 /// `derive_seed(campaign_seed, job_key)`: the first 8 bytes, as a little-endian u64, of
 /// `sha256(campaign_seed.to_le_bytes() || job_key)`.
@@ -29,35 +38,6 @@ pub fn derive_seed(campaign_seed: u64, job_key: &str) -> u64 {
     let mut b = [0u8; 8];
     b.copy_from_slice(&d[..8]);
     u64::from_le_bytes(b)
-}
-
-/// A size as keys write it: cm, short side first, `6x14` (fractional cm as `6.5x14`).
-pub fn size_key(size: &CuboidSize) -> String {
-    size.to_string()
-}
-
-/// The prefix of every artifact of a campaign: `campaigns/{campaign_id}/`.
-pub fn campaign_prefix(campaign_id: &str) -> String {
-    format!("campaigns/{campaign_id}/")
-}
-
-/// The train job's checkpoint keys for `step` (relative to the campaign prefix):
-/// `(checkpoints/step-{step:08}.safetensors, checkpoints/step-{step:08}.json)`.
-pub fn checkpoint_keys(step: u64) -> (String, String) {
-    (
-        format!("checkpoints/step-{step:08}.safetensors"),
-        format!("checkpoints/step-{step:08}.json"),
-    )
-}
-
-/// The report job's fixed keys (relative to the campaign prefix): Markdown and JSON tables.
-pub fn report_keys() -> (&'static str, &'static str) {
-    ("report/table1.md", "report/table1.json")
-}
-
-/// The campaign manifest's key (relative to the campaign prefix).
-pub fn manifest_key() -> &'static str {
-    "manifest.json"
 }
 
 impl v1::EvalPolicy {
@@ -247,20 +227,6 @@ impl JobParams {
         }
     }
 
-    /// The job's main output key relative to the campaign prefix, for the jobs with exactly
-    /// one (`transitions`, `solve`, `rollouts`, `evaluate`); `None` for `train` (see
-    /// [`checkpoint_keys`]), `report` (see [`report_keys`], [`manifest_key`]) and `noop`.
-    pub fn output_key(&self) -> Option<String> {
-        let ext = match self {
-            JobParams::Transitions { .. } => ".pgt",
-            JobParams::Solve { .. } => ".pge",
-            JobParams::Rollouts { .. } => ".safetensors",
-            JobParams::Evaluate { .. } => ".json",
-            _ => return None,
-        };
-        Some(format!("{}{ext}", self.key_stem()))
-    }
-
     /// The job's seed: `derive_seed(campaign_seed, key_stem)`.
     pub fn seed(&self, campaign_seed: u64) -> u64 {
         derive_seed(campaign_seed, &self.key_stem())
@@ -378,37 +344,22 @@ mod tests {
             state_end: 16384,
         };
         assert_eq!(t.key_stem(), "transitions/6x14/000000-016384");
-        assert_eq!(
-            t.output_key().unwrap(),
-            "transitions/6x14/000000-016384.pgt"
-        );
-        assert_eq!(
-            JobParams::Solve { size }.output_key().unwrap(),
-            "experts/6x14/expert.pge"
-        );
+        assert_eq!(JobParams::Solve { size }.key_stem(), "experts/6x14/expert");
         let r = JobParams::Rollouts {
             size,
             sequence_begin: 50,
             sequence_end: 100,
         };
-        assert_eq!(
-            r.output_key().unwrap(),
-            "shards/6x14/000050-000100.safetensors"
-        );
+        assert_eq!(r.key_stem(), "shards/6x14/000050-000100");
         let e = JobParams::Evaluate {
             policy: v1::EvalPolicy::Baseline,
             size: CuboidSize::parse_cm("6.5x14").unwrap(),
             split: v1::SizeSplit::Novel,
         };
-        assert_eq!(e.output_key().unwrap(), "eval/baseline/6.5x14.json");
+        assert_eq!(e.key_stem(), "eval/baseline/6.5x14");
         assert_eq!(e.stage(), "evaluate/baseline");
         assert_eq!(JobParams::Train.key_stem(), "checkpoints");
-        assert_eq!(JobParams::Report.output_key(), None);
-        assert_eq!(
-            checkpoint_keys(2500).0,
-            "checkpoints/step-00002500.safetensors"
-        );
-        assert_eq!(campaign_prefix("abc"), "campaigns/abc/");
+        assert_eq!(JobParams::Report.key_stem(), "report");
     }
 
     #[test]

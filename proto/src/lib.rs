@@ -24,9 +24,7 @@ pub use client::{
     AuthChannel, BearerToken, ClientError, ClientTls, campaigns_client, connect, connect_campaigns,
     connect_workers, workers_client,
 };
-pub use job::{
-    JobParams, campaign_prefix, checkpoint_keys, derive_seed, manifest_key, report_keys, size_key,
-};
+pub use job::{JobParams, campaign_prefix, derive_seed};
 pub use spec::{
     CampaignSpec, EvalSpec, MdpSpec, PRESETS, RolloutSpec, SpecError, SpecReadError, TrainSpec,
 };

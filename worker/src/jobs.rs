@@ -11,7 +11,7 @@ use pushgen_artifacts::keys::{expert_key, transitions_key};
 use pushgen_artifacts::shard::state_vector;
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardRecord,
-    ShardWriter, Split, Table1,
+    ShardWriter, Split, Table1, example_strips,
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
@@ -356,7 +356,7 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
     let partial = Manifest::build(ctx.campaign_id(), spec_json.clone(), listed.clone())?;
     let dataset: DatasetCounts = partial.dataset_counts();
     let table = Table1::build(&records, dataset)?;
-    let rendered = RenderedReport::render(table, Vec::new())?;
+    let rendered = RenderedReport::render(table, example_strips(&records)?)?;
     let report_refs = rendered.write(&ctx.store, ctx.campaign_id()).await?;
     listed.extend(
         report_refs
@@ -379,7 +379,47 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
 /// The stage that wrote `key` (its first path component under the campaign prefix).
 fn producer_of(campaign_id: &str, key: &str) -> String {
     let rest = key
-        .strip_prefix(&pushgen_proto::campaign_prefix(campaign_id))
+        .strip_prefix(&pushgen_artifacts::keys::campaign_prefix(campaign_id))
         .unwrap_or(key);
     rest.split('/').next().unwrap_or(rest).to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pushgen_artifacts::keys::{campaign_prefix, eval_key, shard_key};
+
+    /// Jobs are named by their key stem (`pushgen_proto::JobParams::key_stem`); what they
+    /// write is keyed by `pushgen_artifacts::keys`. For the jobs with one output the two must
+    /// agree, so that a job's name says where its output lies and `producer_of` finds it.
+    #[test]
+    fn key_stems_name_the_storage_keys() {
+        let c = "c7";
+        let size = CuboidSize::parse_cm("6x14").unwrap();
+        let stored =
+            |p: &JobParams, ext: &str| format!("{}{}{ext}", campaign_prefix(c), p.key_stem());
+        let t = JobParams::Transitions {
+            size,
+            state_begin: 4096,
+            state_end: 8192,
+        };
+        assert_eq!(stored(&t, ".pgt"), transitions_key(c, size, 4096, 8192));
+        let s = JobParams::Solve { size };
+        assert_eq!(stored(&s, ".pge"), expert_key(c, size));
+        let r = JobParams::Rollouts {
+            size,
+            sequence_begin: 50,
+            sequence_end: 100,
+        };
+        assert_eq!(stored(&r, ".safetensors"), shard_key(c, size, 50, 100));
+        let e = JobParams::Evaluate {
+            policy: v1::EvalPolicy::Learned,
+            size,
+            split: v1::SizeSplit::Training,
+        };
+        assert_eq!(stored(&e, ".json"), eval_key(c, "learned", size));
+        assert_eq!(pushgen_proto::campaign_prefix(c), campaign_prefix(c));
+        assert_eq!(producer_of(c, &shard_key(c, size, 50, 100)), "shards");
+        assert_eq!(producer_of(c, &eval_key(c, "expert", size)), "eval");
+    }
 }

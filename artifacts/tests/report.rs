@@ -6,7 +6,7 @@
 use pushgen_artifacts::report::{POLICIES, plot_success_png, plot_travel_png};
 use pushgen_artifacts::{
     ArtifactKind, ArtifactStore, DatasetCounts, EvalRecord, RenderedReport, Split, Table1,
-    render_rollout_strip,
+    example_strips, render_rollout_strip,
 };
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, TrialResult, evaluate, wilson_interval};
@@ -43,6 +43,7 @@ fn summary(
         mean_travel_m: (successes > 0).then_some(travel),
         mean_pushes: (successes > 0).then_some(pushes as f64),
         results,
+        example: None,
     }
 }
 
@@ -367,10 +368,10 @@ async fn rollout_strips_and_the_whole_report() {
     let size = CuboidSize::parse_cm("6x14").unwrap();
     let frames = baseline_rollout(size, 5);
     assert!(frames.len() >= 2);
-    let png = render_rollout_strip(size, &frames).unwrap();
+    let png = render_rollout_strip("baseline policy, trial 2", size, &frames).unwrap();
     assert_eq!(
         png,
-        render_rollout_strip(size, &frames).unwrap(),
+        render_rollout_strip("baseline policy, trial 2", size, &frames).unwrap(),
         "deterministic"
     );
     let p = Pixmap::decode_png(&png).unwrap();
@@ -379,8 +380,12 @@ async fn rollout_strips_and_the_whole_report() {
     // The fingertip (red) is drawn in every frame.
     assert!(count_colour(&png, (196, 78, 82)) > 20 * frames.len());
     keep("rollout-baseline-6x14.png", &png);
-    assert!(render_rollout_strip(size, &[]).is_err());
-    assert!(render_rollout_strip(size, &vec![frames[0]; 65]).is_err());
+    // A push of a few pixels still gets its arrow (a short arrow's head once panicked).
+    let mut nudged = frames[0];
+    nudged.fingertip.x += 0.002;
+    assert!(render_rollout_strip("learned policy, trial 0", size, &[frames[0], nudged]).is_ok());
+    assert!(render_rollout_strip("baseline policy, trial 2", size, &[]).is_err());
+    assert!(render_rollout_strip("baseline policy, trial 2", size, &vec![frames[0]; 65]).is_err());
 
     // Everything the report job writes, stored under report/.
     let t = Table1::build(&campaign_records(true), dataset()).unwrap();
@@ -403,4 +408,59 @@ async fn rollout_strips_and_the_whole_report() {
     for r in &refs {
         store.get_verified(r).await.unwrap();
     }
+}
+
+/// A real evaluation (the baseline's, 2 trials) recorded as `policy` on `size`.
+fn recorded(policy: &str, split: Split, size: &str) -> EvalRecord {
+    let size = CuboidSize::parse_cm(size).unwrap();
+    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default()).unwrap();
+    let protocol = EvalProtocol {
+        trials: 2,
+        ..EvalProtocol::default()
+    };
+    let mut summary = evaluate(&world, || BaselinePolicy::new(size), &protocol);
+    summary.policy = policy.into();
+    EvalRecord::new(split, summary)
+}
+
+#[test]
+fn example_strips_show_the_learned_policy_or_else_the_expert() {
+    let mut records = vec![
+        recorded("expert", Split::Training, "6x14"),
+        recorded("baseline", Split::Training, "6x14"),
+        recorded("expert", Split::Training, "4x10"),
+        recorded("expert", Split::Training, "8x18"),
+        recorded("baseline", Split::Novel, "5x13"),
+    ];
+    let example = records[0].summary.example.clone().unwrap();
+    assert_eq!(
+        example.frames.len(),
+        records[0].summary.results[example.index].pushes + 1
+    );
+    assert!(example.success);
+
+    // Data-only: the expert's, on the two smallest training sizes (no novel expert record).
+    let names = |strips: &[(String, Vec<u8>)]| -> Vec<String> {
+        strips.iter().map(|(n, _)| n.clone()).collect()
+    };
+    let strips = example_strips(&records).unwrap();
+    assert_eq!(names(&strips), ["expert-4x10", "expert-6x14"]);
+    for (_, png) in &strips {
+        assert!(Pixmap::decode_png(png).is_ok());
+    }
+
+    // With the learned policy: only its strips, training sizes first, then one novel size.
+    records.push(recorded("learned", Split::Novel, "7x20"));
+    records.push(recorded("learned", Split::Novel, "5x13"));
+    records.push(recorded("learned", Split::Training, "6x14"));
+    let mut without_example = recorded("learned", Split::Training, "4x10");
+    without_example.summary.example = None;
+    records.push(without_example);
+    let strips = example_strips(&records).unwrap();
+    assert_eq!(names(&strips), ["learned-6x14", "learned-5x13"]);
+    keep("rollout-example-learned-6x14.png", &strips[0].1);
+
+    // Eval records keep the example through their JSON.
+    let back = EvalRecord::from_json("k", &records[0].to_json_bytes()).unwrap();
+    assert_eq!(back.summary.example, records[0].summary.example);
 }

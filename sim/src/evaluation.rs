@@ -101,6 +101,21 @@ pub struct EvalSummary {
     pub mean_pushes: Option<f64>,
     /// Every trial, ordered by index.
     pub results: Vec<TrialResult>,
+    /// The scenes of one trial, for pictures (the reports' rollout strips); `None` when the
+    /// summary was read from JSON written without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub example: Option<TrialFrames>,
+}
+
+/// The scenes of one trial: before the first push, then after each push (approach included).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialFrames {
+    /// Trial index.
+    pub index: usize,
+    /// Whether the trial succeeded.
+    pub success: bool,
+    /// `1 + pushes` scenes.
+    pub frames: Vec<SceneState>,
 }
 
 impl EvalSummary {
@@ -204,7 +219,18 @@ pub fn run_trial<P: Policy>(
     protocol: &EvalProtocol,
     index: usize,
 ) -> TrialResult {
+    run_recorded_trial(world, policy, protocol, index).0
+}
+
+/// [`run_trial`], also returning the scene before the first push and after every push.
+pub fn run_recorded_trial<P: Policy>(
+    world: &PushWorld,
+    policy: &mut P,
+    protocol: &EvalProtocol,
+    index: usize,
+) -> (TrialResult, Vec<SceneState>) {
     let mut scene = initial_scene(world, protocol, index);
+    let mut frames = vec![scene];
     let mut renderer = policy
         .needs_observation()
         .then(|| Renderer::new(DepthCamera::default(), *world.cuboid()));
@@ -248,34 +274,46 @@ pub fn run_trial<P: Policy>(
         pushes += 1;
         travel_m += outcome.travel;
         scene = outcome.after;
+        frames.push(scene);
         if in_goal_region(scene.cuboid.ori_deg()) {
             success = true;
             break;
         }
     }
-    TrialResult {
+    let result = TrialResult {
         index,
         success,
         pushes,
         travel_m,
         final_ori_deg: scene.cuboid.ori_deg(),
         error,
-    }
+    };
+    (result, frames)
 }
 
 /// Runs every trial of `protocol` in parallel, each with its own policy from `make_policy`.
 ///
 /// Results are ordered by trial index and every trial depends only on (seed, index), so the
-/// summary is identical whatever the number of threads.
+/// summary is identical whatever the number of threads. Its example is the first successful
+/// trial (trial 0 when none succeeded).
 pub fn evaluate<P: Policy, F: Fn() -> P + Sync>(
     world: &PushWorld,
     make_policy: F,
     protocol: &EvalProtocol,
 ) -> EvalSummary {
-    let results: Vec<TrialResult> = (0..protocol.trials)
+    let (results, mut frames): (Vec<TrialResult>, Vec<Vec<SceneState>>) = (0..protocol.trials)
         .into_par_iter()
-        .map(|i| run_trial(world, &mut make_policy(), protocol, i))
-        .collect();
+        .map(|i| run_recorded_trial(world, &mut make_policy(), protocol, i))
+        .unzip();
+    let example = results
+        .iter()
+        .position(|r| r.success)
+        .or((!results.is_empty()).then_some(0))
+        .map(|i| TrialFrames {
+            index: results[i].index,
+            success: results[i].success,
+            frames: std::mem::take(&mut frames[i]),
+        });
     let trials = results.len();
     let won: Vec<&TrialResult> = results.iter().filter(|r| r.success).collect();
     let successes = won.len();
@@ -301,6 +339,7 @@ pub fn evaluate<P: Policy, F: Fn() -> P + Sync>(
         mean_travel_m: mean(|r| r.travel_m),
         mean_pushes: mean(|r| r.pushes as f64),
         results,
+        example,
     }
 }
 

@@ -162,7 +162,8 @@ impl Canvas {
             return;
         }
         let (ux, uy) = (dx / len, dy / len);
-        let head = (4.0 * width).clamp(6.0, len * 0.6);
+        // At least 6 px, but never more than 60% of a short arrow.
+        let head = (4.0 * width).max(6.0).min(len * 0.6);
         let base = (b.0 - ux * head, b.1 - uy * head);
         self.line(a, base, width, c);
         let (px, py) = (-uy * head * 0.5, ux * head * 0.5);

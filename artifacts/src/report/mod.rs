@@ -18,7 +18,7 @@ mod plot;
 mod strip;
 
 pub use plot::{plot_success_png, plot_travel_png};
-pub use strip::{MAX_STRIP_FRAMES, render_rollout_strip};
+pub use strip::{MAX_STRIP_FRAMES, example_strips, render_rollout_strip};
 
 use crate::error::{Error, Result};
 use crate::eval::{EvalRecord, Split};

@@ -7,6 +7,7 @@
 
 use super::draw::{Align, Canvas, Rgba};
 use crate::error::{Error, Result};
+use crate::eval::{EvalRecord, Split};
 use crate::keys::size_label;
 use pushgen_sim::geometry::{Footprint, GOAL_MAX_DEG, GOAL_MIN_DEG, in_goal_region};
 use pushgen_sim::world::{FINGERTIP_RADIUS, SceneState};
@@ -14,6 +15,49 @@ use pushgen_sim::{CuboidSize, Vec2};
 
 /// The most frames one strip draws.
 pub const MAX_STRIP_FRAMES: usize = 64;
+
+/// The report's rollout strips, `(name, png)` with names `{policy}-{size}`: the example trial
+/// (see `EvalSummary::example`) of the learned policy, or of the expert in a data-only
+/// campaign, on the first two training sizes and the first novel size. Records without an
+/// example are passed over; a trial longer than [`MAX_STRIP_FRAMES`] frames shows its start.
+pub fn example_strips(records: &[EvalRecord]) -> Result<Vec<(String, Vec<u8>)>> {
+    let policy = if records.iter().any(|r| r.summary.policy == "learned") {
+        "learned"
+    } else {
+        "expert"
+    };
+    let mut chosen: Vec<&EvalRecord> = records
+        .iter()
+        .filter(|r| r.summary.policy == policy && r.summary.example.is_some())
+        .collect();
+    chosen.sort_by(|a, b| {
+        (a.split, a.summary.size_cm.0, a.summary.size_cm.1)
+            .partial_cmp(&(b.split, b.summary.size_cm.0, b.summary.size_cm.1))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    let training = chosen.iter().filter(|r| r.split == Split::Training).take(2);
+    let novel = chosen.iter().filter(|r| r.split == Split::Novel).take(1);
+    let mut strips = vec![];
+    for record in training.chain(novel) {
+        let Some(example) = &record.summary.example else {
+            continue;
+        };
+        let size = record.size()?;
+        let frames = &example.frames[..example.frames.len().min(MAX_STRIP_FRAMES)];
+        let outcome = if example.success {
+            "success"
+        } else {
+            "failure"
+        };
+        let title = format!(
+            "{policy} policy, {} size, trial {} ({outcome})",
+            record.split, example.index
+        );
+        let png = render_rollout_strip(&title, size, frames)?;
+        strips.push((format!("{policy}-{}", size_label(size)), png));
+    }
+    Ok(strips)
+}
 
 const TILE: f32 = 260.0;
 const CAPTION: f32 = 44.0;
@@ -68,8 +112,13 @@ impl View {
 }
 
 /// A PNG strip of `frames` (the scene before the first push, then after each push) of a
-/// rollout of a cuboid of `size`: up to 8 tiles a row, at most [`MAX_STRIP_FRAMES`] frames.
-pub fn render_rollout_strip(size: CuboidSize, frames: &[SceneState]) -> Result<Vec<u8>> {
+/// rollout of a cuboid of `size`, headed by `title` (e.g. `learned policy, trial 3`): up to 8
+/// tiles a row, at most [`MAX_STRIP_FRAMES`] frames.
+pub fn render_rollout_strip(
+    title: &str,
+    size: CuboidSize,
+    frames: &[SceneState],
+) -> Result<Vec<u8>> {
     if frames.is_empty() || frames.len() > MAX_STRIP_FRAMES {
         return Err(Error::Report {
             reason: format!(
@@ -104,10 +153,7 @@ pub fn render_rollout_strip(size: CuboidSize, frames: &[SceneState]) -> Result<V
     canvas.text(
         PAD,
         10.0,
-        &format!(
-            "Rollout of a {} cm cuboid, {pushes} pushes",
-            size_label(size)
-        ),
+        &format!("{title}: {} cm cuboid, {pushes} pushes", size_label(size)),
         2,
         Align::Left,
         Rgba::BLACK,

@@ -1,6 +1,7 @@
 //! Whole-system tests with real processes on loopback: `pushgen up` with two workers running
-//! the smoke campaign end to end, reruns giving byte-identical shards, and a worker killed
-//! with SIGKILL in the middle of a rollouts job losing and duplicating nothing.
+//! the smoke campaign end to end, reruns giving byte-identical shards, a worker killed with
+//! SIGKILL in the middle of a rollouts job losing and duplicating nothing, the smoke campaign
+//! with a trainer, and a trainer killed after its first checkpoint resuming from it.
 
 use pushgen_artifacts::{ArtifactKind, ArtifactStore, Manifest, ShardReader, verify_manifest};
 use pushgen_e2e::{Proc, bin, http_get, json_of, pushgen, wait_for};
@@ -42,9 +43,11 @@ fn shard_digests(m: &Manifest) -> BTreeMap<String, String> {
         .collect()
 }
 
-fn submit_and_watch(data: &[&str], spec_args: &[&str]) -> String {
+/// `pushgen submit` with `spec_args` (`--preset smoke`, `--spec FILE`, ...) and connection
+/// flags `conn` (`--data DIR` or `--endpoint URL --token T`); the campaign id.
+fn submit(conn: &[&str], spec_args: &[&str]) -> String {
     let mut args = vec!["submit"];
-    args.extend_from_slice(data);
+    args.extend_from_slice(conn);
     args.extend_from_slice(spec_args);
     let out = pushgen(&args);
     assert!(
@@ -52,10 +55,20 @@ fn submit_and_watch(data: &[&str], spec_args: &[&str]) -> String {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let id = String::from_utf8(out.stdout).unwrap().trim().to_string();
-    let mut args = vec!["watch", id.as_str(), "--json"];
-    args.extend_from_slice(data);
-    let watched = json_of(&pushgen(&args));
+    String::from_utf8(out.stdout).unwrap().trim().to_string()
+}
+
+/// `pushgen watch ID --json` with connection flags `conn`: the final status.
+fn watch_json(conn: &[&str], id: &str) -> serde_json::Value {
+    let mut args = vec!["watch", id, "--json"];
+    args.extend_from_slice(conn);
+    json_of(&pushgen(&args))
+}
+
+/// [`submit`], then [`watch_json`] until it ends, which must be in success.
+fn submit_and_watch(conn: &[&str], spec_args: &[&str]) -> String {
+    let id = submit(conn, spec_args);
+    let watched = watch_json(conn, &id);
     assert_eq!(watched["state"], "succeeded", "{watched:#}");
     id
 }
@@ -146,6 +159,11 @@ fn smoke_campaign_end_to_end_with_two_workers() {
     assert!(rows.iter().any(|r| r["policy"] == "baseline"));
     assert!(rows.iter().any(|r| r["policy"] == "expert"));
     assert_eq!(report["dataset"]["pairs"], counts.pairs);
+    // Without a learned policy the strips show the expert, on up to two training sizes.
+    assert_eq!(
+        report_strips(&artifacts, &m, "expert"),
+        spec.training_sizes.len().min(2)
+    );
 
     // The same spec again: byte-identical shards.
     let again = submit_and_watch(&d, &["--preset", "smoke", "--no-train"]);
@@ -166,6 +184,80 @@ fn smoke_campaign_end_to_end_with_two_workers() {
     assert!(!data.join("endpoint.json").exists());
     let logs = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(exit.unwrap().success(), "{logs}");
+}
+
+/// Starts `pushgen-coordinator serve` on loopback with short leases (2 s TTL, heartbeats every
+/// 0.3 s, 0.2 s retry backoff), its SQLite file and artifacts under `data`, and returns it with
+/// its gRPC endpoint once it listens.
+fn start_coordinator(data: &Path, token: &str) -> (Proc, String) {
+    std::fs::write(data.join("token"), token).unwrap();
+    let artifacts = data.join("artifacts");
+    let db = format!("sqlite://{}", data.join("jobs.db").display());
+    let ready = data.join("ready.json");
+    let coordinator = Proc::start(
+        "coordinator",
+        &bin("pushgen-coordinator"),
+        &[
+            "serve",
+            "--db",
+            &db,
+            "--artifacts",
+            artifacts.to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-listen",
+            "127.0.0.1:0",
+            "--token-file",
+            data.join("token").to_str().unwrap(),
+            "--ready-file",
+            ready.to_str().unwrap(),
+            "--lease-ttl-s",
+            "2",
+            "--heartbeat-s",
+            "0.3",
+            "--backoff-s",
+            "0.2",
+        ],
+        &data.join("coordinator.log"),
+    );
+    let grpc: String = wait_for("the coordinator", Duration::from_secs(60), || {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&ready).ok()?).ok()?;
+        Some(format!("http://{}", v["grpc"].as_str()?))
+    });
+    (coordinator, grpc)
+}
+
+/// Starts `binary args... --endpoint grpc --token token --name name`, logging to
+/// `data/{name}.log`.
+fn connected(
+    data: &Path,
+    binary: &str,
+    args: &[&str],
+    grpc: &str,
+    token: &str,
+    name: &str,
+) -> Proc {
+    let mut all = args.to_vec();
+    all.extend_from_slice(&["--endpoint", grpc, "--token", token, "--name", name]);
+    Proc::start(name, &bin(binary), &all, &data.join(format!("{name}.log")))
+}
+
+/// The jobs of campaign `id`, from the coordinator.
+fn list_jobs(grpc: &str, token: &str, id: &str) -> Vec<v1::JobInfo> {
+    runtime().block_on(async {
+        let mut c = pushgen_proto::connect_campaigns(grpc, token, None)
+            .await
+            .unwrap();
+        c.list_jobs(v1::ListJobsRequest {
+            campaign_id: id.to_string(),
+            state: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+    })
 }
 
 /// A spec whose rollouts jobs run long enough (about a second each here) to be killed in
@@ -198,73 +290,25 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path();
     let token = "e2e-token-kill-test";
-    std::fs::write(data.join("token"), token).unwrap();
     let spec_path = data.join("spec.toml");
     std::fs::write(&spec_path, KILL_SPEC).unwrap();
     let spec_path = spec_path.to_str().unwrap();
     let spec = CampaignSpec::from_toml(KILL_SPEC).unwrap();
     let artifacts = data.join("artifacts");
-    let db = format!("sqlite://{}", data.join("jobs.db").display());
-    let ready = data.join("ready.json");
-    let _coordinator = Proc::start(
-        "coordinator",
-        &bin("pushgen-coordinator"),
-        &[
-            "serve",
-            "--db",
-            &db,
-            "--artifacts",
-            artifacts.to_str().unwrap(),
-            "--listen",
-            "127.0.0.1:0",
-            "--metrics-listen",
-            "127.0.0.1:0",
-            "--token-file",
-            data.join("token").to_str().unwrap(),
-            "--ready-file",
-            ready.to_str().unwrap(),
-            "--lease-ttl-s",
-            "2",
-            "--heartbeat-s",
-            "0.3",
-            "--backoff-s",
-            "0.2",
-        ],
-        &data.join("coordinator.log"),
-    );
-    let grpc: String = wait_for("the coordinator", Duration::from_secs(60), || {
-        let v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&ready).ok()?).ok()?;
-        Some(format!("http://{}", v["grpc"].as_str()?))
-    });
+    let (_coordinator, grpc) = start_coordinator(data, token);
     let conn = ["--endpoint", grpc.as_str(), "--token", token];
     let worker = |name: &str| {
-        Proc::start(
+        connected(
+            data,
+            "pushgen-worker",
+            &["--threads", "1"],
+            &grpc,
+            token,
             name,
-            &bin("pushgen-worker"),
-            &[
-                "--endpoint",
-                &grpc,
-                "--token",
-                token,
-                "--name",
-                name,
-                "--threads",
-                "1",
-            ],
-            &data.join(format!("{name}.log")),
         )
     };
     let victim = worker("victim");
-    let mut args = vec!["submit", "--spec", spec_path];
-    args.extend_from_slice(&conn);
-    let out = pushgen(&args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let id = String::from_utf8(out.stdout).unwrap().trim().to_string();
+    let id = submit(&conn, &["--spec", spec_path]);
 
     // Kill the only worker as soon as it holds a rollouts lease.
     wait_for("a leased rollouts job", CAMPAIGN_TIMEOUT, || {
@@ -276,25 +320,10 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
     victim.signal(nix::sys::signal::Signal::SIGKILL);
     drop(victim);
     let _survivor = worker("survivor");
-    let mut args = vec!["watch", id.as_str(), "--json"];
-    args.extend_from_slice(&conn);
-    assert_eq!(json_of(&pushgen(&args))["state"], "succeeded");
+    assert_eq!(watch_json(&conn, &id)["state"], "succeeded");
 
     // The killed job was leased again after its lease expired.
-    let rt = runtime();
-    let jobs = rt.block_on(async {
-        let mut c = pushgen_proto::connect_campaigns(&grpc, token, None)
-            .await
-            .unwrap();
-        c.list_jobs(v1::ListJobsRequest {
-            campaign_id: id.clone(),
-            state: 0,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-    });
+    let jobs = list_jobs(&grpc, token, &id);
     assert!(
         jobs.iter()
             .any(|j| j.kind == v1::JobKind::Rollouts as i32 && j.attempt >= 2),
@@ -302,6 +331,7 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
     );
 
     // Exactly the expected samples: every (sequence, step) once, every sequence present.
+    let rt = runtime();
     let m = verified_manifest(&artifacts, &id);
     let store = ArtifactStore::open(artifacts.to_str().unwrap()).unwrap();
     let mut seen = BTreeSet::new();
@@ -321,13 +351,8 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
     );
 
     // ...and shards identical to an undisturbed run of the same spec.
-    let mut args = vec!["submit", "--spec", spec_path];
-    args.extend_from_slice(&conn);
-    let out = pushgen(&args);
-    let reference = String::from_utf8(out.stdout).unwrap().trim().to_string();
-    let mut args = vec!["watch", reference.as_str(), "--json"];
-    args.extend_from_slice(&conn);
-    assert_eq!(json_of(&pushgen(&args))["state"], "succeeded");
+    let reference = submit(&conn, &["--spec", spec_path]);
+    assert_eq!(watch_json(&conn, &reference)["state"], "succeeded");
     let undisturbed = verified_manifest(&artifacts, &reference);
     assert_eq!(shard_digests(&m), shard_digests(&undisturbed));
     assert_eq!(m.dataset_counts(), undisturbed.dataset_counts());
@@ -392,4 +417,127 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     for r in learned {
         assert_eq!(r["trials"], spec.eval.trials_per_size);
     }
+    // Rollout strips of the learned policy, stored with the report: two training sizes and
+    // one novel size at most.
+    let strips = report_strips(&data.join("artifacts"), &m, "learned");
+    assert_eq!(
+        strips,
+        spec.training_sizes.len().min(2) + spec.novel_sizes.len().min(1),
+        "{:?}",
+        m.of_kind(ArtifactKind::Report)
+            .map(|e| &e.key)
+            .collect::<Vec<_>>()
+    );
+}
+
+/// How many `report/rollout-{policy}-*.png` files the manifest lists, each checked to be a
+/// PNG on disk.
+fn report_strips(artifacts: &Path, m: &Manifest, policy: &str) -> usize {
+    let prefix = format!("rollout-{policy}-");
+    let mut n = 0;
+    for e in m.of_kind(ArtifactKind::Report) {
+        let file = e.key.rsplit('/').next().unwrap();
+        if file.starts_with(&prefix) && file.ends_with(".png") {
+            let bytes = std::fs::read(artifacts.join(&e.key)).unwrap();
+            assert!(bytes.starts_with(b"\x89PNG"), "{} is not a PNG", e.key);
+            n += 1;
+        }
+    }
+    n
+}
+
+/// [`KILL_SPEC`] with training: 400 steps, a checkpoint every 50.
+fn kill_train_spec() -> String {
+    format!(
+        "{KILL_SPEC}\n[train]\nsteps = 400\nbatch_size = 16\ncheckpoint_every = 50\nthreads = 1\n"
+    )
+}
+
+/// The checkpoints a manifest lists: `(file name, sha256)`, in key order.
+fn checkpoints(m: &Manifest) -> Vec<(String, String)> {
+    m.of_kind(ArtifactKind::Checkpoint)
+        .map(|e| {
+            let file = e.key.rsplit('/').next().unwrap().to_string();
+            (file, e.sha256.clone())
+        })
+        .collect()
+}
+
+/// A trainer SIGKILLed after its first checkpoint: a new trainer leases `train` again once the
+/// lease expires, resumes from the last published checkpoint (not from step 0), and the
+/// checkpoints it writes are bit-identical to those of an undisturbed run of the same spec.
+#[test]
+fn killed_trainer_resumes_from_its_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path();
+    let token = "e2e-token-trainer-kill";
+    let spec_text = kill_train_spec();
+    let spec = CampaignSpec::from_toml(&spec_text).unwrap();
+    let spec_path = data.join("spec.toml");
+    std::fs::write(&spec_path, &spec_text).unwrap();
+    let spec_path = spec_path.to_str().unwrap();
+    let artifacts = data.join("artifacts");
+    let (_coordinator, grpc) = start_coordinator(data, token);
+    let conn = ["--endpoint", grpc.as_str(), "--token", token];
+    let _worker = connected(
+        data,
+        "pushgen-worker",
+        &["--threads", "1"],
+        &grpc,
+        token,
+        "worker",
+    );
+    let trainer = |name: &str| {
+        let args = ["--threads", "1", "serve"];
+        connected(data, "pushgen-trainer", &args, &grpc, token, name)
+    };
+
+    let victim = trainer("victim");
+    let id = submit(&conn, &["--spec", spec_path]);
+    let first = artifacts.join(format!("campaigns/{id}/checkpoints/step-00000050.json"));
+    wait_for("the first checkpoint", CAMPAIGN_TIMEOUT, || {
+        first.exists().then_some(())
+    });
+    victim.signal(nix::sys::signal::Signal::SIGKILL);
+    drop(victim);
+    let _survivor = trainer("survivor");
+    assert_eq!(watch_json(&conn, &id)["state"], "succeeded");
+
+    let jobs = list_jobs(&grpc, token, &id);
+    let train = jobs
+        .iter()
+        .find(|j| j.kind == v1::JobKind::Train as i32)
+        .unwrap();
+    assert!(train.attempt >= 2, "train was not leased again: {train:#?}");
+    let log = std::fs::read_to_string(data.join("survivor.log")).unwrap();
+    let resumed = log
+        .lines()
+        .filter(|l| l.contains("resuming from checkpoint"))
+        .find_map(|l| l.split("step=").nth(1))
+        .unwrap_or_else(|| panic!("the survivor did not resume:\n{log}"));
+    let step: u64 = resumed
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(step >= 50 && step.is_multiple_of(50), "resumed from {step}");
+    let train_spec = spec.train.unwrap();
+    let m = verified_manifest(&artifacts, &id);
+    let expected: Vec<String> = (1..=train_spec.steps / train_spec.checkpoint_every)
+        .map(|k| format!("step-{:08}.safetensors", k * train_spec.checkpoint_every))
+        .collect();
+    let killed = checkpoints(&m);
+    assert_eq!(
+        killed.iter().map(|(f, _)| f.clone()).collect::<Vec<_>>(),
+        expected
+    );
+
+    // An undisturbed run of the same spec writes the same checkpoints, bit for bit.
+    let reference = submit(&conn, &["--spec", spec_path]);
+    assert_eq!(watch_json(&conn, &reference)["state"], "succeeded");
+    assert_eq!(
+        checkpoints(&verified_manifest(&artifacts, &reference)),
+        killed
+    );
 }

@@ -14,6 +14,7 @@ use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
 use pushgen_trainer::rollouts::{GenerateSpec, coarse_space, generate};
 use pushgen_trainer::{Checkpoint, Control, DirCheckpointStore, DirShardSource};
 use serde_json::json;
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tch::Device;
@@ -184,14 +185,20 @@ struct TrainArgs {
 }
 
 fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    // A service logs what it does; the one-shot commands only their warnings.
+    let default_level = match cli.command {
+        Command::Serve(_) => "info",
+        _ => "warn",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level)),
         )
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     if let Some(t) = cli.threads {
         ensure!(t >= 1, "--threads must be at least 1");
         tch::set_num_threads(t as i32);

@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::Parser;
 use pushgen_worker::jobs::sim_job_kinds;
 use pushgen_worker::{AgentConfig, SimExecutor, run_agent};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -64,6 +65,7 @@ async fn main() -> anyhow::Result<()> {
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
         .init();
     let a = Args::parse();

@@ -18,11 +18,14 @@
 #                                         (not needed by cargo; handy for running Python)
 # Environment: PUSHGEN_TORCH_VERSION overrides the version (only for trying a new tch).
 
-# Refuses, with the numbers, when the disk holding the venv has too little room for torch.
+# Refuses, with the numbers, when the disk holding the venv has too little room for torch:
+# about 6 GB in all, less what an interrupted earlier install already put there.
 _pushgen_check_disk() {
-    local need_mb=6000 have_mb dir
-    dir="$(dirname "$1")"
-    have_mb="$(df --output=avail -BM "$dir" | tail -1 | tr -dc 0-9)"
+    local need_mb=6000 have_mb used_mb dir="$1"
+    used_mb="$(du -sm "$dir" 2>/dev/null | cut -f1)"
+    need_mb=$((need_mb - ${used_mb:-0}))
+    ((need_mb < 1000)) && need_mb=1000
+    have_mb="$(df --output=avail -BM "$dir" 2>/dev/null | tail -1 | tr -dc 0-9)"
     if [[ -n "$have_mb" && "$have_mb" -lt "$need_mb" ]]; then
         echo "setup-torch: torch needs about ${need_mb} MB free under $dir; only ${have_mb} MB" \
             "are. Free some space (or put the checkout on a larger disk) and rerun." >&2
@@ -58,11 +61,12 @@ PY
             || return 1
         "$py" -m pip install --disable-pip-version-check --quiet --no-cache-dir numpy safetensors \
             || return 1
-        if [[ "$version" == "2.15.0" ]]; then
+        if [[ "$version" == "2.15.0" && "$(uname -sm)" == "Linux x86_64" ]]; then
             # One pinned wheel at a time (see the requirements file for why), and no cache:
             # pip's cache would keep another 3 GB of wheels after the install.
             local req
             while read -r req; do
+                req="${req%$'\r'}"
                 [[ -z "$req" || "$req" == \#* ]] && continue
                 echo "setup-torch: $req" >&2
                 "$py" -m pip install --disable-pip-version-check --quiet --no-cache-dir \

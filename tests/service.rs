@@ -228,8 +228,8 @@ fn start_coordinator(data: &Path, token: &str) -> (Proc, String) {
     (coordinator, grpc)
 }
 
-/// Starts `binary args... --endpoint grpc --token token --name name`, logging to
-/// `data/{name}.log`.
+/// Starts `binary args... --endpoint grpc --token token --name name`, logging at info level
+/// (whatever RUST_LOG the tests run with) to `data/{name}.log`.
 fn connected(
     data: &Path,
     binary: &str,
@@ -240,7 +240,27 @@ fn connected(
 ) -> Proc {
     let mut all = args.to_vec();
     all.extend_from_slice(&["--endpoint", grpc, "--token", token, "--name", name]);
-    Proc::start(name, &bin(binary), &all, &data.join(format!("{name}.log")))
+    let log = data.join(format!("{name}.log"));
+    Proc::start_with_env(name, &bin(binary), &all, &[("RUST_LOG", "info")], &log)
+}
+
+/// The keys of the artifacts the coordinator has registered for campaign `id`.
+fn registered_keys(grpc: &str, token: &str, id: &str) -> Vec<String> {
+    runtime().block_on(async {
+        let mut c = pushgen_proto::connect_campaigns(grpc, token, None)
+            .await
+            .unwrap();
+        c.list_artifacts(v1::ListArtifactsRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .artifacts
+        .into_iter()
+        .filter_map(|a| a.artifact.map(|r| r.key))
+        .collect()
+    })
 }
 
 /// The jobs of campaign `id`, from the coordinator.
@@ -494,9 +514,13 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
 
     let victim = trainer("victim");
     let id = submit(&conn, &["--spec", spec_path]);
-    let first = artifacts.join(format!("campaigns/{id}/checkpoints/step-00000050.json"));
-    wait_for("the first checkpoint", CAMPAIGN_TIMEOUT, || {
-        first.exists().then_some(())
+    // Kill once the coordinator has registered the first checkpoint (both files): a file on
+    // disk alone may not be published yet, and the next trainer would rightly start over.
+    let first = format!("campaigns/{id}/checkpoints/step-00000050");
+    wait_for("the first registered checkpoint", CAMPAIGN_TIMEOUT, || {
+        let keys = registered_keys(&grpc, token, &id);
+        let has = |ext: &str| keys.iter().any(|k| *k == format!("{first}.{ext}"));
+        (has("json") && has("safetensors")).then_some(())
     });
     victim.signal(nix::sys::signal::Signal::SIGKILL);
     drop(victim);

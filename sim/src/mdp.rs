@@ -208,6 +208,12 @@ impl StateSpace {
         if self.x_max - self.x_min > 2.0 || self.y_max - self.y_min > 2.0 {
             return bad("bounds", "the grid may span at most 2 m".into());
         }
+        if self.nx() == 0 || self.ny() == 0 {
+            return bad(
+                "bounds",
+                format!("each side must span at least one {} m cell", self.cell),
+            );
+        }
         if self.ori_bins == 0 || !self.ori_bins.is_multiple_of(12) || self.ori_bins > 360 {
             return bad(
                 "ori_bins",

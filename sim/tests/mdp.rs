@@ -221,4 +221,11 @@ fn bad_parameters_name_the_field() {
             .to_string()
             .contains("samples")
     );
+    // Bounds narrower than half a cell would leave no cells at all.
+    let mut p = small_real_params();
+    p.space.x_max = p.space.x_min + p.space.cell * 0.4;
+    let err = estimate_transitions(&p, 0..1, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("bounds"), "{err}");
 }

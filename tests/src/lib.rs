@@ -39,9 +39,21 @@ pub struct Proc {
 impl Proc {
     /// Starts `program args`, stdout and stderr to `log`.
     pub fn start(name: &str, program: &Path, args: &[&str], log: &Path) -> Self {
+        Self::start_with_env(name, program, args, &[], log)
+    }
+
+    /// [`Proc::start`] with extra environment variables.
+    pub fn start_with_env(
+        name: &str,
+        program: &Path,
+        args: &[&str],
+        env: &[(&str, &str)],
+        log: &Path,
+    ) -> Self {
         let f = std::fs::File::create(log).expect("log file");
         let child = Command::new(program)
             .args(args)
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(f.try_clone().unwrap())
             .stderr(f)

@@ -17,23 +17,33 @@ use pushgen_sim::{CuboidSize, Vec2};
 pub const MAX_STRIP_FRAMES: usize = 64;
 
 /// The report's rollout strips, `(name, png)` with names `{policy}-{size}`: the example trial
-/// (see `EvalSummary::example`) of the learned policy, or of the expert in a data-only
-/// campaign, on the first two training sizes and the first novel size. Records without an
-/// example are passed over; a trial longer than [`MAX_STRIP_FRAMES`] frames shows its start.
+/// (see `EvalSummary::example`) of the learned policy, or of the expert where no learned
+/// record has one (a data-only campaign), on the two smallest training sizes and the smallest
+/// novel size. Records without an example (or with an empty one) are passed over; a trial
+/// longer than [`MAX_STRIP_FRAMES`] frames shows its start.
 pub fn example_strips(records: &[EvalRecord]) -> Result<Vec<(String, Vec<u8>)>> {
-    let policy = if records.iter().any(|r| r.summary.policy == "learned") {
-        "learned"
-    } else {
-        "expert"
+    let with_example = |policy: &str| -> Vec<&EvalRecord> {
+        records
+            .iter()
+            .filter(|r| r.summary.policy == policy)
+            .filter(|r| {
+                r.summary
+                    .example
+                    .as_ref()
+                    .is_some_and(|e| !e.frames.is_empty())
+            })
+            .collect()
     };
-    let mut chosen: Vec<&EvalRecord> = records
-        .iter()
-        .filter(|r| r.summary.policy == policy && r.summary.example.is_some())
-        .collect();
+    let (policy, mut chosen) = match with_example("learned") {
+        learned if !learned.is_empty() => ("learned", learned),
+        _ => ("expert", with_example("expert")),
+    };
     chosen.sort_by(|a, b| {
-        (a.split, a.summary.size_cm.0, a.summary.size_cm.1)
-            .partial_cmp(&(b.split, b.summary.size_cm.0, b.summary.size_cm.1))
-            .unwrap_or(std::cmp::Ordering::Equal)
+        let (sa, sb) = (a.summary.size_cm, b.summary.size_cm);
+        a.split
+            .cmp(&b.split)
+            .then(sa.0.total_cmp(&sb.0))
+            .then(sa.1.total_cmp(&sb.1))
     });
     let training = chosen.iter().filter(|r| r.split == Split::Training).take(2);
     let novel = chosen.iter().filter(|r| r.split == Split::Novel).take(1);

@@ -60,7 +60,7 @@ pub fn example_strips(records: &[EvalRecord]) -> Result<Vec<(String, Vec<u8>)>> 
             "failure"
         };
         let title = format!(
-            "{policy} policy, {} size, trial {} ({outcome})",
+            "{policy}, {} size, trial {} ({outcome})",
             record.split, example.index
         );
         let png = render_rollout_strip(&title, size, frames)?;
@@ -156,28 +156,24 @@ pub fn render_rollout_strip(
     let view = View::fit(size, frames);
     let cols = frames.len().min(PER_ROW);
     let rows = frames.len().div_ceil(PER_ROW);
-    let width = (PAD + cols as f32 * (TILE + PAD)).ceil() as u32;
+    let pushes = frames.len() - 1;
+    let plural = if pushes == 1 { "" } else { "es" };
+    let heading = format!(
+        "{title}: {} cm cuboid, {pushes} push{plural}",
+        size_label(size)
+    );
+    let legend = format!(
+        "top view, +y away from the robot, 5 cm grid; green wedge: goal orientations {GOAL_MIN_DEG:.0}-{GOAL_MAX_DEG:.0} deg; arrow: fingertip move"
+    );
+    // Wide enough for the tiles and for the heading and legend of a short rollout.
+    let text_width = Canvas::text_width(&heading, 2).max(Canvas::text_width(&legend, 1));
+    let width = (PAD + cols as f32 * (TILE + PAD))
+        .max(2.0 * PAD + text_width)
+        .ceil() as u32;
     let height = (HEADER + rows as f32 * (TILE + CAPTION + PAD)).ceil() as u32;
     let mut canvas = Canvas::new(width, height, Rgba::WHITE)?;
-    let pushes = frames.len() - 1;
-    canvas.text(
-        PAD,
-        10.0,
-        &format!("{title}: {} cm cuboid, {pushes} pushes", size_label(size)),
-        2,
-        Align::Left,
-        Rgba::BLACK,
-    );
-    canvas.text(
-        PAD,
-        32.0,
-        &format!(
-            "top view, +y away from the robot, 5 cm grid; green wedge: goal orientations {GOAL_MIN_DEG:.0}-{GOAL_MAX_DEG:.0} deg; arrow: fingertip move"
-        ),
-        1,
-        Align::Left,
-        Rgba::GREY,
-    );
+    canvas.text(PAD, 10.0, &heading, 2, Align::Left, Rgba::BLACK);
+    canvas.text(PAD, 32.0, &legend, 1, Align::Left, Rgba::GREY);
     for (i, f) in frames.iter().enumerate() {
         let tile = draw_tile(size, &view, f, i.checked_sub(1).map(|p| &frames[p]))?;
         let (col, row) = (i % PER_ROW, i / PER_ROW);

@@ -9,6 +9,7 @@ use super::draw::{Align, Canvas, Rgba};
 use crate::error::{Error, Result};
 use crate::eval::{EvalRecord, Split};
 use crate::keys::size_label;
+use pushgen_sim::evaluation::TrialFrames;
 use pushgen_sim::geometry::{Footprint, GOAL_MAX_DEG, GOAL_MIN_DEG, in_goal_region};
 use pushgen_sim::world::{FINGERTIP_RADIUS, SceneState};
 use pushgen_sim::{CuboidSize, Vec2};
@@ -22,36 +23,35 @@ pub const MAX_STRIP_FRAMES: usize = 64;
 /// novel size. Records without an example (or with an empty one) are passed over; a trial
 /// longer than [`MAX_STRIP_FRAMES`] frames shows its start.
 pub fn example_strips(records: &[EvalRecord]) -> Result<Vec<(String, Vec<u8>)>> {
-    let with_example = |policy: &str| -> Vec<&EvalRecord> {
+    let with_example = |policy: &str| -> Vec<(&EvalRecord, &TrialFrames)> {
         records
             .iter()
             .filter(|r| r.summary.policy == policy)
-            .filter(|r| {
-                r.summary
-                    .example
-                    .as_ref()
-                    .is_some_and(|e| !e.frames.is_empty())
-            })
+            .filter_map(|r| Some((r, r.summary.example.as_ref()?)))
+            .filter(|(_, e)| !e.frames.is_empty())
             .collect()
     };
     let (policy, mut chosen) = match with_example("learned") {
         learned if !learned.is_empty() => ("learned", learned),
         _ => ("expert", with_example("expert")),
     };
-    chosen.sort_by(|a, b| {
+    chosen.sort_by(|(a, _), (b, _)| {
         let (sa, sb) = (a.summary.size_cm, b.summary.size_cm);
         a.split
             .cmp(&b.split)
             .then(sa.0.total_cmp(&sb.0))
             .then(sa.1.total_cmp(&sb.1))
     });
-    let training = chosen.iter().filter(|r| r.split == Split::Training).take(2);
-    let novel = chosen.iter().filter(|r| r.split == Split::Novel).take(1);
+    let training = chosen
+        .iter()
+        .filter(|(r, _)| r.split == Split::Training)
+        .take(2);
+    let novel = chosen
+        .iter()
+        .filter(|(r, _)| r.split == Split::Novel)
+        .take(1);
     let mut strips = vec![];
-    for record in training.chain(novel) {
-        let Some(example) = &record.summary.example else {
-            continue;
-        };
+    for (record, example) in training.chain(novel) {
         let size = record.size()?;
         let frames = &example.frames[..example.frames.len().min(MAX_STRIP_FRAMES)];
         let outcome = if example.success {

@@ -5,15 +5,12 @@
 //! These are the storage-side builders taking plain values; the same keys built anywhere else
 //! must agree with these (the tests below pin the exact strings).
 
-use pushgen_sim::geometry::CuboidSize;
+use pushgen_core::CuboidSize;
 
 /// File name of a campaign's manifest, under its prefix.
 pub const MANIFEST_FILE: &str = "manifest.json";
 
-/// The prefix of everything a campaign writes: `campaigns/{campaign_id}/`.
-pub fn campaign_prefix(campaign_id: &str) -> String {
-    format!("campaigns/{campaign_id}/")
-}
+pub use pushgen_core::keys::campaign_prefix;
 
 /// A size as keys (and reports) write it: `6x14`, short side first, in cm.
 pub fn size_label(size: CuboidSize) -> String {

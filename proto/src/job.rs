@@ -18,27 +18,9 @@
 
 use crate::spec::{SpecError, size_from_proto, size_to_proto};
 use crate::v1;
-use pushgen_sim::CuboidSize;
-use sha2::{Digest, Sha256};
-
-/// The prefix of every artifact of a campaign, `campaigns/{campaign_id}/`, for the coordinator
-/// (which hands it to jobs and lists artifacts by it, and does not link the artifact store).
-/// `pushgen_artifacts::keys` builds every key under the same prefix (pinned by a worker test).
-pub fn campaign_prefix(campaign_id: &str) -> String {
-    format!("campaigns/{campaign_id}/")
-}
-
-/// `derive_seed(campaign_seed, job_key)`: the first 8 bytes, as a little-endian u64, of
-/// `sha256(campaign_seed.to_le_bytes() || job_key)`.
-pub fn derive_seed(campaign_seed: u64, job_key: &str) -> u64 {
-    let mut h = Sha256::new();
-    h.update(campaign_seed.to_le_bytes());
-    h.update(job_key.as_bytes());
-    let d = h.finalize();
-    let mut b = [0u8; 8];
-    b.copy_from_slice(&d[..8]);
-    u64::from_le_bytes(b)
-}
+use pushgen_core::CuboidSize;
+pub use pushgen_core::derive_seed;
+pub use pushgen_core::keys::campaign_prefix;
 
 impl v1::EvalPolicy {
     /// Lowercase name used in keys and stage names: `baseline`, `expert`, `learned`.
@@ -315,25 +297,6 @@ impl JobParams {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn derive_seed_is_pinned() {
-        // Computed independently: Python's
-        // hashlib.sha256(struct.pack('<Q', 1) + b'rollouts/6x14/000000-000050'), first 8
-        // bytes little-endian. Changing it changes every artifact of every campaign.
-        assert_eq!(
-            derive_seed(1, "rollouts/6x14/000000-000050"),
-            0x1bbc_2205_8890_5003
-        );
-        assert_eq!(
-            derive_seed(42, "transitions/6x14/000000-016384"),
-            0x0380_acac_adeb_d06a
-        );
-        assert_ne!(
-            derive_seed(2, "rollouts/6x14/000000-000050"),
-            0x1bbc_2205_8890_5003
-        );
-    }
 
     #[test]
     fn key_stems_follow_the_contract() {

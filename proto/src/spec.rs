@@ -32,8 +32,7 @@
 
 use crate::job::JobParams;
 use crate::v1;
-use pushgen_sim::CuboidSize;
-use pushgen_sim::mdp::StateSpace;
+use pushgen_core::{CuboidSize, StateSpace};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -62,7 +61,7 @@ impl SpecError {
     }
 }
 
-/// The discretised MDP of the expert (see `pushgen_sim::mdp`).
+/// The discretised MDP of the expert (see `pushgen_core::state_space` and `pushgen_sim::mdp`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MdpSpec {
@@ -238,7 +237,7 @@ pub struct EvalSpec {
 impl Default for EvalSpec {
     /// The paper's 50 trials and the simulator's 50-push budget.
     fn default() -> Self {
-        let p = pushgen_sim::evaluation::EvalProtocol::default();
+        let p = pushgen_core::EvalProtocol::default();
         Self {
             trials_per_size: p.trials as u32,
             push_budget: p.push_budget as u32,
@@ -761,7 +760,7 @@ pub fn size_from_proto(s: Option<&v1::CuboidSize>, field: &str) -> Result<Cuboid
 
 /// Serde for `Vec<CuboidSize>` as `["6x14", ...]`.
 mod sizes_cm {
-    use pushgen_sim::CuboidSize;
+    use pushgen_core::CuboidSize;
     use serde::{Deserialize, Deserializer, Serializer, de::Error, ser::SerializeSeq};
 
     pub fn serialize<S: Serializer>(v: &[CuboidSize], s: S) -> Result<S::Ok, S::Error> {

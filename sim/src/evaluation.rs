@@ -36,32 +36,7 @@ use serde::{Deserialize, Serialize};
 /// z of the two-sided 95% normal quantile, for the Wilson score interval.
 pub const Z95: f64 = 1.959964;
 
-/// How an evaluation is run; see the module documentation for the protocol.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct EvalProtocol {
-    /// Number of trials (default 50).
-    pub trials: usize,
-    /// Seed of the initial scenes (default 1).
-    pub seed: u64,
-    /// Pushes allowed per trial before it counts as a failure (default 50).
-    pub push_budget: usize,
-    /// Smallest initial gap between the fingertip's surface and the cuboid, m (default 0.05).
-    pub min_start_gap: f64,
-    /// Largest initial gap between the fingertip's surface and the cuboid, m (default 0.20).
-    pub max_start_gap: f64,
-}
-
-impl Default for EvalProtocol {
-    fn default() -> Self {
-        Self {
-            trials: 50,
-            seed: 1,
-            push_budget: 50,
-            min_start_gap: 0.05,
-            max_start_gap: 0.20,
-        }
-    }
-}
+pub use pushgen_core::protocol::EvalProtocol;
 
 /// What happened in one trial.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,0 +1,16 @@
+//! The one piece of the storage layout that the coordinator needs without linking the artifact
+//! store: the prefix under which a campaign's artifacts live. Every key under it is built in
+//! `pushgen_artifacts::keys`.
+
+/// The prefix of every artifact of a campaign: `campaigns/{campaign_id}/`.
+pub fn campaign_prefix(campaign_id: &str) -> String {
+    format!("campaigns/{campaign_id}/")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn prefix_is_the_contracts() {
+        assert_eq!(super::campaign_prefix("c-1"), "campaigns/c-1/");
+    }
+}

@@ -115,6 +115,11 @@ impl MdpSpec {
         ranges(self.states(), self.states_per_job as u64)
     }
 
+    /// How many `transitions` jobs one size has: `state_ranges().len()`, without building them.
+    pub fn transitions_jobs_per_size(&self) -> usize {
+        range_count(self.states(), self.states_per_job as u64)
+    }
+
     fn validate(&self) -> Result<(), SpecError> {
         let r = self.resolution_m;
         if !(r.is_finite() && (0.002..=0.05).contains(&r)) {
@@ -193,6 +198,14 @@ impl RolloutSpec {
     /// The sequence ranges of the `rollouts` jobs of one size, in order.
     pub fn sequence_ranges(&self) -> Vec<(u64, u64)> {
         ranges(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
+    /// How many `rollouts` jobs one size has: `sequence_ranges().len()`, without building them.
+    pub fn rollouts_jobs_per_size(&self) -> usize {
+        range_count(
             self.sequences_per_size as u64,
             self.sequences_per_job as u64,
         )
@@ -557,8 +570,8 @@ impl CampaignSpec {
         }
         let jobs = self.job_count();
         if jobs > MAX_JOBS {
-            let per_size_t = self.mdp.state_ranges().len();
-            let per_size_r = self.rollouts.sequence_ranges().len();
+            let per_size_t = self.mdp.transitions_jobs_per_size();
+            let per_size_r = self.rollouts.rollouts_jobs_per_size();
             let field = if per_size_t >= per_size_r {
                 "mdp.states_per_job"
             } else {
@@ -579,11 +592,13 @@ impl CampaignSpec {
         self.train.is_some()
     }
 
-    /// How many jobs the campaign's DAG has.
+    /// How many jobs the campaign's DAG has, computed without building any of them (so that
+    /// validation refuses a huge spec in microseconds, before anything is allocated for it).
     pub fn job_count(&self) -> usize {
         let t = self.training_sizes.len();
         let all = t + self.novel_sizes.len();
-        let per_size = self.mdp.state_ranges().len() + 1 + self.rollouts.sequence_ranges().len();
+        let per_size =
+            self.mdp.transitions_jobs_per_size() + 1 + self.rollouts.rollouts_jobs_per_size();
         let learned = if self.trains() { 1 + all } else { 0 };
         t * per_size + all + t + learned + 1
     }
@@ -732,6 +747,11 @@ fn validate_sizes(field: &str, list: &[CuboidSize], min: usize) -> Result<(), Sp
 }
 
 /// Splits `0..total` into consecutive ranges of `per` (the last may be shorter).
+/// The number of ranges [`ranges`] splits `total` into.
+fn range_count(total: u64, per: u64) -> usize {
+    total.div_ceil(per.max(1)) as usize
+}
+
 fn ranges(total: u64, per: u64) -> Vec<(u64, u64)> {
     let per = per.max(1);
     (0..total.div_ceil(per))
@@ -802,6 +822,45 @@ mod tests {
         assert_eq!(paper.training_sizes[0].to_string(), "4x10");
         assert_eq!(paper.novel_sizes[7].to_string(), "7x20");
         assert!(CampaignSpec::preset("huge").is_err());
+    }
+
+    #[test]
+    fn job_counts_per_size_equal_the_ranges_they_stand_for() {
+        for name in PRESETS {
+            let s = CampaignSpec::preset(name).unwrap();
+            assert_eq!(
+                s.mdp.transitions_jobs_per_size(),
+                s.mdp.state_ranges().len()
+            );
+            assert_eq!(
+                s.rollouts.rollouts_jobs_per_size(),
+                s.rollouts.sequence_ranges().len()
+            );
+        }
+        let mut odd = CampaignSpec::smoke();
+        odd.mdp.states_per_job = 1000; // 6,912 states: 6 full ranges and a partial one
+        odd.rollouts.sequences_per_job = 3; // 8 sequences: 3 + 3 + 2
+        assert_eq!(odd.mdp.transitions_jobs_per_size(), 7);
+        assert_eq!(odd.rollouts.rollouts_jobs_per_size(), 3);
+    }
+
+    #[test]
+    fn a_spec_of_hundreds_of_millions_of_jobs_is_refused_without_building_them() {
+        // The spec that used to take 10 s and 5.6 GB to refuse: 2 mm cells over +-1 m, 360
+        // bins and one state per job is 360,000,000 transitions jobs for smoke's one training
+        // size, plus its solve, 2 rollouts, 2 baseline, 1 expert, train, 2 learned and report.
+        let mut s = CampaignSpec::smoke();
+        s.mdp.resolution_m = 0.002;
+        s.mdp.bound_m = 1.0;
+        s.mdp.ori_bins = 360;
+        s.mdp.states_per_job = 1;
+        let e = s.validate().unwrap_err();
+        assert_eq!(e.field, "mdp.states_per_job");
+        assert!(
+            e.message
+                .contains("the campaign would have 360000010 jobs, [1, 100000] allowed"),
+            "{e}"
+        );
     }
 
     #[test]

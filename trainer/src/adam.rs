@@ -1,7 +1,13 @@
-//! Adam (Kingma & Ba), the same update as `torch.optim.Adam` (no weight decay, no amsgrad),
-//! written with tensor operations so that its state (the step count and both moment
+//! Adam (Kingma & Ba), the same update as `torch.optim.Adam` (no weight decay, no amsgrad, no
+//! maximize), written with tensor operations so that its state (the step count and both moment
 //! estimates) can be saved in a checkpoint and restored exactly. tch's own optimiser wraps
 //! libtorch's C++ optimiser, whose state cannot be read out.
+//!
+//! [`Adam::step`] issues the float32 operations of torch's per-tensor implementation
+//! (`_single_tensor_adam`) in the same order; `tests/adam_matches_torch.rs` runs both on the
+//! same gradients and finds every parameter and moment equal after every step. One difference
+//! remains by design: the step count is one for the whole optimiser, where torch keeps one per
+//! parameter and advances it only when that parameter has a gradient (see [`Adam::step`]).
 
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
@@ -127,7 +133,13 @@ impl Adam {
         }
     }
 
-    /// One update of every parameter from its gradient (a parameter without one is skipped).
+    /// One update of every parameter from its gradient.
+    ///
+    /// A parameter without a gradient (only possible before the first backward pass reaches
+    /// it: [`Adam::zero_grad`] zeroes gradients rather than dropping them) is skipped, but the
+    /// shared step count still advances, so its later bias corrections use more steps than
+    /// torch, which counts steps per parameter, would. Training never meets this: every
+    /// parameter of the network gets a gradient from every batch.
     pub fn step(&mut self, params: &[(String, Tensor)]) {
         let _guard = tch::no_grad_guard();
         self.step += 1;
@@ -161,9 +173,10 @@ mod tests {
     use super::*;
 
     #[test]
-    fn minimises_a_quadratic_like_torch_adam() {
+    fn first_step_moves_by_lr_and_a_quadratic_is_minimised() {
         // f(x) = sum((x - 3)^2), x0 = 0: Adam with lr 0.1 moves each coordinate by about lr
-        // per step at first (|update| ~ lr when the gradient's sign is stable).
+        // per step at first (|update| ~ lr when the gradient's sign is stable). Needs no
+        // Python; the step-by-step comparison with torch is tests/adam_matches_torch.rs.
         let x = Tensor::from_slice(&[0f32, 0.0]).set_requires_grad(true);
         let params = vec![("x".to_string(), x)];
         let mut adam = Adam::new(

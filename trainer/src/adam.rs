@@ -6,8 +6,9 @@
 //! [`Adam::step`] issues the float32 operations of torch's per-tensor implementation
 //! (`_single_tensor_adam`) in the same order; `tests/adam_matches_torch.rs` runs both on the
 //! same gradients and finds every parameter and moment equal after every step. One difference
-//! remains by design: the step count is one for the whole optimiser, where torch keeps one per
-//! parameter and advances it only when that parameter has a gradient (see [`Adam::step`]).
+//! remains, which training never meets: the step count is one for the whole optimiser (and one
+//! number in a checkpoint), where torch keeps one per parameter and advances it only when that
+//! parameter has a gradient (see [`Adam::step`]).
 
 use serde::{Deserialize, Serialize};
 use tch::Tensor;

@@ -10,9 +10,12 @@ use pushgen_sim::geometry::CuboidSize;
 /// File name of a campaign's manifest, under its prefix.
 pub const MANIFEST_FILE: &str = "manifest.json";
 
+/// The top-level directory of the store that holds one directory per campaign.
+pub const CAMPAIGNS_DIR: &str = "campaigns";
+
 /// The prefix of everything a campaign writes: `campaigns/{campaign_id}/`.
 pub fn campaign_prefix(campaign_id: &str) -> String {
-    format!("campaigns/{campaign_id}/")
+    format!("{CAMPAIGNS_DIR}/{campaign_id}/")
 }
 
 /// A size as keys (and reports) write it: `6x14`, short side first, in cm.

@@ -13,11 +13,11 @@
 
 use crate::adam::{Adam, AdamConfig};
 use crate::arch::Architecture;
-use crate::data::{DataConfig, hex};
+use crate::data::DataConfig;
 use crate::model::{ModelError, Normalisation, PushNet};
+use pushgen_artifacts::sha256_hex;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
@@ -236,7 +236,7 @@ impl Checkpoint {
         meta.architecture = net.architecture().clone();
         meta.normalisation = *net.normalisation();
         meta.weights_file = format!("{}.safetensors", checkpoint_stem(meta.step));
-        meta.weights_sha256 = hex(&Sha256::digest(&weights));
+        meta.weights_sha256 = sha256_hex(&weights);
         Ok(Self { meta, weights })
     }
 
@@ -272,7 +272,7 @@ impl Checkpoint {
                 path: origin.into(),
                 reason: e.to_string(),
             })?;
-        let sha = hex(&Sha256::digest(&weights));
+        let sha = sha256_hex(&weights);
         if sha != meta.weights_sha256 {
             return Err(CheckpointError::Weights {
                 path: format!("{origin} ({})", meta.weights_file),

@@ -1,6 +1,9 @@
-//! Training data: where shards come from ([`ShardSource`]), checksum verification, the
-//! train/validation split by sequence, the normalisation statistics, and the batch stream
-//! (a background prefetch thread with a seeded shuffle buffer) with bounded memory.
+//! Training data: where shards come from ([`ShardSource`]; [`DirShardSource`] reads one
+//! campaign from a local artifact directory through its `pushgen_artifacts::Manifest`),
+//! verification against the listing (the artifacts crate's size and sha256 check, then its
+//! shard reader), the train/validation split by sequence, the normalisation statistics, and
+//! the batch stream (a background prefetch thread with a seeded shuffle buffer) with bounded
+//! memory.
 //!
 //! Memory: an observation is 80 kB dense but holds only the few hundred pixels that see the
 //! cuboid, so records are kept sparse ([`SparseImage`], ~10 bytes a set pixel) everywhere
@@ -15,7 +18,10 @@
 //! resumed run can skip to (epoch, batch) and see exactly the batches it would have seen.
 
 use crate::model::{IMAGE_LEN, Normalisation};
-use pushgen_artifacts::ShardReader;
+use pushgen_artifacts::keys::{CAMPAIGNS_DIR, MANIFEST_FILE, manifest_key, parse_shard_key};
+use pushgen_artifacts::{
+    ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, sha256_hex,
+};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -37,24 +43,18 @@ pub enum DataError {
         /// What went wrong.
         reason: String,
     },
-    /// A shard's bytes do not match the size or sha256 its listing promised.
-    #[error(
-        "shard {key} is corrupt: {what} is {got}, the manifest says {expected}; \
-         regenerate it (rerun its rollouts job)"
-    )]
-    Checksum {
-        /// The shard's key.
-        key: String,
-        /// `sha256` or `size`.
-        what: &'static str,
-        /// What the bytes give.
-        got: String,
-        /// What the listing says.
-        expected: String,
-    },
-    /// A shard is not in the contract's format (the error names the shard).
+    /// A shard failed the artifacts crate's checks: its size or sha256 differs from its
+    /// listing, or it is not a valid shard (the error names the shard's key).
     #[error(transparent)]
-    Format(#[from] pushgen_artifacts::Error),
+    Shard(#[from] pushgen_artifacts::Error),
+    /// A path given as a dataset holds no usable manifest.
+    #[error("{}: {reason}", path.display())]
+    NotADataset {
+        /// The path given (or the manifest found under it).
+        path: PathBuf,
+        /// What was found and what was expected.
+        reason: String,
+    },
     /// The listing of the dataset is unusable.
     #[error("dataset: {0}")]
     Dataset(String),
@@ -63,7 +63,7 @@ pub enum DataError {
 /// One shard as listed by its source (from the manifest or the job's input artifacts).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ShardInfo {
-    /// Artifact key, e.g. `shards/6x14/000000-000050.safetensors`.
+    /// Artifact key, e.g. `campaigns/c1/shards/6x14/000000-000050.safetensors`.
     pub key: String,
     /// Size of the file, bytes.
     pub size_bytes: u64,
@@ -71,6 +71,30 @@ pub struct ShardInfo {
     pub sha256: String,
     /// Number of records.
     pub records: u64,
+}
+
+impl ShardInfo {
+    /// The artifact reference the shard's bytes are verified against.
+    pub fn artifact_ref(&self) -> ArtifactRef {
+        ArtifactRef {
+            key: self.key.clone(),
+            kind: ArtifactKind::Shard,
+            size_bytes: self.size_bytes,
+            records: self.records,
+            sha256: self.sha256.clone(),
+        }
+    }
+}
+
+impl From<&ManifestEntry> for ShardInfo {
+    fn from(e: &ManifestEntry) -> Self {
+        Self {
+            key: e.key.clone(),
+            size_bytes: e.size_bytes,
+            sha256: e.sha256.clone(),
+            records: e.records,
+        }
+    }
 }
 
 /// Where shards come from: a local directory, the artifact store, memory in tests.
@@ -102,75 +126,139 @@ pub fn dataset_sha256(shards: &[ShardInfo]) -> String {
             })
         })
         .collect();
-    hex(&Sha256::digest(serde_json::to_vec(&v).unwrap_or_default()))
+    sha256_hex(&serde_json::to_vec(&v).unwrap_or_default())
 }
 
-/// Lowercase hex of bytes.
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
+/// What `pushgen-trainer train --data PATH` accepts, for error messages.
+const DATASET_FORMS: &str = "expected a campaign's manifest.json, a campaign directory \
+     (ROOT/campaigns/ID holding manifest.json) or an artifact root holding one campaign \
+     (ROOT/campaigns/ID/manifest.json: `pushgen up` writes ROOT at DATA/artifacts, \
+     `pushgen-trainer gen-data` at its --out)";
 
-/// A campaign directory laid out like the artifact store: `manifest.json` (the contract's
-/// manifest: `artifacts` with `key`, `size_bytes`, `records`, `sha256`) and the shard files
-/// under their keys. Artifacts whose key starts with `shards/` are the dataset.
+/// The shards of one campaign in a local directory laid out like the artifact store: the
+/// campaign's manifest at `ROOT/campaigns/{id}/manifest.json` (the artifacts crate's
+/// [`Manifest`], as the service's report job and `gen-data` write it) and every artifact at
+/// `ROOT/{key}`. The manifest's `shard` artifacts are the dataset; its other artifacts
+/// (experts, evaluations, checkpoints, the report) are ignored.
 #[derive(Debug, Clone)]
 pub struct DirShardSource {
     root: PathBuf,
+    manifest_path: PathBuf,
+    campaign_id: String,
     shards: Vec<ShardInfo>,
-    manifest_sha256: String,
 }
 
 impl DirShardSource {
-    /// Reads `root/manifest.json`.
-    pub fn open(root: &Path) -> Result<Self, DataError> {
-        let path = root.join("manifest.json");
-        let bytes = std::fs::read(&path).map_err(|e| {
-            DataError::Dataset(format!(
-                "cannot read {}: {e} (generate data with `pushgen-trainer gen-data --out {}`)",
-                path.display(),
-                root.display()
-            ))
+    /// Opens the dataset at `path`, which is one of: a campaign's `manifest.json`; a campaign
+    /// directory `ROOT/campaigns/{id}` holding it; an artifact root `ROOT` whose `campaigns/`
+    /// holds exactly one campaign with a manifest. Nothing is read but the manifest; every
+    /// shard is verified against it when it is read.
+    pub fn open(path: &Path) -> Result<Self, DataError> {
+        let found = find_manifest(path)?;
+        let manifest_path = std::fs::canonicalize(&found).map_err(|e| DataError::NotADataset {
+            path: found.clone(),
+            reason: format!("cannot resolve it: {e}"),
         })?;
-        #[derive(Deserialize)]
-        struct Manifest {
-            artifacts: Vec<ShardInfo>,
+        let not_a_dataset = |reason: String| DataError::NotADataset {
+            path: manifest_path.clone(),
+            reason,
+        };
+        let bytes = std::fs::read(&manifest_path)
+            .map_err(|e| not_a_dataset(format!("cannot read it: {e}")))?;
+        let manifest = Manifest::from_json(MANIFEST_FILE, &bytes)
+            .map_err(|e| not_a_dataset(format!("{e}; {DATASET_FORMS}")))?;
+        let id = &manifest.campaign_id;
+        // Keys are relative to the artifact root, where the manifest lies at its own key.
+        let own_key = manifest_key(id);
+        let root = manifest_path
+            .ancestors()
+            .nth(Path::new(&own_key).components().count())
+            .filter(|root| root.join(&own_key) == manifest_path)
+            .ok_or_else(|| {
+                not_a_dataset(format!(
+                    "this is campaign {id}'s manifest, whose keys are relative to the artifact \
+                     root: it must lie at ROOT/{own_key}"
+                ))
+            })?
+            .to_path_buf();
+        let mut shards = Vec::new();
+        for e in manifest.of_kind(ArtifactKind::Shard) {
+            if parse_shard_key(&e.key).is_none_or(|p| &p.campaign_id != id) {
+                return Err(not_a_dataset(format!(
+                    "lists {:?} as a shard, which is not a shard key of campaign {id}",
+                    e.key
+                )));
+            }
+            shards.push(ShardInfo::from(e));
         }
-        let m: Manifest = serde_json::from_slice(&bytes)
-            .map_err(|e| DataError::Dataset(format!("{}: {e}", path.display())))?;
-        let shards: Vec<ShardInfo> = m
-            .artifacts
-            .into_iter()
-            .filter(|a| a.key.starts_with("shards/"))
-            .collect();
         if shards.is_empty() {
-            return Err(DataError::Dataset(format!(
-                "{} lists no shards/ artifacts",
-                path.display()
+            return Err(not_a_dataset(format!(
+                "campaign {id}'s manifest lists no shards (its {} artifacts hold no rollouts)",
+                manifest.artifacts.len()
             )));
         }
         Ok(Self {
-            root: root.to_path_buf(),
+            root,
+            manifest_path,
+            campaign_id: id.clone(),
             shards,
-            manifest_sha256: hex(&Sha256::digest(&bytes)),
         })
     }
 
-    /// Writes `manifest.json` for `shards` under `root` (the layout [`DirShardSource::open`]
-    /// reads), sorted by key.
-    pub fn write_manifest(root: &Path, shards: &[ShardInfo]) -> std::io::Result<()> {
-        let mut sorted = shards.to_vec();
-        sorted.sort_by(|a, b| a.key.cmp(&b.key));
-        let artifacts: Vec<serde_json::Value> = sorted
-            .iter()
-            .map(|s| {
-                serde_json::json!({
-                    "key": s.key, "kind": "shard", "size_bytes": s.size_bytes,
-                    "records": s.records, "sha256": s.sha256,
-                })
-            })
-            .collect();
-        let text = serde_json::to_string_pretty(&serde_json::json!({ "artifacts": artifacts }))?;
-        std::fs::write(root.join("manifest.json"), text)
+    /// The manifest the dataset was read from.
+    pub fn manifest_path(&self) -> &Path {
+        &self.manifest_path
+    }
+
+    /// The campaign the shards belong to.
+    pub fn campaign_id(&self) -> &str {
+        &self.campaign_id
+    }
+}
+
+/// The manifest a dataset path means (see [`DirShardSource::open`]).
+fn find_manifest(path: &Path) -> Result<PathBuf, DataError> {
+    let fail = |reason: String| DataError::NotADataset {
+        path: path.to_path_buf(),
+        reason,
+    };
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !path.is_dir() {
+        return Err(fail(format!("does not exist; {DATASET_FORMS}")));
+    }
+    if path.join(MANIFEST_FILE).is_file() {
+        return Ok(path.join(MANIFEST_FILE));
+    }
+    let campaigns = path.join(CAMPAIGNS_DIR);
+    if !campaigns.is_dir() {
+        return Err(fail(format!(
+            "holds neither {MANIFEST_FILE} nor {CAMPAIGNS_DIR}/; {DATASET_FORMS}"
+        )));
+    }
+    let entries = std::fs::read_dir(&campaigns)
+        .map_err(|e| fail(format!("cannot list {CAMPAIGNS_DIR}/: {e}")))?;
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| Some(e.ok()?.path().join(MANIFEST_FILE)))
+        .filter(|m| m.is_file())
+        .collect();
+    found.sort();
+    match &found[..] {
+        [one] => Ok(one.clone()),
+        [] => Err(fail(format!(
+            "no campaign under {CAMPAIGNS_DIR}/ has a {MANIFEST_FILE} (a campaign's report \
+             job writes it when the campaign completes); {DATASET_FORMS}"
+        ))),
+        many => Err(fail(format!(
+            "holds {} campaigns with a manifest; pass one of {}",
+            many.len(),
+            many.iter()
+                .filter_map(|m| m.parent())
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))),
     }
 }
 
@@ -184,36 +272,17 @@ impl ShardSource for DirShardSource {
             reason: e.to_string(),
         })
     }
-    /// The sha256 of `manifest.json` itself.
-    fn dataset_sha256(&self) -> String {
-        self.manifest_sha256.clone()
-    }
 }
 
-/// Reads one shard from `source`, verifies its size and sha256, and parses it with
-/// `pushgen-artifacts`' reader (which checks the format, the shapes and the record order).
+/// Reads one shard from `source`, verifies its size and sha256 against its listing and
+/// parses it with `pushgen-artifacts`' reader (which checks the format, the shapes and the
+/// record order): the checks `ShardReader::load` makes on a store.
 pub fn read_verified(
     source: &dyn ShardSource,
     shard: &ShardInfo,
 ) -> Result<ShardReader, DataError> {
     let bytes = source.read(shard)?;
-    if bytes.len() as u64 != shard.size_bytes {
-        return Err(DataError::Checksum {
-            key: shard.key.clone(),
-            what: "size",
-            got: bytes.len().to_string(),
-            expected: shard.size_bytes.to_string(),
-        });
-    }
-    let sha = hex(&Sha256::digest(&bytes));
-    if sha != shard.sha256.to_ascii_lowercase() {
-        return Err(DataError::Checksum {
-            key: shard.key.clone(),
-            what: "sha256",
-            got: sha,
-            expected: shard.sha256.clone(),
-        });
-    }
+    shard.artifact_ref().verify(&bytes)?;
     let parsed = ShardReader::parse(&shard.key, &bytes)?;
     if parsed.len() as u64 != shard.records {
         return Err(DataError::Dataset(format!(
@@ -628,20 +697,59 @@ mod tests {
         assert_eq!(back, dense);
     }
 
+    /// The split's hash, computed independently (Python: `hashlib.sha256(struct.pack('<Q',
+    /// seed) + size.encode() + struct.pack('<q', sequence))`, first 8 bytes little-endian over
+    /// 2^64): sequence 0 of 6x14 with seed 3 lies at 0.0586, sequence 42 at 0.6274, sequence 0
+    /// of 4x10 at 0.0101 and sequence 0 of 6x14 with seed 4 at 0.9546.
+    #[test]
+    fn the_split_is_the_documented_hash_of_seed_size_and_sequence() {
+        let pinned = [
+            (3, "6x14", 0, 0.058_613_784_641_181_24),
+            (3, "6x14", 42, 0.627_376_342_967_734_3),
+            (3, "4x10", 0, 0.010_122_302_897_423_054),
+            (4, "6x14", 0, 0.954_614_928_702_848_4),
+        ];
+        for (seed, size, sequence, at) in pinned {
+            assert!(
+                is_validation(seed, size, sequence, at + 1e-9),
+                "{size} {sequence}"
+            );
+            assert!(
+                !is_validation(seed, size, sequence, at - 1e-9),
+                "{size} {sequence}"
+            );
+        }
+    }
+
     #[test]
     fn split_is_by_sequence_and_near_the_fraction() {
         let held = (0..10_000)
             .filter(|&s| is_validation(3, "6x14", s, 0.1))
             .count();
         assert!((900..1100).contains(&held), "{held}");
-        // Deterministic, and depends on the size too.
-        assert_eq!(
-            is_validation(3, "6x14", 42, 0.1),
-            is_validation(3, "6x14", 42, 0.1)
-        );
+        // The size enters the hash: about half the sequences differ at a fraction of 0.5.
         let differ = (0..1000)
             .filter(|&s| is_validation(3, "6x14", s, 0.5) != is_validation(3, "4x10", s, 0.5))
             .count();
         assert!(differ > 300, "{differ}");
+    }
+
+    /// The dataset's identity is the sha256 of the compact JSON of its listing sorted by key
+    /// (the expected digest computed with Python's `json.dumps(..., separators=(',', ':'))`
+    /// and `hashlib`), whatever order the source lists the shards in.
+    #[test]
+    fn the_dataset_identity_is_the_sha256_of_the_sorted_listing() {
+        let size = pushgen_sim::CuboidSize::from_cm(6.0, 14.0).unwrap();
+        let shard = |begin: u64, records, byte: &str, size_bytes| ShardInfo {
+            key: pushgen_artifacts::keys::shard_key("c", size, begin, begin + 2),
+            size_bytes,
+            sha256: byte.repeat(32),
+            records,
+        };
+        let listing = [shard(0, 7, "ab", 1234), shard(2, 5, "cd", 999)];
+        let expected = "47f71ab0a3fb9895e7f2db9bc11938d8a2f62d6747b8b4c66996643a10a6b75d";
+        assert_eq!(dataset_sha256(&listing), expected);
+        let reversed = [listing[1].clone(), listing[0].clone()];
+        assert_eq!(dataset_sha256(&reversed), expected);
     }
 }

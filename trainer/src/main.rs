@@ -5,6 +5,7 @@
 
 use anyhow::{Context, bail, ensure};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use pushgen_artifacts::keys::manifest_key;
 use pushgen_sim::CuboidSize;
 use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::mdp::StateSpace;
@@ -67,9 +68,11 @@ enum Command {
     Eval(EvalArgs),
     /// Training throughput (Adam, MSE) and batch-1 inference latency of the model.
     Bench(BenchArgs),
-    /// Build MDP experts and write expert rollouts as shards + manifest.json (local data).
+    /// Build MDP experts and write expert rollouts into an artifact directory, laid out like a
+    /// campaign's (shards + manifest.json under campaigns/ID/).
     GenData(GenDataArgs),
-    /// Train from a directory of shards (as `gen-data` writes), resuming from its checkpoints.
+    /// Train from a campaign's shards (as `pushgen up` or `gen-data` write them), resuming from
+    /// the checkpoint directory's latest checkpoint.
     Train(TrainArgs),
 }
 
@@ -123,9 +126,13 @@ struct BenchArgs {
 
 #[derive(Args)]
 struct GenDataArgs {
-    /// Output directory (campaign layout: shards/SIZE/..., manifest.json).
+    /// Artifact directory to write into: OUT/campaigns/CAMPAIGN/shards/SIZE/... and
+    /// OUT/campaigns/CAMPAIGN/manifest.json.
     #[arg(long, env = "PUSHGEN_OUT")]
     out: PathBuf,
+    /// Campaign id the artifacts are written under.
+    #[arg(long, env = "PUSHGEN_CAMPAIGN", default_value = "local")]
+    campaign: String,
     /// Sizes in cm, comma separated.
     #[arg(
         long,
@@ -155,7 +162,9 @@ struct GenDataArgs {
 
 #[derive(Args)]
 struct TrainArgs {
-    /// Directory with manifest.json and the shards.
+    /// The dataset: a campaign's manifest.json, its directory ROOT/campaigns/ID, or an
+    /// artifact root ROOT holding one campaign (`pushgen up` writes ROOT at DATA/artifacts,
+    /// `gen-data` at its --out). Every shard is verified against the manifest as it is read.
     #[arg(long, env = "PUSHGEN_DATA")]
     data: PathBuf,
     /// Checkpoint directory (resumes from its latest checkpoint).
@@ -444,6 +453,7 @@ fn gen_data(a: GenDataArgs) -> anyhow::Result<()> {
         .map(|s| CuboidSize::parse_cm(s.trim()))
         .collect::<Result<Vec<_>, _>>()?;
     let spec = GenerateSpec {
+        campaign_id: a.campaign,
         sizes,
         sequences: a.sequences,
         sequences_per_shard: a.sequences_per_shard,
@@ -457,13 +467,13 @@ fn gen_data(a: GenDataArgs) -> anyhow::Result<()> {
         data_seed: a.seed,
         max_steps: a.max_steps,
     };
-    std::fs::create_dir_all(&a.out)?;
-    let shards = generate(&a.out, &spec, &mut |line| eprintln!("{line}"))?;
-    let records: u64 = shards.iter().map(|s| s.records).sum();
+    let manifest = generate(&a.out, &spec, &mut |line| eprintln!("{line}"))?;
+    let counts = manifest.dataset_counts();
     println!(
-        "{} shards, {records} pairs -> {}",
-        shards.len(),
-        a.out.display()
+        "{} shards, {} pairs -> {}",
+        counts.shards,
+        counts.pairs,
+        a.out.join(manifest_key(&manifest.campaign_id)).display()
     );
     Ok(())
 }
@@ -486,6 +496,7 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
         spec.seed = v;
     }
     let source = Arc::new(DirShardSource::open(&a.data)?);
+    let manifest = source.manifest_path().to_path_buf();
     let mut store = DirCheckpointStore::new(&a.checkpoints);
     let t0 = std::time::Instant::now();
     let outcome = run_train_job(&spec, source, &mut store, device, &mut |p| {
@@ -509,6 +520,7 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
         "images_per_s": outcome.images_per_s,
         "wall_s": t0.elapsed().as_secs_f64(),
         "dataset": outcome.dataset,
+        "manifest": manifest,
         "checkpoint": store.dir().join(format!("{}.json", pushgen_trainer::checkpoint::checkpoint_stem(ck.meta.step))),
         "architecture": spec.architecture,
     });

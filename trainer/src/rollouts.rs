@@ -1,28 +1,27 @@
-//! Expert rollouts rendered into shards, for training without the service: build an MDP
-//! expert with `pushgen_sim::mdp`, roll it out from random initial scenes, record what the
-//! depth camera sees and what the expert does. `pushgen-trainer gen-data`, the tests and the
-//! architecture measurements use it; in a campaign the workers' `rollouts` jobs write the
-//! shards.
+//! Expert data for training without the service: build an MDP expert with `pushgen_sim::mdp`,
+//! roll it out from random initial scenes with `pushgen_sim::rollout::expert_rollout` (the
+//! rollout the workers' `rollouts` jobs run, with its rules for a start in the goal and a
+//! refused push), and write the shards and the manifest into a local artifact directory the
+//! way a campaign does: `ShardWriter::write` at `campaigns/{id}/shards/...` and
+//! `Manifest::write` at `campaigns/{id}/manifest.json`. `pushgen-trainer gen-data`, the tests
+//! and the architecture measurements use it; `train --data` reads the result like a
+//! campaign's artifacts.
 //!
 //! Sequence `i` of a size starts from `pushgen_sim::evaluation::initial_scene` with the
 //! data seed (so starts follow the evaluation protocol's distribution but, with a seed other
-//! than the evaluation's, not its scenes) and runs until the cuboid is in the goal region or
-//! `max_steps` pushes were made (or the world refuses a push). Every step records the
-//! observation before the push.
+//! than the evaluation's, not its scenes).
 
-use crate::data::{DirShardSource, ShardInfo, hex};
 use pushgen_artifacts::keys::size_label;
 use pushgen_artifacts::shard::state_vector;
-use pushgen_artifacts::{ShardRecord, ShardWriter};
+use pushgen_artifacts::{ArtifactStore, Manifest, ShardRecord, ShardWriter};
 use pushgen_sim::evaluation::{EvalProtocol, initial_scene};
-use pushgen_sim::geometry::in_goal_region;
 use pushgen_sim::mdp::{self, ExpertPolicy, MdpError, Solution, StateSpace, TransitionParams};
+use pushgen_sim::rollout::{Rollout, expert_rollout};
 use pushgen_sim::{
-    CuboidParams, CuboidSize, DepthCamera, Observation, PhysicsParams, PushWorld, Renderer,
-    SimError,
+    CuboidParams, CuboidSize, DepthCamera, PhysicsParams, PushWorld, Renderer, SimError,
 };
 use rayon::prelude::*;
-use sha2::{Digest, Sha256};
+use serde::Serialize;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -32,20 +31,25 @@ pub enum RolloutError {
     /// Building the expert failed.
     #[error(transparent)]
     Mdp(#[from] MdpError),
-    /// The world refused a push.
+    /// The world could not be built.
     #[error(transparent)]
     Sim(#[from] SimError),
-    /// A record was refused by the shard writer.
-    #[error(transparent)]
-    Shard(#[from] pushgen_artifacts::Error),
-    /// A file could not be written.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: String,
-        /// The error.
-        source: std::io::Error,
+    /// The world refused a push of a sequence (see `pushgen_sim::rollout`).
+    #[error("sequence {sequence} of {size}: {source}")]
+    Rollout {
+        /// The size, as keys write it.
+        size: String,
+        /// The sequence.
+        sequence: u64,
+        /// The world's refusal.
+        source: SimError,
     },
+    /// A record was refused by the shard writer, or the artifact directory refused a write.
+    #[error(transparent)]
+    Artifact(#[from] pushgen_artifacts::Error),
+    /// The runtime the artifact store's writes run on could not be started.
+    #[error("cannot start the runtime for the artifact writes: {0}")]
+    Runtime(std::io::Error),
 }
 
 /// The state space of a quick expert: 2 cm cells over +-32 cm, 36 orientation bins (36,864
@@ -76,17 +80,8 @@ pub fn build_expert(
     Ok(mdp::value_iteration(&table, &mdp::SolveParams::default())?)
 }
 
-/// One recorded step of a sequence (owned, so sequences can be rolled out in parallel).
-struct Step {
-    observation: Vec<f32>,
-    action: [f32; 2],
-    state: [f32; 5],
-    state_index: i64,
-    q_values: [f32; mdp::ACTIONS],
-    step: i64,
-}
-
-/// Rolls the expert out for sequences `begin..end` and returns them as one shard.
+/// Rolls the expert out for sequences `begin..end` (in parallel, in order) and returns them
+/// as one shard, recorded as a rollouts job records them.
 pub fn rollout_shard(
     solution: &Arc<Solution>,
     seed: u64,
@@ -100,87 +95,48 @@ pub fn rollout_shard(
         seed,
         ..EvalProtocol::default()
     };
-    let space = solution.params.space;
-    let sequences: Vec<Vec<Step>> = (begin..end)
+    let expert = ExpertPolicy::new(solution.clone());
+    let rollouts: Vec<Rollout> = (begin..end)
         .into_par_iter()
-        .map(|seq| {
-            let mut out = Vec::new();
-            let expert = ExpertPolicy::new(solution.clone());
-            let mut renderer = Renderer::new(DepthCamera::default(), cuboid);
-            let mut obs = Observation::empty(0, 0);
-            let mut scene = initial_scene(&world, &protocol, seq as usize);
-            for step in 0..max_steps {
-                renderer.observe_into(&scene, None, &mut obs);
-                let d = expert.action(&scene).displacement(cuboid.size, &scene);
-                let rel = scene.fingertip - scene.cuboid.centre();
-                let (s, _) = space.discretise(rel, scene.cuboid.ori_deg());
-                let mut q_values = [0f32; mdp::ACTIONS];
-                q_values.copy_from_slice(&solution.q[s * mdp::ACTIONS..(s + 1) * mdp::ACTIONS]);
-                out.push(Step {
-                    observation: obs.data.clone(),
-                    action: [d.x as f32, d.y as f32],
-                    state: state_vector(&scene),
-                    state_index: s as i64,
-                    q_values,
-                    step: step as i64,
-                });
-                // A push the world refuses (the fingertip starting too deep inside the
-                // cuboid) ends the sequence; the records before it are still the expert's.
-                match world.push(&scene, d) {
-                    Ok(o) => scene = o.after,
-                    Err(_) => break,
-                }
-                if in_goal_region(scene.cuboid.ori_deg()) {
-                    break;
-                }
-            }
-            out
-        })
-        .collect();
+        .map_init(
+            || Renderer::new(DepthCamera::default(), cuboid),
+            |renderer, sequence| {
+                let start = initial_scene(&world, &protocol, sequence as usize);
+                expert_rollout(&world, renderer, &expert, start, max_steps).map_err(|source| {
+                    RolloutError::Rollout {
+                        size: size_label(cuboid.size),
+                        sequence,
+                        source,
+                    }
+                })
+            },
+        )
+        .collect::<Result<_, _>>()?;
     let mut shard = ShardWriter::new(cuboid.size, begin, end);
-    for (seq, steps) in (begin..end).zip(&sequences) {
-        for st in steps {
-            shard.push(&ShardRecord {
-                observation: &st.observation,
-                action: st.action,
-                state: st.state,
-                state_index: st.state_index,
-                q_values: st.q_values,
-                sequence_id: seq as i64,
-                step_id: st.step,
-            })?;
+    for (sequence, rollout) in (begin..end).zip(&rollouts) {
+        for (step, s) in rollout.steps.iter().enumerate() {
+            shard.push_observation(
+                &s.observation,
+                &ShardRecord {
+                    observation: &[],
+                    action: [s.action.x as f32, s.action.y as f32],
+                    state: state_vector(&s.scene),
+                    state_index: s.state_index as i64,
+                    q_values: s.q_values,
+                    sequence_id: sequence as i64,
+                    step_id: step as i64,
+                },
+            )?;
         }
     }
     Ok(shard)
 }
 
-/// Writes `shard` under `root` at its contract key (relative to the campaign prefix:
-/// `shards/{size}/{begin:06}-{end:06}.safetensors`) and returns its listing.
-pub fn write_shard(root: &Path, shard: &ShardWriter) -> Result<ShardInfo, RolloutError> {
-    let m = shard.meta();
-    let key = format!(
-        "shards/{}/{:06}-{:06}.safetensors",
-        m.size_label, m.sequence_begin, m.sequence_end
-    );
-    let bytes = shard.to_bytes();
-    let path = root.join(&key);
-    let io = |source| RolloutError::Io {
-        path: path.display().to_string(),
-        source,
-    };
-    std::fs::create_dir_all(path.parent().unwrap_or(root)).map_err(io)?;
-    std::fs::write(&path, &bytes).map_err(io)?;
-    Ok(ShardInfo {
-        key,
-        size_bytes: bytes.len() as u64,
-        sha256: hex(&Sha256::digest(&bytes)),
-        records: shard.len() as u64,
-    })
-}
-
-/// What [`generate`] is asked for.
-#[derive(Debug, Clone)]
+/// What [`generate`] is asked for (recorded as the manifest's `spec`).
+#[derive(Debug, Clone, Serialize)]
 pub struct GenerateSpec {
+    /// The campaign id the artifacts are written under (`campaigns/{id}/`).
+    pub campaign_id: String,
     /// Cuboid sizes.
     pub sizes: Vec<CuboidSize>,
     /// Sequences per size.
@@ -199,14 +155,30 @@ pub struct GenerateSpec {
     pub max_steps: usize,
 }
 
-/// Builds each size's expert, writes its shards under `root` and `root/manifest.json`, and
-/// returns the listing. `log` hears one line per size.
+/// The producer a generated artifact's manifest entry names (a campaign's name their jobs).
+const GENERATOR: &str = "gen-data";
+
+/// Builds each size's expert and writes its shards and then the manifest into the artifact
+/// directory `root` (created if missing), under `campaigns/{spec.campaign_id}/`. Returns the
+/// manifest. `log` hears one line per size.
 pub fn generate(
     root: &Path,
     spec: &GenerateSpec,
     log: &mut dyn FnMut(&str),
-) -> Result<Vec<ShardInfo>, RolloutError> {
-    let mut shards = Vec::new();
+) -> Result<Manifest, RolloutError> {
+    let url = root
+        .to_str()
+        .ok_or_else(|| pushgen_artifacts::Error::InvalidUrl {
+            url: root.display().to_string(),
+            reason: "the artifact directory's path is not UTF-8".into(),
+        })?;
+    let store = ArtifactStore::open(url)?;
+    // The store's writes are async (object_store); this tool is not.
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(RolloutError::Runtime)?;
+    let mut written = Vec::new();
     for &size in &spec.sizes {
         let t0 = std::time::Instant::now();
         let solution = Arc::new(build_expert(
@@ -222,7 +194,8 @@ pub fn generate(
             let end = (begin + spec.sequences_per_shard.max(1)).min(spec.sequences);
             let shard = rollout_shard(&solution, spec.data_seed, begin, end, spec.max_steps)?;
             records += shard.len();
-            shards.push(write_shard(root, &shard)?);
+            let reference = runtime.block_on(shard.write(&store, &spec.campaign_id))?;
+            written.push((GENERATOR.to_string(), reference));
             begin = end;
         }
         log(&format!(
@@ -232,9 +205,8 @@ pub fn generate(
             t0.elapsed().as_secs_f64()
         ));
     }
-    DirShardSource::write_manifest(root, &shards).map_err(|source| RolloutError::Io {
-        path: root.join("manifest.json").display().to_string(),
-        source,
-    })?;
-    Ok(shards)
+    let spec_json = serde_json::to_value(spec).expect("a generate spec serialises");
+    let manifest = Manifest::build(&spec.campaign_id, spec_json, written)?;
+    runtime.block_on(manifest.write(&store))?;
+    Ok(manifest)
 }

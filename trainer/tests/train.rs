@@ -4,6 +4,7 @@
 
 mod common;
 
+use pushgen_artifacts::Error as ArtifactError;
 use pushgen_trainer::checkpoint::{Checkpoint, MemoryCheckpointStore};
 use pushgen_trainer::data::{DataError, DirShardSource, ShardSource, read_verified};
 use pushgen_trainer::model::IMAGE_LEN;
@@ -141,7 +142,7 @@ fn a_corrupted_shard_is_refused_with_its_name() {
     std::fs::write(&path, &bytes).unwrap();
     let e = read_verified(&src, &victim).unwrap_err();
     assert!(
-        matches!(e, DataError::Checksum { what: "sha256", .. }),
+        matches!(&e, DataError::Shard(ArtifactError::ChecksumMismatch { key, .. }) if *key == victim.key),
         "{e}"
     );
     let mut store = MemoryCheckpointStore::default();
@@ -161,7 +162,10 @@ fn a_corrupted_shard_is_refused_with_its_name() {
     std::fs::write(&path, &bytes[..100]).unwrap();
     let src = DirShardSource::open(copy.path()).unwrap();
     let e = read_verified(&src, &victim).unwrap_err();
-    assert!(matches!(e, DataError::Checksum { what: "size", .. }), "{e}");
+    assert!(
+        matches!(e, DataError::Shard(ArtifactError::SizeMismatch { .. })),
+        "{e}"
+    );
     assert!(e.to_string().contains(&victim.key));
 }
 

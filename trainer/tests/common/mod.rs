@@ -1,5 +1,5 @@
 //! Shared fixtures: a small real dataset of expert rollouts (coarse 6x14 expert), built once
-//! per test binary in a temporary directory.
+//! per test binary in a temporary artifact directory by `gen-data`'s `generate`.
 
 #![allow(dead_code)]
 
@@ -10,7 +10,8 @@ use pushgen_trainer::{Architecture, DataConfig, TrainConfig};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-/// The dataset directory (manifest.json + shards), generated on first use. Also sets
+/// The dataset's artifact directory (`campaigns/local/manifest.json` and the shards under
+/// `campaigns/local/shards/`), generated on first use. Also sets
 /// libtorch to one intra-op thread: on a shared 2-core machine two OpenMP threads that
 /// spin-wait for each other ran 10x slower than one.
 pub fn dataset() -> &'static Path {
@@ -19,6 +20,7 @@ pub fn dataset() -> &'static Path {
     let (_, p) = DIR.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let spec = GenerateSpec {
+            campaign_id: "local".into(),
             sizes: vec![CuboidSize::from_cm(6.0, 14.0).unwrap()],
             sequences: 48,
             sequences_per_shard: 12,
@@ -66,7 +68,7 @@ pub fn config(steps: u64, checkpoint_every: u64) -> TrainConfig {
     }
 }
 
-/// Copies a dataset directory (manifest and shards) to a new temporary directory.
+/// Copies an artifact directory (manifest and shards) to a new temporary directory.
 pub fn copy_dataset(from: &Path) -> tempfile::TempDir {
     let to = tempfile::tempdir().unwrap();
     copy_dir(from, to.path());

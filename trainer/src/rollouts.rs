@@ -155,12 +155,14 @@ pub struct GenerateSpec {
     pub max_steps: usize,
 }
 
-/// The producer a generated artifact's manifest entry names (a campaign's name their jobs).
+/// The producer every generated artifact's manifest entry names (where a campaign's entries
+/// name the stage of the job that wrote them).
 const GENERATOR: &str = "gen-data";
 
 /// Builds each size's expert and writes its shards and then the manifest into the artifact
 /// directory `root` (created if missing), under `campaigns/{spec.campaign_id}/`. Returns the
-/// manifest. `log` hears one line per size.
+/// manifest. `log` hears one line per size. The writes block on a runtime of their own, so
+/// call it from synchronous code, not from inside a tokio runtime.
 pub fn generate(
     root: &Path,
     spec: &GenerateSpec,

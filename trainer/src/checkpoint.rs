@@ -79,7 +79,8 @@ pub struct TrainSettings {
 /// What the checkpoint was trained on.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct DatasetInfo {
-    /// sha256 of the dataset manifest.
+    /// The dataset's identity ([`crate::data::ShardSource::dataset_sha256`]: the sha256 of
+    /// its shard listing).
     pub manifest_sha256: String,
     /// Shards.
     pub shards: u64,

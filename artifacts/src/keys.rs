@@ -10,7 +10,7 @@ use pushgen_core::CuboidSize;
 /// File name of a campaign's manifest, under its prefix.
 pub const MANIFEST_FILE: &str = "manifest.json";
 
-pub use pushgen_core::keys::campaign_prefix;
+pub use pushgen_core::keys::{CAMPAIGNS_DIR, campaign_prefix};
 
 /// A size as keys (and reports) write it: `6x14`, short side first, in cm.
 pub fn size_label(size: CuboidSize) -> String {

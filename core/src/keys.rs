@@ -2,9 +2,12 @@
 //! store: the prefix under which a campaign's artifacts live. Every key under it is built in
 //! `pushgen_artifacts::keys`.
 
+/// The top-level directory of the store that holds one directory per campaign.
+pub const CAMPAIGNS_DIR: &str = "campaigns";
+
 /// The prefix of every artifact of a campaign: `campaigns/{campaign_id}/`.
 pub fn campaign_prefix(campaign_id: &str) -> String {
-    format!("campaigns/{campaign_id}/")
+    format!("{CAMPAIGNS_DIR}/{campaign_id}/")
 }
 
 #[cfg(test)]

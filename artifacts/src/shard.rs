@@ -31,6 +31,7 @@ use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore};
 use bytes::Bytes;
 use pushgen_sim::camera::{OBSERVATION_SIDE, Observation};
 use pushgen_sim::geometry::CuboidSize;
+use pushgen_sim::rollout::Rollout;
 use pushgen_sim::world::SceneState;
 use safetensors::{Dtype, SafeTensors};
 
@@ -268,6 +269,28 @@ impl ShardWriter {
             observation: &obs.data,
             ..*record
         })
+    }
+
+    /// Appends every step of one expert rollout as the records of sequence `sequence`: the
+    /// observation before the push, the push, the scene's state vector, the expert's state and
+    /// Q-values, and the step's index within the sequence. The one mapping from a rollout to
+    /// records, shared by the workers' `rollouts` jobs and the trainer's `gen-data`.
+    pub fn push_rollout(&mut self, sequence: u64, rollout: &Rollout) -> Result<()> {
+        for (step, s) in rollout.steps.iter().enumerate() {
+            self.push_observation(
+                &s.observation,
+                &ShardRecord {
+                    observation: &[],
+                    action: [s.action.x as f32, s.action.y as f32],
+                    state: state_vector(&s.scene),
+                    state_index: s.state_index as i64,
+                    q_values: s.q_values,
+                    sequence_id: sequence as i64,
+                    step_id: step as i64,
+                },
+            )?;
+        }
+        Ok(())
     }
 
     /// The safetensors bytes of the shard: a pure function of the size, range and records.

@@ -12,8 +12,7 @@
 //! than the evaluation's, not its scenes).
 
 use pushgen_artifacts::keys::size_label;
-use pushgen_artifacts::shard::state_vector;
-use pushgen_artifacts::{ArtifactStore, Manifest, ShardRecord, ShardWriter};
+use pushgen_artifacts::{ArtifactStore, Manifest, ShardWriter};
 use pushgen_sim::evaluation::{EvalProtocol, initial_scene};
 use pushgen_sim::mdp::{self, ExpertPolicy, MdpError, Solution, StateSpace, TransitionParams};
 use pushgen_sim::rollout::{Rollout, expert_rollout};
@@ -114,20 +113,7 @@ pub fn rollout_shard(
         .collect::<Result<_, _>>()?;
     let mut shard = ShardWriter::new(cuboid.size, begin, end);
     for (sequence, rollout) in (begin..end).zip(&rollouts) {
-        for (step, s) in rollout.steps.iter().enumerate() {
-            shard.push_observation(
-                &s.observation,
-                &ShardRecord {
-                    observation: &[],
-                    action: [s.action.x as f32, s.action.y as f32],
-                    state: state_vector(&s.scene),
-                    state_index: s.state_index as i64,
-                    q_values: s.q_values,
-                    sequence_id: sequence as i64,
-                    step_id: step as i64,
-                },
-            )?;
-        }
+        shard.push_rollout(sequence, rollout)?;
     }
     Ok(shard)
 }

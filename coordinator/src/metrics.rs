@@ -5,7 +5,7 @@
 //! sizes); the gauges of jobs by kind and state and of live workers are read from the store
 //! and the worker registry at scrape time, so they are exact after a restart.
 
-use crate::server::Core;
+use crate::server::{Core, campaign_message};
 use crate::store::Completed;
 use axum::Router;
 use axum::extract::State;
@@ -285,7 +285,7 @@ async fn status_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
         }
     };
     for row in rows {
-        if let Ok(c) = core.campaign_message(row, false).await {
+        if let Ok(c) = campaign_message(core.store.as_ref(), row, false).await {
             let t = c.totals.unwrap_or_default();
             campaigns.push(serde_json::json!({
                 "id": c.id,
@@ -300,22 +300,19 @@ async fn status_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
             }));
         }
     }
-    let workers: Vec<serde_json::Value> = {
-        let w = core.workers.lock().unwrap_or_else(|e| e.into_inner());
-        let mut v: Vec<_> = w
-            .iter()
-            .map(|(id, w)| {
-                serde_json::json!({
-                    "id": id,
-                    "name": w.name,
-                    "kinds": w.kinds.iter().map(|k| k.name()).collect::<Vec<_>>(),
-                    "seen_ms_ago": w.last_seen.elapsed().as_millis() as u64,
-                })
+    let workers: Vec<serde_json::Value> = core
+        .workers
+        .snapshot()
+        .into_iter()
+        .map(|(id, w)| {
+            serde_json::json!({
+                "id": id,
+                "name": w.name,
+                "kinds": w.kinds.iter().map(|k| k.name()).collect::<Vec<_>>(),
+                "seen_ms_ago": w.last_seen.elapsed().as_millis() as u64,
             })
-            .collect();
-        v.sort_by(|a, b| a["id"].as_str().cmp(&b["id"].as_str()));
-        v
-    };
+        })
+        .collect();
     (
         StatusCode::OK,
         axum::Json(serde_json::json!({

@@ -1,0 +1,154 @@
+//! Protocol messages built from store rows: a campaign with its per-stage status, a job's
+//! info, an artifact record.
+
+use super::errors::store_status;
+use crate::dag;
+use crate::store::{ArtifactRow, CampaignRow, JobRow, JobStore};
+use prost::Message;
+use pushgen_proto::v1;
+use tonic::Status;
+
+/// A campaign message: its stages in DAG order (then any other class), each with job counts,
+/// mean progress and samples; `with_spec` adds the decoded spec.
+pub(crate) async fn campaign_message(
+    store: &dyn JobStore,
+    row: CampaignRow,
+    with_spec: bool,
+) -> Result<v1::Campaign, Status> {
+    let stages_rows = store.stage_counts(&row.id).await.map_err(store_status)?;
+    let mut stages: Vec<v1::StageStatus> = Vec::new();
+    let mut totals = v1::JobCounts::default();
+    let mut order: Vec<&str> = dag::STAGES.to_vec();
+    for s in &stages_rows {
+        if !order.contains(&s.class.as_str()) {
+            order.push(&s.class);
+        }
+    }
+    for name in order {
+        let rows: Vec<_> = stages_rows.iter().filter(|r| r.class == name).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let (kind, policy) = stage_kind(name);
+        let mut st = v1::StageStatus {
+            stage: name.to_string(),
+            kind: kind as i32,
+            policy: policy as i32,
+            counts: Some(v1::JobCounts::default()),
+            progress: 0.0,
+            samples: 0,
+        };
+        let counts = st.counts.get_or_insert_with(Default::default);
+        let mut progress = 0.0;
+        for r in &rows {
+            counts_add(counts, r.state, r.count as u32);
+            counts_add(&mut totals, r.state, r.count as u32);
+            if matches!(r.state, v1::JobState::Succeeded | v1::JobState::Leased) {
+                progress += r.progress;
+                st.samples += r.samples as u64;
+            }
+        }
+        st.progress = if counts.total > 0 {
+            (progress / counts.total as f64).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        stages.push(st);
+    }
+    let spec = if with_spec {
+        Some(
+            v1::CampaignSpec::decode(row.spec.as_slice())
+                .map_err(|e| Status::internal(format!("stored spec does not decode: {e}")))?,
+        )
+    } else {
+        None
+    };
+    Ok(v1::Campaign {
+        id: row.id,
+        name: row.name,
+        state: row.state as i32,
+        spec,
+        created_at_ms: row.created_ms,
+        updated_at_ms: row.updated_ms,
+        error: row.error,
+        stages,
+        totals: Some(totals),
+    })
+}
+
+/// The campaign `id`, or `NOT_FOUND` saying how to list campaigns.
+pub(crate) async fn campaign_or_404(store: &dyn JobStore, id: &str) -> Result<CampaignRow, Status> {
+    store
+        .get_campaign(id)
+        .await
+        .map_err(store_status)?
+        .ok_or_else(|| {
+            Status::not_found(format!(
+                "no campaign {id:?}: list campaigns with ListCampaigns (`pushgen status`)"
+            ))
+        })
+}
+
+fn counts_add(c: &mut v1::JobCounts, state: v1::JobState, n: u32) {
+    match state {
+        v1::JobState::Blocked => c.blocked += n,
+        v1::JobState::Ready => c.ready += n,
+        v1::JobState::Leased => c.leased += n,
+        v1::JobState::Succeeded => c.succeeded += n,
+        v1::JobState::Failed => c.failed += n,
+        v1::JobState::Cancelled => c.cancelled += n,
+        v1::JobState::Unspecified => {}
+    }
+    c.total += n;
+}
+
+/// The job kind and evaluation policy of a stage (a lease class).
+fn stage_kind(stage: &str) -> (v1::JobKind, v1::EvalPolicy) {
+    match stage.strip_prefix("evaluate/") {
+        Some(p) => (
+            v1::JobKind::Evaluate,
+            v1::EvalPolicy::from_name(p).unwrap_or_default(),
+        ),
+        None => (
+            v1::JobKind::from_name(stage).unwrap_or_default(),
+            v1::EvalPolicy::Unspecified,
+        ),
+    }
+}
+
+/// A job as `ListJobs` shows it (the worker only while it is leased).
+pub(crate) fn job_info(j: JobRow) -> v1::JobInfo {
+    v1::JobInfo {
+        job_id: j.id as u64,
+        campaign_id: j.campaign_id,
+        kind: v1::JobKind::from_name(&j.kind).unwrap_or_default() as i32,
+        params: v1::JobParams::decode(j.params.as_slice()).ok(),
+        key: j.key,
+        state: j.state as i32,
+        attempt: j.attempt,
+        error: j.error,
+        progress: j.progress,
+        samples: j.samples as u64,
+        worker_id: if j.state == v1::JobState::Leased {
+            j.worker_id
+        } else {
+            String::new()
+        },
+        created_at_ms: j.created_ms,
+        started_at_ms: j.started_ms,
+        finished_at_ms: j.finished_ms,
+        depends_on: j.depends_on.iter().map(|d| *d as u64).collect(),
+        summary_json: j.summary_json,
+    }
+}
+
+/// An artifact as `ListArtifacts` and `WatchCampaign` show it.
+pub(crate) fn artifact_record(a: ArtifactRow) -> v1::ArtifactRecord {
+    v1::ArtifactRecord {
+        artifact: Some(a.artifact),
+        job_id: a.job_id as u64,
+        stage: a.class,
+        r#final: a.job_succeeded,
+        created_at_ms: a.created_ms,
+    }
+}

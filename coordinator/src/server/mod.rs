@@ -1,0 +1,227 @@
+//! The gRPC server: the `Campaigns` and `Workers` services over one [`JobStore`], bearer-token
+//! auth on every RPC of both, optional TLS (rustls), the standard health service, the lease
+//! reaper, and the metrics HTTP server beside it. [`run`] is the entry point; this module holds
+//! it and its configuration, and each concern has its own module:
+//!
+//! - [`auth`]: the bearer-token interceptor;
+//! - `shared`: the state the services, batchers, reaper and metrics share; `registry`: the
+//!   registered workers; `spec_cache`: decoded campaign specs;
+//! - `batching`: group commit of `LeaseJobs` and `CompleteJob` calls (up to [`MAX_BATCH`]
+//!   calls in one store transaction);
+//! - `reaper`: takes back expired leases;
+//! - [`campaigns`] and [`workers`]: the two services; `watch`: `WatchCampaign`'s events;
+//!   `messages`: protocol messages from store rows; `report`: `GetReport`'s answer;
+//!   `validation`: checks of what workers send; `errors`: store errors as gRPC statuses.
+//!
+//! `LeaseJobs` with `wait_ms` long-polls: it waits on a notification that jobs may have become
+//! ready (a submission, a completion that unblocked dependants, a requeue, a release), and
+//! looks again at least every second (retry backoffs end on their own).
+//!
+//! [`JobStore`]: crate::store::JobStore
+
+pub mod auth;
+mod batching;
+pub mod campaigns;
+mod errors;
+mod messages;
+mod reaper;
+mod registry;
+mod report;
+mod shared;
+mod spec_cache;
+mod validation;
+mod watch;
+pub mod workers;
+
+pub use auth::Auth;
+pub use campaigns::{CampaignsService, decode_params, new_campaign, new_campaign_id};
+pub(crate) use messages::campaign_message;
+pub(crate) use shared::Core;
+pub use workers::WorkersService;
+
+use crate::store::{RetryPolicy, SharedStore};
+use pushgen_proto::v1::campaigns_server::CampaignsServer;
+use pushgen_proto::v1::workers_server::WorkersServer;
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+
+/// Most calls one batch transaction serves.
+pub const MAX_BATCH: usize = 128;
+/// Largest `summary_json` accepted.
+pub const MAX_SUMMARY_BYTES: usize = 256 * 1024;
+/// Longest `wait_ms` honoured.
+pub const MAX_WAIT_MS: u32 = 60_000;
+/// Most jobs one `LeaseJobs` call grants.
+pub const MAX_LEASE_JOBS: u32 = 256;
+
+/// PEM files of the server's TLS identity.
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    /// Certificate chain, PEM.
+    pub cert_pem: Vec<u8>,
+    /// Private key, PEM.
+    pub key_pem: Vec<u8>,
+}
+
+/// What the coordinator runs with.
+#[derive(Clone)]
+pub struct Config {
+    /// The job store.
+    pub store: SharedStore,
+    /// The bearer token every RPC must carry.
+    pub token: String,
+    /// The artifact root URL handed to workers (a directory or `s3://` URL).
+    pub artifact_root: String,
+    /// Lease time to live.
+    pub lease_ttl: Duration,
+    /// How often workers should heartbeat (well under the TTL).
+    pub heartbeat_interval: Duration,
+    /// Retry policy.
+    pub retry: RetryPolicy,
+    /// TLS identity; `None` serves plain HTTP/2.
+    pub tls: Option<TlsFiles>,
+    /// How often the reaper looks for expired leases (default: TTL / 4, at most 1 s).
+    pub reaper_interval: Option<Duration>,
+}
+
+impl Config {
+    /// Defaults (30 s TTL, 10 s heartbeats, 4 attempts) around a store, token and root.
+    pub fn new(
+        store: SharedStore,
+        token: impl Into<String>,
+        artifact_root: impl Into<String>,
+    ) -> Self {
+        Self {
+            store,
+            token: token.into(),
+            artifact_root: artifact_root.into(),
+            lease_ttl: Duration::from_secs(30),
+            heartbeat_interval: Duration::from_secs(10),
+            retry: RetryPolicy::default(),
+            tls: None,
+            reaper_interval: None,
+        }
+    }
+}
+
+/// Errors starting or running the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The configuration is not usable.
+    #[error("invalid coordinator configuration: {0}")]
+    Config(String),
+    /// The gRPC transport failed.
+    #[error("gRPC server failed: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The metrics server failed.
+    #[error("metrics server failed: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// Serves the coordinator on `grpc` (and, if given, the metrics HTTP server on `metrics`)
+/// until `shutdown` resolves. The caller binds the listeners, so tests can use port 0.
+pub async fn run<F>(
+    grpc: TcpListener,
+    metrics: Option<TcpListener>,
+    config: Config,
+    shutdown: F,
+) -> Result<(), ServerError>
+where
+    F: Future<Output = ()> + Send + 'static,
+{
+    if config.token.trim().is_empty() {
+        return Err(ServerError::Config(
+            "the bearer token is empty: give a token file with a non-empty token".into(),
+        ));
+    }
+    if config.lease_ttl < Duration::from_millis(50) {
+        return Err(ServerError::Config(
+            "the lease TTL must be at least 50 ms".into(),
+        ));
+    }
+    if config.heartbeat_interval >= config.lease_ttl {
+        return Err(ServerError::Config(format!(
+            "the heartbeat interval ({:?}) must be shorter than the lease TTL ({:?})",
+            config.heartbeat_interval, config.lease_ttl
+        )));
+    }
+    let (queues, receivers) = batching::queues();
+    let core = Arc::new(Core::new(config.clone(), queues));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    });
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+
+    batching::spawn(core.clone(), receivers, config.store.parallel_batches());
+    let reaper = tokio::spawn(reaper::run(core.clone(), stop_rx.clone()));
+
+    let metrics_task = match metrics {
+        Some(l) => {
+            let app = crate::metrics::router(core.clone());
+            let stop = stopped(stop_rx.clone());
+            Some(tokio::spawn(async move {
+                axum::serve(l, app).with_graceful_shutdown(stop).await
+            }))
+        }
+        None => None,
+    };
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status("pushgen.v1.Campaigns", tonic_health::ServingStatus::Serving)
+        .await;
+    health
+        .set_service_status("pushgen.v1.Workers", tonic_health::ServingStatus::Serving)
+        .await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::Serving)
+        .await;
+
+    let auth = Auth::new(&config.token);
+    let limit = pushgen_proto::client::MAX_MESSAGE_BYTES;
+    let campaigns = CampaignsServer::new(CampaignsService(core.clone()))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let workers = WorkersServer::new(WorkersService(core.clone()))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let mut builder = Server::builder().tcp_nodelay(true);
+    if let Some(tls) = &config.tls {
+        pushgen_proto::client::install_crypto_provider();
+        builder = builder.tls_config(
+            ServerTlsConfig::new().identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem)),
+        )?;
+    }
+    let result = builder
+        .add_service(health_service)
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            campaigns,
+            auth.clone(),
+        ))
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            workers, auth,
+        ))
+        .serve_with_incoming_shutdown(
+            // TCP_NODELAY on every accepted connection: without it, Nagle's algorithm and
+            // delayed ACKs hold small responses back for ~40 ms.
+            tonic::transport::server::TcpIncoming::from(grpc).with_nodelay(Some(true)),
+            stopped(stop_rx.clone()),
+        )
+        .await;
+    reaper.abort();
+    if let Some(m) = metrics_task {
+        match m.await {
+            Ok(r) => r?,
+            Err(e) => tracing::warn!(error = %e, "metrics server task ended abnormally"),
+        }
+    }
+    result?;
+    Ok(())
+}

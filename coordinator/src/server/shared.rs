@@ -1,0 +1,53 @@
+//! The state that the services, the batchers, the reaper and the metrics server share.
+
+use super::Config;
+use super::batching::BatchQueues;
+use super::registry::WorkerRegistry;
+use super::spec_cache::SpecCache;
+use crate::metrics::Metrics;
+use crate::store::SharedStore;
+use std::time::Instant;
+use tokio::sync::{Notify, watch};
+
+/// State shared by the services, the batchers, the reaper and the metrics server.
+pub(crate) struct Core {
+    pub(crate) store: SharedStore,
+    pub(crate) config: Config,
+    pub(crate) metrics: Metrics,
+    pub(crate) workers: WorkerRegistry,
+    pub(crate) specs: SpecCache,
+    /// The queues to the lease and completion batchers.
+    pub(crate) batches: BatchQueues,
+    /// Jobs may have become ready (long-polling `LeaseJobs` calls wait on it).
+    pub(crate) ready: Notify,
+    /// Bumped on every change of any campaign (watchers re-read theirs).
+    pub(crate) changed: watch::Sender<u64>,
+    pub(crate) started: Instant,
+}
+
+impl Core {
+    /// Fresh state around `config`, feeding the batchers through `batches`.
+    pub(crate) fn new(config: Config, batches: BatchQueues) -> Self {
+        Self {
+            store: config.store.clone(),
+            metrics: Metrics::new(),
+            workers: WorkerRegistry::default(),
+            specs: SpecCache::default(),
+            batches,
+            ready: Notify::new(),
+            changed: watch::channel(0).0,
+            started: Instant::now(),
+            config,
+        }
+    }
+
+    /// Tells the watchers that some campaign changed.
+    pub(crate) fn bump(&self) {
+        self.changed.send_modify(|g| *g += 1);
+    }
+
+    /// Workers heard from within three heartbeat intervals.
+    pub(crate) fn live_workers(&self) -> usize {
+        self.workers.live(self.config.heartbeat_interval * 3)
+    }
+}

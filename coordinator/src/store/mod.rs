@@ -2,6 +2,10 @@
 //! SQLite backend (the embedded default, one file in WAL mode) and a PostgreSQL backend, both
 //! sqlx with migrations; `tests/conformance.rs` runs one suite against both.
 //!
+//! One implementation, [`SqlStore`] (`sql_store.rs`), serves both backends: the statements
+//! are named constants in `sql.rs`, and what differs between the dialects is each backend's
+//! `Dialect` (`sqlite.rs`, `postgres.rs`).
+//!
 //! Every method that depends on time takes `now_ms` (ms since the Unix epoch), so the store is
 //! deterministic under test and the suite needs no sleeps.
 //!
@@ -13,8 +17,9 @@
 //! token of a `leased` job, so a zombie's reports are refused and change nothing. A lease is
 //! valid until the reaper requeues it (after `lease_expires_ms`) or it is re-granted.
 
-mod backend;
 pub mod postgres;
+mod sql;
+mod sql_store;
 pub mod sqlite;
 
 use async_trait::async_trait;
@@ -22,6 +27,7 @@ use pushgen_proto::v1;
 use std::sync::Arc;
 
 pub use postgres::PostgresStore;
+pub use sql_store::{ColumnValue, Dialect, SqlStore};
 pub use sqlite::SqliteStore;
 
 /// Errors of the job store.

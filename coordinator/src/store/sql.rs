@@ -1,0 +1,192 @@
+//! The SQL that both backends run, one named constant per statement. Placeholders are `$N`,
+//! which PostgreSQL and SQLite (as the named parameter `$N`) both read, so the text is the
+//! same for both. The statements whose dialects differ (the claim, the batch completion, the
+//! row-locking `SELECT`s) are the `Dialect` constants in `sqlite.rs` and `postgres.rs`.
+
+/// The job columns every job query selects, in the order `SqlStore::job_from_row` reads
+/// them (a macro so that statements can `concat!` it).
+macro_rules! job_columns {
+    () => {
+        "id, campaign_id, key, kind, class, params, state, attempt, run_after_ms, \
+         lease_expires_ms, worker_id, progress, samples, error, summary_json, created_ms, \
+         started_ms, finished_ms"
+    };
+}
+pub(crate) use job_columns;
+
+// ---- Campaign creation ----------------------------------------------------------------------
+
+/// A new campaign, `queued`: `$1` id, `$2` name, `$3` spec, `$4` job count, `$5` now.
+pub(crate) const INSERT_CAMPAIGN: &str = "INSERT INTO campaigns (id, name, spec, state, error, \
+     jobs_total, jobs_left, created_ms, updated_ms) VALUES ($1, $2, $3, 'queued', '', $4, $4, $5, $5)";
+
+/// The head of a multi-row job insert (the rows are pushed with `QueryBuilder::push_values`,
+/// then [`INSERT_JOBS_RETURNING`]).
+pub(crate) const INSERT_JOBS: &str = "INSERT INTO jobs (campaign_id, key, kind, class, params, \
+     state, deps_left, n_deps, n_dependants, created_ms) ";
+
+/// The tail of [`INSERT_JOBS`]: each new job's id by its key.
+pub(crate) const INSERT_JOBS_RETURNING: &str = " RETURNING id, key";
+
+/// The head of a multi-row dependency-edge insert (rows pushed with `push_values`).
+pub(crate) const INSERT_JOB_DEPS: &str = "INSERT INTO job_deps (dep_id, job_id) ";
+
+// ---- Reads ----------------------------------------------------------------------------------
+
+/// One campaign: `$1` id.
+pub(crate) const SELECT_CAMPAIGN: &str = "SELECT * FROM campaigns WHERE id = $1";
+
+/// Campaigns newest first: `$1` limit.
+pub(crate) const LIST_CAMPAIGNS: &str =
+    "SELECT * FROM campaigns ORDER BY created_ms DESC, id DESC LIMIT $1";
+
+/// A campaign's job counts, progress and samples by (class, state): `$1` campaign.
+pub(crate) const STAGE_COUNTS: &str = "SELECT class, state, COUNT(*) AS n, \
+     CAST(COALESCE(SUM(progress), 0.0) AS DOUBLE PRECISION) AS p, \
+     CAST(COALESCE(SUM(samples), 0) AS BIGINT) AS s \
+     FROM jobs WHERE campaign_id = $1 GROUP BY class, state";
+
+/// A campaign's jobs by id: `$1` campaign.
+pub(crate) const LIST_JOBS: &str = concat!(
+    "SELECT ",
+    job_columns!(),
+    " FROM jobs WHERE campaign_id = $1 ORDER BY id"
+);
+
+/// A campaign's jobs in one state by id: `$1` campaign, `$2` state.
+pub(crate) const LIST_JOBS_IN_STATE: &str = concat!(
+    "SELECT ",
+    job_columns!(),
+    " FROM jobs WHERE campaign_id = $1 AND state = $2 ORDER BY id"
+);
+
+/// The dependency edges of a campaign's jobs: `$1` campaign.
+pub(crate) const CAMPAIGN_DEPS: &str = "SELECT d.job_id AS job_id, d.dep_id AS dep_id \
+     FROM job_deps d JOIN jobs j ON j.id = d.job_id WHERE j.campaign_id = $1 \
+     ORDER BY d.job_id, d.dep_id";
+
+/// One job: `$1` id.
+pub(crate) const SELECT_JOB: &str = concat!("SELECT ", job_columns!(), " FROM jobs WHERE id = $1");
+
+/// One job's dependencies: `$1` job.
+pub(crate) const JOB_DEPS: &str = "SELECT dep_id FROM job_deps WHERE job_id = $1 ORDER BY dep_id";
+
+/// A job's state: `$1` job.
+pub(crate) const SELECT_JOB_STATE: &str = "SELECT state FROM jobs WHERE id = $1";
+
+/// What a fencing error needs to say why a token is stale: `$1` job.
+pub(crate) const SELECT_JOB_LEASE: &str =
+    "SELECT state, lease_token, attempt FROM jobs WHERE id = $1";
+
+/// A campaign's artifacts after a row id, with their job's class and state: `$1` campaign,
+/// `$2` last row id seen.
+pub(crate) const LIST_ARTIFACTS: &str = "SELECT a.id AS id, a.campaign_id AS campaign_id, \
+     a.job_id AS job_id, j.class AS class, j.state AS job_state, a.published AS published, \
+     a.key AS key, a.kind AS kind, a.size_bytes AS size_bytes, a.records AS records, \
+     a.sha256 AS sha256, a.created_ms AS created_ms \
+     FROM artifacts a JOIN jobs j ON j.id = a.job_id \
+     WHERE a.campaign_id = $1 AND a.id > $2 ORDER BY a.id";
+
+/// Job counts over every campaign by (kind, class, state).
+pub(crate) const JOB_COUNTS: &str =
+    "SELECT kind, class, state, COUNT(*) AS n FROM jobs GROUP BY kind, class, state";
+
+// ---- Leases ---------------------------------------------------------------------------------
+
+/// The inputs of a `report` job: every artifact of its campaign's succeeded jobs, by key:
+/// `$1` campaign.
+pub(crate) const REPORT_INPUTS: &str = "SELECT a.key, a.kind, a.size_bytes, a.records, a.sha256 \
+     FROM artifacts a JOIN jobs j ON j.id = a.job_id \
+     WHERE a.campaign_id = $1 AND j.state = 'succeeded' ORDER BY a.key";
+
+/// The inputs of any other job: its dependencies' artifacts, by key: `$1` job.
+pub(crate) const DEPENDENCY_OUTPUTS: &str = "SELECT a.key, a.kind, a.size_bytes, a.records, \
+     a.sha256 FROM job_deps d JOIN artifacts a ON a.job_id = d.dep_id \
+     WHERE d.job_id = $1 ORDER BY a.key";
+
+/// What a job published under earlier leases, by key: `$1` job.
+pub(crate) const PUBLISHED_BY_JOB: &str = "SELECT key, kind, size_bytes, records, sha256 \
+     FROM artifacts WHERE job_id = $1 ORDER BY key";
+
+/// A queued campaign whose first job was leased starts running: `$1` now, `$2` campaign.
+pub(crate) const MARK_CAMPAIGN_RUNNING: &str = "UPDATE campaigns SET state = 'running', \
+     updated_ms = $1 WHERE id = $2 AND state = 'queued'";
+
+/// Renews a current lease and records its progress: `$1` new expiry, `$2` progress,
+/// `$3` samples, `$4` job, `$5` token.
+pub(crate) const RENEW_LEASE: &str = "UPDATE jobs SET lease_expires_ms = $1, progress = $2, \
+     samples = $3 WHERE id = $4 AND state = 'leased' AND lease_token = $5";
+
+// ---- Completion -----------------------------------------------------------------------------
+
+/// Completes one job under its current lease: `$1` now, `$2` summary, `$3` samples, `$4` job,
+/// `$5` token.
+pub(crate) const COMPLETE_JOB: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
+     summary_json = $2, progress = 1.0, samples = $3, error = '' \
+     WHERE id = $4 AND state = 'leased' AND lease_token = $5 \
+     RETURNING campaign_id, class, started_ms, n_dependants";
+
+/// Counts down the dependants of a completed job; the last dependency makes one `ready`:
+/// `$1` the completed job.
+pub(crate) const UNBLOCK_DEPENDANTS: &str = "UPDATE jobs SET deps_left = deps_left - 1, \
+     state = CASE WHEN deps_left = 1 THEN 'ready' ELSE state END \
+     WHERE state = 'blocked' AND id IN (SELECT job_id FROM job_deps WHERE dep_id = $1) \
+     RETURNING state";
+
+/// Counts down a campaign's unfinished jobs; the last one makes it succeed: `$1` jobs
+/// completed, `$2` now, `$3` campaign.
+pub(crate) const COUNT_DOWN_CAMPAIGN: &str = "UPDATE campaigns SET jobs_left = jobs_left - $1, \
+     state = CASE WHEN jobs_left = $1 AND state IN ('queued', 'running') \
+     THEN 'succeeded' ELSE state END, \
+     updated_ms = CASE WHEN jobs_left = $1 THEN $2 ELSE updated_ms END \
+     WHERE id = $3 RETURNING state";
+
+/// Records or rewrites an artifact; a key that another job owns changes nothing (no row):
+/// `$1` campaign, `$2` job, `$3` key, `$4` kind, `$5` size, `$6` records, `$7` sha256,
+/// `$8` published, `$9` now.
+pub(crate) const PUT_ARTIFACT: &str = "INSERT INTO artifacts (campaign_id, job_id, key, kind, \
+     size_bytes, records, sha256, published, created_ms) \
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) \
+     ON CONFLICT (campaign_id, key) DO UPDATE SET kind = excluded.kind, \
+     size_bytes = excluded.size_bytes, records = excluded.records, \
+     sha256 = excluded.sha256, published = excluded.published, \
+     created_ms = excluded.created_ms WHERE artifacts.job_id = excluded.job_id";
+
+/// Counts an artifact a running job published: `$1` job.
+pub(crate) const COUNT_PUBLISHED: &str =
+    "UPDATE jobs SET n_published = n_published + 1 WHERE id = $1";
+
+// ---- Failure, release, expiry, cancel -------------------------------------------------------
+
+/// Requeues a failed attempt after its backoff: `$1` when it is leasable again, `$2` error,
+/// `$3` job.
+pub(crate) const REQUEUE_AFTER_BACKOFF: &str = "UPDATE jobs SET state = 'ready', \
+     run_after_ms = $1, error = $2, lease_token = NULL WHERE id = $3";
+
+/// Fails a job for good: `$1` error, `$2` now, `$3` job.
+pub(crate) const FAIL_JOB: &str = "UPDATE jobs SET state = 'failed', error = $1, \
+     finished_ms = $2, lease_token = NULL WHERE id = $3";
+
+/// Fails an unfinished campaign: `$1` error, `$2` now, `$3` campaign.
+pub(crate) const FAIL_CAMPAIGN: &str = "UPDATE campaigns SET state = 'failed', error = $1, \
+     updated_ms = $2 WHERE id = $3 AND state IN ('queued', 'running')";
+
+/// Cancels an unfinished campaign: `$1` now, `$2` campaign.
+pub(crate) const CANCEL_CAMPAIGN: &str = "UPDATE campaigns SET state = 'cancelled', \
+     updated_ms = $1 WHERE id = $2 AND state IN ('queued', 'running')";
+
+/// Cancels a campaign's unfinished jobs: `$1` now, `$2` campaign.
+pub(crate) const CANCEL_UNFINISHED_JOBS: &str = "UPDATE jobs SET state = 'cancelled', \
+     finished_ms = $1 WHERE campaign_id = $2 AND state IN ('blocked', 'ready', 'leased')";
+
+/// A campaign's state: `$1` campaign.
+pub(crate) const SELECT_CAMPAIGN_STATE: &str = "SELECT state FROM campaigns WHERE id = $1";
+
+/// Gives a lease back without using up its attempt: `$1` now, `$2` job, `$3` token.
+pub(crate) const RELEASE_LEASE: &str = "UPDATE jobs SET state = 'ready', attempt = attempt - 1, \
+     lease_token = NULL, run_after_ms = $1, progress = 0, samples = 0 \
+     WHERE id = $2 AND state = 'leased' AND lease_token = $3 RETURNING campaign_id";
+
+/// Requeues an expired lease at once: `$1` now, `$2` error, `$3` job.
+pub(crate) const REQUEUE_EXPIRED: &str = "UPDATE jobs SET state = 'ready', lease_token = NULL, \
+     run_after_ms = $1, error = $2 WHERE id = $3";

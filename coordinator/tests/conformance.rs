@@ -772,7 +772,9 @@ async fn claim_query_uses_the_ready_index(s: &TestStore) {
         finished += batch.len();
     }
     s.analyze().await;
-    let plan = s.explain_claim().await.unwrap();
+    // Asked of a store opened afterwards: a SQLite connection explains with the schema and
+    // statistics it read when it opened.
+    let plan = s.reopen().await.explain_claim().await.unwrap();
     eprintln!("{} claim plan:\n{plan}", s.backend());
     assert!(plan.contains("jobs_ready"), "claim plan: {plan}");
     match s.backend() {

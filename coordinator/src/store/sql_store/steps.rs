@@ -418,3 +418,16 @@ pub(super) fn round_robin(takers: &[usize], room: &[i64], want: i64) -> Vec<usiz
     }
     owners
 }
+
+#[cfg(test)]
+mod tests {
+    use super::round_robin;
+
+    #[test]
+    fn round_robin_deals_rows_in_turn_up_to_each_room() {
+        // Requests 0 and 2 lease the class, with room for 1 and 3 jobs.
+        assert_eq!(round_robin(&[0, 2], &[1, 5, 3], 4), vec![0, 2, 2, 2]);
+        assert_eq!(round_robin(&[0, 1], &[2, 2], 4), vec![0, 1, 0, 1]);
+        assert_eq!(round_robin(&[1], &[0, 3], 3), vec![1, 1, 1]);
+    }
+}

@@ -123,7 +123,7 @@ pub fn bench_campaign(n: usize) -> NewCampaign {
                 NewJob {
                     key: p.key_stem(),
                     kind: "noop".into(),
-                    class: "noop".into(),
+                    stage: "noop".into(),
                     params: p.to_proto().encode_to_vec(),
                     deps: vec![],
                 }

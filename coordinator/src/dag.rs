@@ -97,12 +97,6 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
     jobs
 }
 
-/// The lease class of a job: its kind, or `evaluate/{policy}` (so that workers and trainers
-/// lease different evaluations).
-pub fn class_of(params: &JobParams) -> String {
-    params.stage()
-}
-
 /// The stages in DAG order, for display.
 pub const STAGES: [&str; 8] = [
     "transitions",
@@ -115,10 +109,10 @@ pub const STAGES: [&str; 8] = [
     "report",
 ];
 
-/// The order in which a worker's lease classes are tried: the end of the DAG first (finish
+/// The order in which a worker's stages are tried: the end of the DAG first (finish
 /// what is started, results early), the baseline evaluations (no dependencies, filler work)
 /// last.
-pub const CLASS_PRIORITY: [&str; 9] = [
+pub const LEASE_ORDER: [&str; 9] = [
     "report",
     "evaluate/expert",
     "evaluate/learned",
@@ -130,9 +124,9 @@ pub const CLASS_PRIORITY: [&str; 9] = [
     "noop",
 ];
 
-/// The lease classes of a worker that runs `kinds` (and `policies` for evaluate), in
-/// [`CLASS_PRIORITY`] order.
-pub fn lease_classes(kinds: &[v1::JobKind], policies: &[v1::EvalPolicy]) -> Vec<String> {
+/// The stages of a worker that runs `kinds` (and `policies` for evaluate), in
+/// [`LEASE_ORDER`].
+pub fn lease_stages(kinds: &[v1::JobKind], policies: &[v1::EvalPolicy]) -> Vec<String> {
     let mut wanted: Vec<String> = Vec::new();
     for k in kinds {
         if *k == v1::JobKind::Evaluate {
@@ -143,7 +137,7 @@ pub fn lease_classes(kinds: &[v1::JobKind], policies: &[v1::EvalPolicy]) -> Vec<
             wanted.push(k.name().to_string());
         }
     }
-    CLASS_PRIORITY
+    LEASE_ORDER
         .iter()
         .filter(|c| wanted.iter().any(|w| w == *c))
         .map(|c| c.to_string())
@@ -192,10 +186,7 @@ mod tests {
     fn data_only_dag_has_no_train_or_learned() {
         let jobs = plan(&CampaignSpec::quick().with_no_train());
         assert!(jobs.iter().all(|j| j.params.kind() != v1::JobKind::Train));
-        assert!(
-            jobs.iter()
-                .all(|j| class_of(&j.params) != "evaluate/learned")
-        );
+        assert!(jobs.iter().all(|j| j.params.stage() != "evaluate/learned"));
         let report = jobs.last().unwrap();
         // baseline on 5 sizes + expert on 3, and the 3 x 4 rollouts that nothing else awaits.
         assert_eq!(report.deps.len(), 8 + 12);
@@ -208,8 +199,8 @@ mod tests {
     }
 
     #[test]
-    fn lease_classes_follow_priority() {
-        let c = lease_classes(
+    fn lease_stages_follow_priority() {
+        let c = lease_stages(
             &[
                 v1::JobKind::Transitions,
                 v1::JobKind::Evaluate,

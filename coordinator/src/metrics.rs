@@ -22,13 +22,13 @@ use pushgen_proto::v1;
 use std::sync::Arc;
 use std::sync::Mutex;
 
-/// Label set of per-class metrics.
+/// Label set of per-stage metrics.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
-pub struct ClassLabels {
+pub struct StageLabels {
     /// Job kind.
     pub kind: String,
-    /// Lease class (stage).
-    pub class: String,
+    /// Stage.
+    pub stage: String,
 }
 
 /// Label set of the jobs gauge.
@@ -36,8 +36,8 @@ pub struct ClassLabels {
 pub struct JobLabels {
     /// Job kind.
     pub kind: String,
-    /// Lease class (stage).
-    pub class: String,
+    /// Stage.
+    pub stage: String,
     /// Job state.
     pub state: String,
 }
@@ -63,26 +63,26 @@ pub struct Metrics {
     jobs: Family<JobLabels, Gauge>,
     live_workers: Gauge,
     campaigns_submitted: Counter,
-    leases_granted: Family<ClassLabels, Counter>,
-    leases_expired: Family<ClassLabels, Counter>,
-    retries: Family<ClassLabels, Counter>,
-    jobs_failed: Family<ClassLabels, Counter>,
-    jobs_completed: Family<ClassLabels, Counter>,
-    samples_written: Family<ClassLabels, Counter>,
-    bytes_written: Family<ClassLabels, Counter>,
+    leases_granted: Family<StageLabels, Counter>,
+    leases_expired: Family<StageLabels, Counter>,
+    retries: Family<StageLabels, Counter>,
+    jobs_failed: Family<StageLabels, Counter>,
+    jobs_completed: Family<StageLabels, Counter>,
+    samples_written: Family<StageLabels, Counter>,
+    bytes_written: Family<StageLabels, Counter>,
     artifacts_published: Counter,
-    job_duration: Family<ClassLabels, Histogram, fn() -> Histogram>,
+    job_duration: Family<StageLabels, Histogram, fn() -> Histogram>,
     batch_size: Family<OpLabels, Histogram, fn() -> Histogram>,
 }
 
-fn kind_of(class: &str) -> String {
-    class.split('/').next().unwrap_or(class).to_string()
+fn kind_of(stage: &str) -> String {
+    stage.split('/').next().unwrap_or(stage).to_string()
 }
 
-fn labels(kind: &str, class: &str) -> ClassLabels {
-    ClassLabels {
+fn labels(kind: &str, stage: &str) -> StageLabels {
+    StageLabels {
         kind: kind.to_string(),
-        class: class.to_string(),
+        stage: stage.to_string(),
     }
 }
 
@@ -174,14 +174,14 @@ impl Metrics {
         self.campaigns_submitted.inc();
     }
 
-    pub(crate) fn lease_granted(&self, kind: &str, class: &str) {
+    pub(crate) fn lease_granted(&self, kind: &str, stage: &str) {
         self.leases_granted
-            .get_or_create(&labels(kind, class))
+            .get_or_create(&labels(kind, stage))
             .inc();
     }
 
-    pub(crate) fn lease_expired(&self, class: &str, requeued: bool) {
-        let l = labels(&kind_of(class), class);
+    pub(crate) fn lease_expired(&self, stage: &str, requeued: bool) {
+        let l = labels(&kind_of(stage), stage);
         self.leases_expired.get_or_create(&l).inc();
         if requeued {
             self.retries.get_or_create(&l).inc();
@@ -190,8 +190,8 @@ impl Metrics {
         }
     }
 
-    pub(crate) fn job_failed(&self, class: &str, retried: bool) {
-        let l = labels(&kind_of(class), class);
+    pub(crate) fn job_failed(&self, stage: &str, retried: bool) {
+        let l = labels(&kind_of(stage), stage);
         if retried {
             self.retries.get_or_create(&l).inc();
         } else {
@@ -200,7 +200,7 @@ impl Metrics {
     }
 
     pub(crate) fn job_completed(&self, done: &Completed, outputs: &[v1::ArtifactRef]) {
-        let l = labels(&kind_of(&done.class), &done.class);
+        let l = labels(&kind_of(&done.stage), &done.stage);
         self.jobs_completed.get_or_create(&l).inc();
         let records: u64 = outputs.iter().map(|a| a.records).sum();
         let bytes: u64 = outputs.iter().map(|a| a.size_bytes).sum();
@@ -248,7 +248,7 @@ async fn metrics_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
                     .jobs
                     .get_or_create(&JobLabels {
                         kind: c.kind,
-                        class: c.class,
+                        stage: c.stage,
                         state: c.state.name().to_string(),
                     })
                     .set(c.count);

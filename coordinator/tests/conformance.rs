@@ -199,7 +199,7 @@ fn with_database_replaces_only_the_path() {
     );
 }
 
-const ALL: [&str; 9] = pushgen_coordinator::dag::CLASS_PRIORITY;
+const ALL: [&str; 9] = pushgen_coordinator::dag::LEASE_ORDER;
 const TTL: i64 = 1_000;
 const RETRY: RetryPolicy = RetryPolicy {
     max_attempts: 3,
@@ -207,17 +207,17 @@ const RETRY: RetryPolicy = RetryPolicy {
     backoff_max_ms: 250,
 };
 
-fn req(worker: &str, classes: &[&str], max: u32) -> LeaseRequest {
+fn req(worker: &str, stages: &[&str], max: u32) -> LeaseRequest {
     LeaseRequest {
         worker_id: worker.into(),
-        classes: classes.iter().map(|c| c.to_string()).collect(),
+        stages: stages.iter().map(|c| c.to_string()).collect(),
         max,
         ttl_ms: TTL,
     }
 }
 
-async fn lease(s: &TestStore, classes: &[&str], max: u32, now: i64) -> Vec<Lease> {
-    s.lease(&[req("w1", classes, max)], now)
+async fn lease(s: &TestStore, stages: &[&str], max: u32, now: i64) -> Vec<Lease> {
+    s.lease(&[req("w1", stages, max)], now)
         .await
         .unwrap()
         .pop()
@@ -346,7 +346,7 @@ async fn gating_inputs_and_success(s: &TestStore) {
             break;
         }
         for l in ls {
-            if l.job.class == "report" {
+            if l.job.stage == "report" {
                 let keys: Vec<&str> = l.inputs.iter().map(|a| a.key.as_str()).collect();
                 assert_eq!(
                     keys.len(),
@@ -355,7 +355,7 @@ async fn gating_inputs_and_success(s: &TestStore) {
                 );
                 assert!(keys.windows(2).all(|w| w[0] < w[1]), "sorted by key");
             }
-            if l.job.class == "evaluate/expert" {
+            if l.job.stage == "evaluate/expert" {
                 assert_eq!(l.inputs.len(), 1);
                 assert!(l.inputs[0].key.ends_with("experts/6x14/expert.bin"));
             }
@@ -364,7 +364,7 @@ async fn gating_inputs_and_success(s: &TestStore) {
             let done = complete(s, &l, vec![output(&id, &l, n)], now)
                 .await
                 .unwrap();
-            assert_eq!(done.campaign_succeeded, l.job.class == "report");
+            assert_eq!(done.campaign_succeeded, l.job.stage == "report");
         }
         now += 1;
     }
@@ -376,7 +376,7 @@ async fn gating_inputs_and_success(s: &TestStore) {
     assert_eq!(arts.len(), spec.job_count());
     assert!(arts.iter().all(|a| a.job_succeeded && !a.published));
     let stages = s.stage_counts(&id).await.unwrap();
-    let rollouts = stages.iter().find(|r| r.class == "rollouts").unwrap();
+    let rollouts = stages.iter().find(|r| r.stage == "rollouts").unwrap();
     assert_eq!((rollouts.count, rollouts.samples), (2, 20));
 }
 
@@ -749,7 +749,7 @@ async fn reopening_keeps_the_data(s: &TestStore) {
 /// The claim query reads the partial index `jobs_ready`, not the table, with the planner's
 /// statistics of a table where most rows are finished (the state the index exists for).
 async fn claim_query_uses_the_ready_index(s: &TestStore) {
-    // 3,000 noop jobs of which 2,900 finish, beside a campaign with jobs of other classes.
+    // 3,000 noop jobs of which 2,900 finish, beside a campaign with jobs of other stages.
     let bench = bench_campaign(3_000);
     s.create_campaign(bench, 1_000).await.unwrap();
     submit(s, &small(), 1_000).await;

@@ -424,12 +424,12 @@ async fn end_to_end() {
     // Metrics.
     let text = http_get(srv.metrics, "/metrics").await;
     assert!(
-        text.contains("pushgen_jobs{kind=\"rollouts\",class=\"rollouts\",state=\"succeeded\"} 2"),
+        text.contains("pushgen_jobs{kind=\"rollouts\",stage=\"rollouts\",state=\"succeeded\"} 2"),
         "{text}"
     );
-    assert!(text.contains("pushgen_leases_granted_total{kind=\"solve\",class=\"solve\"}"));
+    assert!(text.contains("pushgen_leases_granted_total{kind=\"solve\",stage=\"solve\"}"));
     assert!(
-        text.contains("pushgen_samples_written_total{kind=\"rollouts\",class=\"rollouts\"} 80")
+        text.contains("pushgen_samples_written_total{kind=\"rollouts\",stage=\"rollouts\"} 80")
     );
     assert!(text.contains("pushgen_leases_expired_total"), "{text}");
     assert!(text.contains("pushgen_job_duration_seconds_bucket"));

@@ -123,7 +123,7 @@ async fn lease_batcher(core: Arc<Core>, rx: Queue<LeaseCall>) {
                 let mut any = false;
                 for ((_, reply), leases) in calls.into_iter().zip(results) {
                     for l in &leases {
-                        core.metrics.lease_granted(&l.job.kind, &l.job.class);
+                        core.metrics.lease_granted(&l.job.kind, &l.job.stage);
                     }
                     any |= !leases.is_empty();
                     let _ = reply.send(Ok(leases));

@@ -28,7 +28,7 @@ pub fn new_campaign(id: &str, spec: &CampaignSpec) -> NewCampaign {
         .map(|j| NewJob {
             key: j.params.key_stem(),
             kind: j.params.kind().name().to_string(),
-            class: dag::class_of(&j.params),
+            stage: j.params.stage(),
             params: j.params.to_proto().encode_to_vec(),
             deps: j.deps,
         })

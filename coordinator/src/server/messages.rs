@@ -8,7 +8,7 @@ use prost::Message;
 use pushgen_proto::v1;
 use tonic::Status;
 
-/// A campaign message: its stages in DAG order (then any other class), each with job counts,
+/// A campaign message: its stages in DAG order (then any other stage), each with job counts,
 /// mean progress and samples; `with_spec` adds the decoded spec.
 pub(crate) async fn campaign_message(
     store: &dyn JobStore,
@@ -20,12 +20,12 @@ pub(crate) async fn campaign_message(
     let mut totals = v1::JobCounts::default();
     let mut order: Vec<&str> = dag::STAGES.to_vec();
     for s in &stages_rows {
-        if !order.contains(&s.class.as_str()) {
-            order.push(&s.class);
+        if !order.contains(&s.stage.as_str()) {
+            order.push(&s.stage);
         }
     }
     for name in order {
-        let rows: Vec<_> = stages_rows.iter().filter(|r| r.class == name).collect();
+        let rows: Vec<_> = stages_rows.iter().filter(|r| r.stage == name).collect();
         if rows.is_empty() {
             continue;
         }
@@ -102,7 +102,7 @@ fn counts_add(c: &mut v1::JobCounts, state: v1::JobState, n: u32) {
     c.total += n;
 }
 
-/// The job kind and evaluation policy of a stage (a lease class).
+/// The job kind and evaluation policy of a stage (a stage).
 fn stage_kind(stage: &str) -> (v1::JobKind, v1::EvalPolicy) {
     match stage.strip_prefix("evaluate/") {
         Some(p) => (
@@ -147,7 +147,7 @@ pub(crate) fn artifact_record(a: ArtifactRow) -> v1::ArtifactRecord {
     v1::ArtifactRecord {
         artifact: Some(a.artifact),
         job_id: a.job_id as u64,
-        stage: a.class,
+        stage: a.stage,
         r#final: a.job_succeeded,
         created_at_ms: a.created_ms,
     }

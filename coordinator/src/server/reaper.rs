@@ -23,7 +23,7 @@ pub(crate) async fn run(core: Arc<Core>, mut stop: watch::Receiver<bool>) {
         match core.store.reap_expired(&core.config.retry, now_ms()).await {
             Ok(expired) if !expired.is_empty() => {
                 for e in &expired {
-                    core.metrics.lease_expired(&e.class, e.requeued);
+                    core.metrics.lease_expired(&e.stage, e.requeued);
                     tracing::warn!(
                         job = e.job_id, campaign = %e.campaign_id, worker = %e.worker_id,
                         requeued = e.requeued, "lease expired"

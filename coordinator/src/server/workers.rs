@@ -97,7 +97,7 @@ impl Workers for WorkersService {
         let ttl = self.0.config.lease_ttl;
         let request = LeaseRequest {
             worker_id: r.worker_id,
-            classes: dag::lease_classes(&kinds, &policies),
+            stages: dag::lease_stages(&kinds, &policies),
             max: r.max_jobs.clamp(1, MAX_LEASE_JOBS),
             ttl_ms: ttl.as_millis() as i64,
         };
@@ -219,7 +219,7 @@ impl Workers for WorkersService {
             )
             .await
             .map_err(store_status)?;
-        self.0.metrics.job_failed(&f.class, f.will_retry);
+        self.0.metrics.job_failed(&f.stage, f.will_retry);
         tracing::warn!(job = r.job_id, campaign = %f.campaign_id, retry = f.will_retry,
             campaign_failed = f.campaign_failed, error = %error, "job attempt failed");
         if f.will_retry {

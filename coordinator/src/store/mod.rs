@@ -100,8 +100,8 @@ pub struct NewJob {
     pub key: String,
     /// Kind name.
     pub kind: String,
-    /// Lease class: the kind, or `evaluate/{policy}`.
-    pub class: String,
+    /// Stage: the kind, or `evaluate/{policy}`.
+    pub stage: String,
     /// prost-encoded `v1::JobParams`.
     pub params: Vec<u8>,
     /// Indices (into the campaign's job list) of the jobs it depends on; each earlier in it.
@@ -155,8 +155,8 @@ pub struct JobRow {
     pub key: String,
     /// Kind name.
     pub kind: String,
-    /// Lease class.
-    pub class: String,
+    /// Stage.
+    pub stage: String,
     /// prost-encoded params.
     pub params: Vec<u8>,
     /// State.
@@ -187,11 +187,11 @@ pub struct JobRow {
     pub depends_on: Vec<i64>,
 }
 
-/// Job counts of one (class, state) of a campaign.
+/// Job counts of one (stage, state) of a campaign.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageRow {
-    /// Lease class (the stage name).
-    pub class: String,
+    /// Stage.
+    pub stage: String,
     /// State.
     pub state: v1::JobState,
     /// Jobs.
@@ -211,8 +211,8 @@ pub struct ArtifactRow {
     pub campaign_id: String,
     /// Job that wrote it.
     pub job_id: i64,
-    /// The job's class (stage).
-    pub class: String,
+    /// The job's stage (stage).
+    pub stage: String,
     /// Whether the job has succeeded.
     pub job_succeeded: bool,
     /// Published while the job ran (vs a completion output).
@@ -228,8 +228,8 @@ pub struct ArtifactRow {
 pub struct LeaseRequest {
     /// The worker.
     pub worker_id: String,
-    /// Lease classes, in the order to try them.
-    pub classes: Vec<String>,
+    /// Stages, in the order to try them.
+    pub stages: Vec<String>,
     /// At most this many jobs.
     pub max: u32,
     /// Lease time to live, ms.
@@ -291,8 +291,8 @@ pub struct Completion {
 pub struct Completed {
     /// The job's campaign.
     pub campaign_id: String,
-    /// The job's class.
-    pub class: String,
+    /// The job's stage.
+    pub stage: String,
     /// Dependants that became ready.
     pub unblocked: u32,
     /// Whether the campaign is now done.
@@ -306,8 +306,8 @@ pub struct Completed {
 pub struct Failed {
     /// The job's campaign.
     pub campaign_id: String,
-    /// The job's class.
-    pub class: String,
+    /// The job's stage.
+    pub stage: String,
     /// Whether it will be retried.
     pub will_retry: bool,
     /// When it becomes leasable again (if retried).
@@ -323,8 +323,8 @@ pub struct Expired {
     pub job_id: i64,
     /// Campaign.
     pub campaign_id: String,
-    /// Class.
-    pub class: String,
+    /// Stage.
+    pub stage: String,
     /// The worker that held it.
     pub worker_id: String,
     /// Requeued (true) or failed for good (false, attempts used up).
@@ -340,13 +340,13 @@ pub struct Cancelled {
     pub jobs_cancelled: u32,
 }
 
-/// Jobs of one (class, state) over all campaigns.
+/// Jobs of one (stage, state) over all campaigns.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ClassCount {
+pub struct StageCount {
     /// Kind name.
     pub kind: String,
-    /// Lease class.
-    pub class: String,
+    /// Stage.
+    pub stage: String,
     /// State.
     pub state: v1::JobState,
     /// Jobs.
@@ -373,7 +373,7 @@ pub trait JobStore: Send + Sync + 'static {
     /// Campaigns, newest first.
     async fn list_campaigns(&self, limit: u32) -> StoreResult<Vec<CampaignRow>>;
 
-    /// Job counts of a campaign by (class, state).
+    /// Job counts of a campaign by (stage, state).
     async fn stage_counts(&self, campaign_id: &str) -> StoreResult<Vec<StageRow>>;
 
     /// A campaign's jobs by id, optionally in one state, with their dependencies.
@@ -447,8 +447,8 @@ pub trait JobStore: Send + Sync + 'static {
         after_id: i64,
     ) -> StoreResult<Vec<ArtifactRow>>;
 
-    /// Job counts over every campaign by (kind, class, state), for metrics.
-    async fn job_counts(&self) -> StoreResult<Vec<ClassCount>>;
+    /// Job counts over every campaign by (kind, stage, state), for metrics.
+    async fn job_counts(&self) -> StoreResult<Vec<StageCount>>;
 
     /// The query plan of the claim query as the database explains it (to check that it uses
     /// the `jobs_ready` index rather than a full scan).

@@ -1,5 +1,5 @@
 //! The PostgreSQL backend. The claim query takes rows with `FOR UPDATE SKIP LOCKED` from the
-//! partial index `jobs_ready (class, id) WHERE state = 'ready'`, so concurrent lease batches
+//! partial index `jobs_ready (stage, id) WHERE state = 'ready'`, so concurrent lease batches
 //! never wait on each other and finished rows never enter the index (the conformance case
 //! `claim_query_uses_the_ready_index` pins the plan).
 
@@ -19,7 +19,7 @@ const CLAIM: &str = concat!(
      lease_token = replace(gen_random_uuid()::text, '-', ''), lease_expires_ms = $1, \
      worker_id = ($2::json) ->> (p.rn - 1)::int, started_ms = $3, progress = 0, samples = 0 \
      FROM (SELECT pid, row_number() OVER (ORDER BY pid) AS rn FROM \
-           (SELECT id AS pid FROM jobs WHERE state = 'ready' AND class = $4 \
+           (SELECT id AS pid FROM jobs WHERE state = 'ready' AND stage = $4 \
             AND run_after_ms <= $3 ORDER BY id LIMIT $5 FOR UPDATE SKIP LOCKED) s) AS p \
      WHERE jobs.id = p.pid \
      RETURNING ",
@@ -33,17 +33,17 @@ const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = 
      summary_json = v.summ, progress = 1.0, samples = 0, error = '' \
      FROM json_to_recordset($2::json) AS v(jid BIGINT, tok TEXT, summ TEXT) \
      WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
-     RETURNING id, campaign_id, class, started_ms, n_dependants";
+     RETURNING id, campaign_id, stage, started_ms, n_dependants";
 
 impl Dialect for Postgres {
     const BACKEND: &'static str = "postgres";
     const CLAIM: &'static str = CLAIM;
     const COMPLETE_MANY: &'static str = COMPLETE_MANY;
-    const LOCK_JOB: &'static str = "SELECT state, lease_token, attempt, campaign_id, class, \
+    const LOCK_JOB: &'static str = "SELECT state, lease_token, attempt, campaign_id, stage, \
          key FROM jobs WHERE id = $1 FOR UPDATE";
     const LOCK_LEASED_JOB: &'static str = "SELECT campaign_id FROM jobs WHERE id = $1 \
          AND state = 'leased' AND lease_token = $2 FOR UPDATE";
-    const SELECT_EXPIRED: &'static str = "SELECT id, campaign_id, class, key, worker_id, \
+    const SELECT_EXPIRED: &'static str = "SELECT id, campaign_id, stage, key, worker_id, \
          attempt FROM jobs WHERE state = 'leased' AND lease_expires_ms < $1 ORDER BY id \
          FOR UPDATE SKIP LOCKED";
     const EXPLAIN: &'static str = "EXPLAIN";

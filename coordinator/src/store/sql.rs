@@ -7,7 +7,7 @@
 /// them (a macro so that statements can `concat!` it).
 macro_rules! job_columns {
     () => {
-        "id, campaign_id, key, kind, class, params, state, attempt, run_after_ms, \
+        "id, campaign_id, key, kind, stage, params, state, attempt, run_after_ms, \
          lease_expires_ms, worker_id, progress, samples, error, summary_json, created_ms, \
          started_ms, finished_ms"
     };
@@ -22,7 +22,7 @@ pub(crate) const INSERT_CAMPAIGN: &str = "INSERT INTO campaigns (id, name, spec,
 
 /// The head of a multi-row job insert (the rows are pushed with `QueryBuilder::push_values`,
 /// then [`INSERT_JOBS_RETURNING`]).
-pub(crate) const INSERT_JOBS: &str = "INSERT INTO jobs (campaign_id, key, kind, class, params, \
+pub(crate) const INSERT_JOBS: &str = "INSERT INTO jobs (campaign_id, key, kind, stage, params, \
      state, deps_left, n_deps, n_dependants, created_ms) ";
 
 /// The tail of [`INSERT_JOBS`]: each new job's id by its key.
@@ -40,11 +40,11 @@ pub(crate) const SELECT_CAMPAIGN: &str = "SELECT * FROM campaigns WHERE id = $1"
 pub(crate) const LIST_CAMPAIGNS: &str =
     "SELECT * FROM campaigns ORDER BY created_ms DESC, id DESC LIMIT $1";
 
-/// A campaign's job counts, progress and samples by (class, state): `$1` campaign.
-pub(crate) const STAGE_COUNTS: &str = "SELECT class, state, COUNT(*) AS n, \
+/// A campaign's job counts, progress and samples by (stage, state): `$1` campaign.
+pub(crate) const STAGE_COUNTS: &str = "SELECT stage, state, COUNT(*) AS n, \
      CAST(COALESCE(SUM(progress), 0.0) AS DOUBLE PRECISION) AS p, \
      CAST(COALESCE(SUM(samples), 0) AS BIGINT) AS s \
-     FROM jobs WHERE campaign_id = $1 GROUP BY class, state";
+     FROM jobs WHERE campaign_id = $1 GROUP BY stage, state";
 
 /// A campaign's jobs by id: `$1` campaign.
 pub(crate) const LIST_JOBS: &str = concat!(
@@ -78,18 +78,18 @@ pub(crate) const SELECT_JOB_STATE: &str = "SELECT state FROM jobs WHERE id = $1"
 pub(crate) const SELECT_JOB_LEASE: &str =
     "SELECT state, lease_token, attempt FROM jobs WHERE id = $1";
 
-/// A campaign's artifacts after a row id, with their job's class and state: `$1` campaign,
+/// A campaign's artifacts after a row id, with their job's stage and state: `$1` campaign,
 /// `$2` last row id seen.
 pub(crate) const LIST_ARTIFACTS: &str = "SELECT a.id AS id, a.campaign_id AS campaign_id, \
-     a.job_id AS job_id, j.class AS class, j.state AS job_state, a.published AS published, \
+     a.job_id AS job_id, j.stage AS stage, j.state AS job_state, a.published AS published, \
      a.key AS key, a.kind AS kind, a.size_bytes AS size_bytes, a.records AS records, \
      a.sha256 AS sha256, a.created_ms AS created_ms \
      FROM artifacts a JOIN jobs j ON j.id = a.job_id \
      WHERE a.campaign_id = $1 AND a.id > $2 ORDER BY a.id";
 
-/// Job counts over every campaign by (kind, class, state).
+/// Job counts over every campaign by (kind, stage, state).
 pub(crate) const JOB_COUNTS: &str =
-    "SELECT kind, class, state, COUNT(*) AS n FROM jobs GROUP BY kind, class, state";
+    "SELECT kind, stage, state, COUNT(*) AS n FROM jobs GROUP BY kind, stage, state";
 
 // ---- Leases ---------------------------------------------------------------------------------
 
@@ -124,7 +124,7 @@ pub(crate) const RENEW_LEASE: &str = "UPDATE jobs SET lease_expires_ms = $1, pro
 pub(crate) const COMPLETE_JOB: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
      summary_json = $2, progress = 1.0, samples = $3, error = '' \
      WHERE id = $4 AND state = 'leased' AND lease_token = $5 \
-     RETURNING campaign_id, class, started_ms, n_dependants";
+     RETURNING campaign_id, stage, started_ms, n_dependants";
 
 /// Counts down the dependants of a completed job; the last dependency makes one `ready`:
 /// `$1` the completed job.

@@ -5,7 +5,7 @@
 //! Transactions: campaign creation, a lease batch, a completion batch, a failure, the reaper
 //! pass, and a cancel are each one transaction. A completion with outputs runs in a savepoint
 //! so that an artifact-key conflict undoes only that completion. Lease and completion
-//! batches cost one statement per class and one per batch of completions without outputs
+//! batches cost one statement per stage and one per batch of completions without outputs
 //! (each statement is a round trip to the database).
 
 mod steps;
@@ -24,21 +24,21 @@ use steps::round_robin;
 pub trait Dialect: Database {
     /// The backend's name, as [`JobStore::backend`] gives it.
     const BACKEND: &'static str;
-    /// Claims up to `$5` ready jobs of class `$4` leasable at `$3` (now) in id order, each with
+    /// Claims up to `$5` ready jobs of stage `$4` leasable at `$3` (now) in id order, each with
     /// a fresh random token, expiry `$1`, and its worker from the JSON array `$2` (row `k` in
     /// id order gets element `k`); returns the job columns, `lease_token`, `n_deps` and
     /// `n_published`.
     const CLAIM: &'static str;
     /// Completes the leased jobs of the JSON array `$2` of `{jid, tok, summ}` at `$1`, each
-    /// only under its current token; returns `id, campaign_id, class, started_ms,
+    /// only under its current token; returns `id, campaign_id, stage, started_ms,
     /// n_dependants` of those it completed.
     const COMPLETE_MANY: &'static str;
-    /// `state, lease_token, attempt, campaign_id, class, key` of job `$1`, locked until the
+    /// `state, lease_token, attempt, campaign_id, stage, key` of job `$1`, locked until the
     /// transaction ends (a failure report).
     const LOCK_JOB: &'static str;
     /// `campaign_id` of job `$1` if it is leased under token `$2`, locked (a publish).
     const LOCK_LEASED_JOB: &'static str;
-    /// `id, campaign_id, class, key, worker_id, attempt` of the leases that expired before
+    /// `id, campaign_id, stage, key, worker_id, attempt` of the leases that expired before
     /// `$1`, by id, locked (rows another transaction holds are left to the next pass).
     const SELECT_EXPIRED: &'static str;
     /// What explains a statement's plan, put before [`Self::CLAIM`].
@@ -160,7 +160,7 @@ where
                 b.push_bind(c.id.clone())
                     .push_bind(j.key.clone())
                     .push_bind(j.kind.clone())
-                    .push_bind(j.class.clone())
+                    .push_bind(j.stage.clone())
                     .push_bind(j.params.clone())
                     .push_bind(if deps == 0 { "ready" } else { "blocked" })
                     .push_bind(deps)
@@ -220,7 +220,7 @@ where
         rows.iter()
             .map(|r| {
                 Ok(StageRow {
-                    class: r.try_get("class")?,
+                    stage: r.try_get("stage")?,
                     state: parse_job_state(&r.try_get::<String, _>("state")?)?,
                     count: r.try_get("n")?,
                     progress: r.try_get("p")?,
@@ -277,28 +277,28 @@ where
     }
 
     async fn lease(&self, requests: &[LeaseRequest], now: i64) -> StoreResult<Vec<Vec<Lease>>> {
-        // One claim statement per class for the whole batch: the rows go round-robin to the
-        // requests that lease that class and still have room.
+        // One claim statement per stage for the whole batch: the rows go round-robin to the
+        // requests that lease that stage and still have room.
         let mut tx = self.write.begin().await?;
         let mut out: Vec<Vec<Lease>> = requests.iter().map(|_| Vec::new()).collect();
-        let mut classes: Vec<&String> = Vec::new();
+        let mut stages: Vec<&String> = Vec::new();
         for r in requests {
-            for c in &r.classes {
-                if !classes.contains(&c) {
-                    classes.push(c);
+            for c in &r.stages {
+                if !stages.contains(&c) {
+                    stages.push(c);
                 }
             }
         }
         let ttl = requests.iter().map(|r| r.ttl_ms).max().unwrap_or(0);
         let mut campaigns: Vec<String> = Vec::new();
-        for class in classes {
+        for stage in stages {
             let room: Vec<i64> = requests
                 .iter()
                 .zip(&out)
                 .map(|(r, got)| r.max as i64 - got.len() as i64)
                 .collect();
             let takers: Vec<usize> = (0..requests.len())
-                .filter(|&i| requests[i].classes.contains(class) && room[i] > 0)
+                .filter(|&i| requests[i].stages.contains(stage) && room[i] > 0)
                 .collect();
             let want: i64 = takers.iter().map(|&i| room[i]).sum();
             if want <= 0 {
@@ -306,7 +306,7 @@ where
             }
             let owners = round_robin(&takers, &room, want);
             for (owner, lease) in
-                Self::claim(&mut tx, requests, &owners, class, now + ttl, now).await?
+                Self::claim(&mut tx, requests, &owners, stage, now + ttl, now).await?
             {
                 if !campaigns.contains(&lease.job.campaign_id) {
                     campaigns.push(lease.job.campaign_id.clone());
@@ -455,7 +455,7 @@ where
         let key: String = r.try_get("key")?;
         let mut f = Failed {
             campaign_id: campaign_id.clone(),
-            class: r.try_get("class")?,
+            stage: r.try_get("stage")?,
             will_retry: retryable && attempt < retry.max_attempts,
             retry_at_ms: 0,
             campaign_failed: false,
@@ -562,7 +562,7 @@ where
             out.push(Expired {
                 job_id,
                 campaign_id,
-                class: r.try_get("class")?,
+                stage: r.try_get("stage")?,
                 worker_id,
                 requeued,
             });
@@ -618,7 +618,7 @@ where
                     id: r.try_get("id")?,
                     campaign_id: r.try_get("campaign_id")?,
                     job_id: r.try_get("job_id")?,
-                    class: r.try_get("class")?,
+                    stage: r.try_get("stage")?,
                     job_succeeded: r.try_get::<String, _>("job_state")? == "succeeded",
                     published: r.try_get("published")?,
                     artifact: Self::artifact_from_row(r)?,
@@ -628,13 +628,13 @@ where
             .collect()
     }
 
-    async fn job_counts(&self) -> StoreResult<Vec<ClassCount>> {
+    async fn job_counts(&self) -> StoreResult<Vec<StageCount>> {
         let rows = sqlx::query(sql::JOB_COUNTS).fetch_all(&self.read).await?;
         rows.iter()
             .map(|r| {
-                Ok(ClassCount {
+                Ok(StageCount {
                     kind: r.try_get("kind")?,
-                    class: r.try_get("class")?,
+                    stage: r.try_get("stage")?,
                     state: parse_job_state(&r.try_get::<String, _>("state")?)?,
                     count: r.try_get("n")?,
                 })

@@ -3,8 +3,8 @@
 //! connection never meets `SQLITE_BUSY`), a small pool of readers beside it.
 //!
 //! The claim statement updates the rows of `SELECT id FROM jobs WHERE state = 'ready' AND
-//! class = $4 AND run_after_ms <= $3 ORDER BY id LIMIT $5`; its `state = 'ready'` term matches
-//! the partial index `jobs_ready (class, id) WHERE state = 'ready'` literally, which is what
+//! stage = $4 AND run_after_ms <= $3 ORDER BY id LIMIT $5`; its `state = 'ready'` term matches
+//! the partial index `jobs_ready (stage, id) WHERE state = 'ready'` literally, which is what
 //! SQLite needs to use a partial index, and the planner then searches it instead of scanning
 //! the table (the conformance case `claim_query_uses_the_ready_index` pins the plan). One
 //! statement claims the rows of a whole lease batch and writes each row's worker from a JSON
@@ -31,7 +31,7 @@ const CLAIM: &str = concat!(
      worker_id = json_extract($2, '$[' || (p.rn - 1) || ']'), \
      started_ms = $3, progress = 0, samples = 0 \
      FROM (SELECT pid, row_number() OVER (ORDER BY pid) AS rn FROM \
-           (SELECT id AS pid FROM jobs WHERE state = 'ready' AND class = $4 \
+           (SELECT id AS pid FROM jobs WHERE state = 'ready' AND stage = $4 \
             AND run_after_ms <= $3 ORDER BY id LIMIT $5)) AS p \
      WHERE jobs.id = p.pid \
      RETURNING ",
@@ -45,7 +45,7 @@ const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = 
      FROM (SELECT value ->> 'jid' AS jid, value ->> 'tok' AS tok, value ->> 'summ' AS summ \
            FROM json_each($2)) AS v \
      WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
-     RETURNING id, campaign_id, class, started_ms, n_dependants";
+     RETURNING id, campaign_id, stage, started_ms, n_dependants";
 
 impl Dialect for Sqlite {
     const BACKEND: &'static str = "sqlite";
@@ -53,10 +53,10 @@ impl Dialect for Sqlite {
     const COMPLETE_MANY: &'static str = COMPLETE_MANY;
     // The single writer connection serialises write transactions: no row locks needed.
     const LOCK_JOB: &'static str =
-        "SELECT state, lease_token, attempt, campaign_id, class, key FROM jobs WHERE id = $1";
+        "SELECT state, lease_token, attempt, campaign_id, stage, key FROM jobs WHERE id = $1";
     const LOCK_LEASED_JOB: &'static str = "SELECT campaign_id FROM jobs WHERE id = $1 \
          AND state = 'leased' AND lease_token = $2";
-    const SELECT_EXPIRED: &'static str = "SELECT id, campaign_id, class, key, worker_id, \
+    const SELECT_EXPIRED: &'static str = "SELECT id, campaign_id, stage, key, worker_id, \
          attempt FROM jobs WHERE state = 'leased' AND lease_expires_ms < $1 ORDER BY id";
     const EXPLAIN: &'static str = "EXPLAIN QUERY PLAN";
     const PLAN_COLUMN: &'static str = "detail";

@@ -29,7 +29,7 @@ where
             campaign_id: r.try_get("campaign_id")?,
             key: r.try_get("key")?,
             kind: r.try_get("kind")?,
-            class: r.try_get("class")?,
+            stage: r.try_get("stage")?,
             params: r.try_get("params")?,
             state: parse_job_state(&r.try_get::<String, _>("state")?)?,
             attempt: r.try_get::<i64, _>("attempt")? as u32,
@@ -188,7 +188,7 @@ where
         conn: &mut DB::Connection,
         job_id: i64,
         campaign_id: String,
-        class: String,
+        stage: String,
         started_ms: i64,
         n_dependants: i64,
         now: i64,
@@ -200,7 +200,7 @@ where
         };
         Ok(Completed {
             campaign_id,
-            class,
+            stage,
             unblocked,
             campaign_succeeded: false,
             duration_ms: now - started_ms,
@@ -239,7 +239,7 @@ where
             conn,
             c.job_id,
             campaign_id,
-            r.try_get("class")?,
+            r.try_get("stage")?,
             r.try_get("started_ms")?,
             r.try_get("n_dependants")?,
             now,
@@ -279,7 +279,7 @@ where
                 r.try_get("id")?,
                 (
                     r.try_get("campaign_id")?,
-                    r.try_get("class")?,
+                    r.try_get("stage")?,
                     r.try_get("started_ms")?,
                     r.try_get("n_dependants")?,
                 ),
@@ -288,11 +288,11 @@ where
         let mut out = Vec::with_capacity(batch.len());
         for c in batch {
             out.push(match done.remove(&c.job_id) {
-                Some((campaign_id, class, started, n_dependants)) => Ok(Self::completed(
+                Some((campaign_id, stage, started, n_dependants)) => Ok(Self::completed(
                     conn,
                     c.job_id,
                     campaign_id,
-                    class,
+                    stage,
                     started,
                     n_dependants,
                     now,
@@ -327,13 +327,13 @@ where
         Ok(())
     }
 
-    /// Claims up to `want` jobs of `class` for `owners` (the request index of each row to
+    /// Claims up to `want` jobs of `stage` for `owners` (the request index of each row to
     /// come) and builds their leases with inputs and published artifacts.
     pub(super) async fn claim(
         conn: &mut DB::Connection,
         requests: &[LeaseRequest],
         owners: &[usize],
-        class: &str,
+        stage: &str,
         expires_ms: i64,
         now: i64,
     ) -> StoreResult<Vec<(usize, Lease)>> {
@@ -348,7 +348,7 @@ where
             .bind(expires_ms)
             .bind(workers)
             .bind(now)
-            .bind(class)
+            .bind(stage)
             .bind(owners.len() as i64)
             .fetch_all(&mut *conn)
             .await?;
@@ -364,7 +364,7 @@ where
             let token: String = r.try_get("lease_token")?;
             let n_deps: i64 = r.try_get("n_deps")?;
             let n_published: i64 = r.try_get("n_published")?;
-            let inputs = if job.class == "report" {
+            let inputs = if job.stage == "report" {
                 sqlx::query(sql::REPORT_INPUTS)
                     .bind(job.campaign_id.as_str())
                     .fetch_all(&mut *conn)
@@ -425,7 +425,7 @@ mod tests {
 
     #[test]
     fn round_robin_deals_rows_in_turn_up_to_each_room() {
-        // Requests 0 and 2 lease the class, with room for 1 and 3 jobs.
+        // Requests 0 and 2 lease the stage, with room for 1 and 3 jobs.
         assert_eq!(round_robin(&[0, 2], &[1, 5, 3], 4), vec![0, 2, 2, 2]);
         assert_eq!(round_robin(&[0, 1], &[2, 2], 4), vec![0, 1, 0, 1]);
         assert_eq!(round_robin(&[1], &[0, 3], 3), vec![1, 1, 1]);

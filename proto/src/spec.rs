@@ -781,6 +781,39 @@ mod sizes_cm {
     }
 }
 
+/// The evaluation protocols of a campaign's sizes, derived from the spec alone (the service
+/// contract's "Determinism and seeds"): every job of a size shares these seeds, so chunked
+/// rollouts are the sequences one run would give and every policy of an `evaluate` stage
+/// sees the same trials.
+///
+/// | what | seed |
+/// | --- | --- |
+/// | initial scene of rollout sequence `i` of a size | stream `i` of `derive_seed(seed, "shards/{size}")` |
+/// | evaluation trials of a size (every policy) | `derive_seed(seed, "eval/{size}")` |
+impl CampaignSpec {
+    /// The protocol of the initial scenes of `size`'s rollout sequences: sequence `i` starts
+    /// from `initial_scene(world, &protocol, i)`, the evaluation's distribution with its own
+    /// seed.
+    pub fn rollout_protocol(&self, size: CuboidSize) -> pushgen_sim::evaluation::EvalProtocol {
+        pushgen_sim::evaluation::EvalProtocol {
+            trials: self.rollouts.sequences_per_size as usize,
+            seed: crate::derive_seed(self.seed, &format!("shards/{size}")),
+            push_budget: self.rollouts.max_steps as usize,
+            ..Default::default()
+        }
+    }
+
+    /// The evaluation protocol of `size`, the same for every policy.
+    pub fn evaluation_protocol(&self, size: CuboidSize) -> pushgen_sim::evaluation::EvalProtocol {
+        pushgen_sim::evaluation::EvalProtocol {
+            trials: self.eval.trials_per_size as usize,
+            seed: crate::derive_seed(self.seed, &format!("eval/{size}")),
+            push_budget: self.eval.push_budget as usize,
+            ..Default::default()
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -950,6 +983,55 @@ mod tests {
         assert_eq!(
             CampaignSpec::from_proto(&p).unwrap_err().field,
             "novel_sizes[0]"
+        );
+    }
+
+    /// The seeds are pinned to values computed outside Rust (sha256 of the little-endian seed
+    /// and the key, first 8 bytes little-endian), so a change of the key format or of
+    /// `derive_seed` shows here; the other fields come from their own spec fields.
+    #[test]
+    fn protocols_are_pinned_per_size_and_seed() {
+        use pushgen_sim::evaluation::EvalProtocol;
+        let mut spec = CampaignSpec::smoke();
+        spec.rollouts.max_steps = 25;
+        spec.eval.push_budget = 40;
+        let (trained, novel) = (spec.training_sizes[0], spec.novel_sizes[0]);
+        assert_eq!(
+            (trained.to_string(), novel.to_string()),
+            ("6x14".into(), "5x13".into())
+        );
+        let harness = EvalProtocol::default();
+        assert_eq!(
+            spec.rollout_protocol(trained),
+            EvalProtocol {
+                trials: 8,
+                seed: 3_278_697_736_786_816_063,
+                push_budget: 25,
+                ..harness
+            }
+        );
+        assert_eq!(
+            spec.evaluation_protocol(trained),
+            EvalProtocol {
+                trials: 5,
+                seed: 5_049_868_530_869_174_577,
+                push_budget: 40,
+                ..harness
+            }
+        );
+        assert_eq!(
+            spec.evaluation_protocol(novel).seed,
+            4_951_709_846_207_258_804
+        );
+        assert_eq!(spec.rollout_protocol(novel).seed, 6_376_070_356_742_479_498);
+        let reseeded = CampaignSpec { seed: 2, ..spec };
+        assert_eq!(
+            reseeded.evaluation_protocol(trained).seed,
+            2_756_104_287_816_064_775
+        );
+        assert_eq!(
+            reseeded.rollout_protocol(trained).seed,
+            154_726_172_920_615_143
         );
     }
 }

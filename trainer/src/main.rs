@@ -252,10 +252,12 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
         ),
     };
     let (kinds, eval_policies) = pushgen_trainer::service::trainer_job_kinds();
-    let config = pushgen_worker::AgentConfig {
+    let connection = pushgen_agent::Connection {
         endpoint: a.endpoint,
         token,
         tls: None,
+    };
+    let config = pushgen_agent::AgentConfig {
         name: a
             .name
             .unwrap_or_else(|| format!("trainer-{}", std::process::id())),
@@ -281,7 +283,7 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
             let _ = stop_tx.send(true);
         });
         let executor = Arc::new(pushgen_trainer::service::TrainerExecutor { device });
-        pushgen_worker::run_agent(config, executor, stop_rx)
+        pushgen_agent::run_agent(&connection, config, executor, stop_rx)
             .await
             .map(|_| ())
     })

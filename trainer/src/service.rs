@@ -1,4 +1,4 @@
-//! The trainer as a service process: `pushgen-trainer serve` runs the worker crate's agent
+//! The trainer as a service process: `pushgen-trainer serve` runs `pushgen-agent`'s lease
 //! loop with a [`TrainerExecutor`], which runs the campaign's `train` job (shards read from
 //! the artifact store, checkpoints written there and registered with the coordinator as they
 //! are taken, resuming from the last one a previous lease published) and its
@@ -9,12 +9,10 @@ use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointStore};
 use crate::data::{DataError, ShardInfo, ShardSource};
 use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
 use crate::train::Control;
+use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
 use pushgen_artifacts::keys::{checkpoint_meta_key, checkpoint_weights_key};
 use pushgen_artifacts::{ArtifactKind, ArtifactRef, ArtifactStore, EvalRecord};
 use pushgen_proto::{JobParams, derive_seed, v1};
-use pushgen_worker::jobs::split_of;
-use pushgen_worker::seeds::evaluation_protocol;
-use pushgen_worker::{JobContext, JobError, JobExecutor, JobOutcome};
 use serde_json::json;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -298,7 +296,7 @@ async fn learned_eval_job(
         .ok_or_else(|| JobError::permanent(format!("no weights for {}", meta.key)))?
         .clone();
     let store = ctx.store.clone();
-    let protocol = evaluation_protocol(&ctx.spec, size);
+    let protocol = ctx.spec.evaluation_protocol(size);
     let handle = Handle::current();
     let summary = tokio::task::spawn_blocking(move || {
         let c = read_checkpoint(&handle, &store, &w, &meta)

@@ -1,17 +1,18 @@
 //! The simulation jobs a worker runs. Each reads its inputs (verified) from the artifact
 //! store, computes on the blocking pool (rayon inside), writes its outputs under the
 //! campaign's deterministic keys and returns their references. Everything an output holds is
-//! a function of the spec and the job's parameters ([`crate::seeds`]), so a retried job
-//! rewrites the same keys with the same bytes.
+//! a function of the spec and the job's parameters ([`crate::seeds`] and the spec's
+//! rollout and evaluation protocols), so a retried job rewrites the same keys with the same
+//! bytes.
 
-use crate::agent::{JobContext, JobError, JobExecutor, JobOutcome};
 use crate::seeds;
 use anyhow::Context;
+use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
 use pushgen_artifacts::keys::{expert_key, transitions_key};
 use pushgen_artifacts::shard::state_vector;
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardRecord,
-    ShardWriter, Split, Table1, example_strips,
+    ShardWriter, Table1, example_strips,
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
@@ -208,7 +209,7 @@ pub fn rollouts_of(
 ) -> Result<Vec<Rollout>, JobError> {
     let size = solution.params.cuboid.size;
     let world = world_of(size)?;
-    let protocol = seeds::rollout_protocol(spec, size);
+    let protocol = spec.rollout_protocol(size);
     let expert = ExpertPolicy::new(solution);
     let max_steps = spec.rollouts.max_steps as usize;
     sequences
@@ -301,20 +302,11 @@ pub fn evaluate_sim_policy(
     expert: Option<Arc<Solution>>,
 ) -> Result<EvalSummary, JobError> {
     let world = world_of(size)?;
-    let protocol = seeds::evaluation_protocol(spec, size);
+    let protocol = spec.evaluation_protocol(size);
     Ok(match expert {
         Some(solution) => evaluate(&world, || ExpertPolicy::new(solution.clone()), &protocol),
         None => evaluate(&world, || BaselinePolicy::new(size), &protocol),
     })
-}
-
-/// The artifacts crate's split of a wire split.
-pub fn split_of(split: v1::SizeSplit) -> Result<Split, JobError> {
-    match split {
-        v1::SizeSplit::Training => Ok(Split::Training),
-        v1::SizeSplit::Novel => Ok(Split::Novel),
-        v1::SizeSplit::Unspecified => Err(JobError::permanent("evaluate job without a split")),
-    }
 }
 
 async fn evaluate_job(

@@ -4,8 +4,9 @@
 
 use anyhow::Context;
 use clap::Parser;
+use pushgen_agent::{AgentConfig, Connection, run_agent};
+use pushgen_worker::SimExecutor;
 use pushgen_worker::jobs::sim_job_kinds;
-use pushgen_worker::{AgentConfig, SimExecutor, run_agent};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -83,10 +84,12 @@ async fn main() -> anyhow::Result<()> {
         None => None,
     };
     let (kinds, eval_policies) = sim_job_kinds();
-    let config = AgentConfig {
+    let connection = Connection {
         endpoint: a.endpoint,
         token: token(a.token, a.token_file)?,
         tls,
+    };
+    let config = AgentConfig {
         name: a
             .name
             .unwrap_or_else(|| format!("worker-{}", std::process::id())),
@@ -102,7 +105,7 @@ async fn main() -> anyhow::Result<()> {
         tracing::info!("shutdown requested");
         let _ = stop_tx.send(true);
     });
-    let stats = run_agent(config, Arc::new(SimExecutor), stop_rx).await?;
+    let stats = run_agent(&connection, config, Arc::new(SimExecutor), stop_rx).await?;
     tracing::info!(?stats, "worker exiting");
     Ok(())
 }

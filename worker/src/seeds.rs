@@ -1,16 +1,10 @@
-//! Seeds and sim settings of the jobs, derived from the campaign spec alone (the service
-//! contract's "Determinism and seeds"): every job of a size shares the per-size seeds below,
-//! so chunked work merges to what one run would give and every policy of an `evaluate` stage
-//! sees the same trials.
-//!
-//! | what | seed |
-//! | --- | --- |
-//! | transition samples of a size | `derive_seed(seed, "transitions/{size}")` |
-//! | initial scene of rollout sequence `i` of a size | stream `i` of `derive_seed(seed, "shards/{size}")` |
-//! | evaluation trials of a size (every policy) | `derive_seed(seed, "eval/{size}")` |
+//! The MDP settings of the `transitions` and `solve` jobs, derived from the campaign spec
+//! alone (the service contract's "Determinism and seeds"): every chunk of a size samples from
+//! the per-size seed `derive_seed(seed, "transitions/{size}")`, so the chunks merge to what
+//! one run would give. The rollout and evaluation protocols, which the trainer shares, are
+//! [`CampaignSpec::rollout_protocol`] and [`CampaignSpec::evaluation_protocol`].
 
 use pushgen_proto::{CampaignSpec, derive_seed};
-use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::mdp::TransitionParams;
 use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams};
 
@@ -25,60 +19,31 @@ pub fn transition_params(spec: &CampaignSpec, size: CuboidSize) -> TransitionPar
     }
 }
 
-/// The protocol of the initial scenes of `size`'s rollout sequences: sequence `i` starts from
-/// `initial_scene(world, &protocol, i)`, the evaluation's distribution with its own seed.
-pub fn rollout_protocol(spec: &CampaignSpec, size: CuboidSize) -> EvalProtocol {
-    EvalProtocol {
-        trials: spec.rollouts.sequences_per_size as usize,
-        seed: derive_seed(spec.seed, &format!("shards/{size}")),
-        push_budget: spec.rollouts.max_steps as usize,
-        ..EvalProtocol::default()
-    }
-}
-
-/// The evaluation protocol of `size`, the same for every policy.
-pub fn evaluation_protocol(spec: &CampaignSpec, size: CuboidSize) -> EvalProtocol {
-    EvalProtocol {
-        trials: spec.eval.trials_per_size as usize,
-        seed: derive_seed(spec.seed, &format!("eval/{size}")),
-        push_budget: spec.eval.push_budget as usize,
-        ..EvalProtocol::default()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// The seed is pinned to a value computed outside Rust (sha256 of the little-endian seed
+    /// and `transitions/{size}`, first 8 bytes little-endian); the space and samples come from the spec.
     #[test]
-    fn seeds_depend_on_the_size_and_the_campaign_seed_only() {
+    fn transition_params_come_from_the_spec_and_a_per_size_seed() {
         let spec = CampaignSpec::smoke();
         let size = spec.training_sizes[0];
+        let params = transition_params(&spec, size);
+        assert_eq!(params.seed, 5_517_663_976_894_419_315);
+        assert_eq!(params.cuboid.size, size);
+        // The smoke MDP: 2 cm cells over +-24 cm, 12 orientation bins, 2 samples.
+        assert_eq!(params.space.len(), 24 * 24 * 12);
+        assert_eq!(params.samples, 2);
         let other = CuboidSize::from_cm(4.0, 10.0).unwrap();
         assert_eq!(
-            transition_params(&spec, size),
-            transition_params(&spec, size)
+            transition_params(&spec, other).seed,
+            15_964_401_610_808_839_762
         );
-        assert_ne!(
-            transition_params(&spec, size).seed,
-            transition_params(&spec, other).seed
-        );
-        let reseeded = CampaignSpec {
-            seed: 2,
-            ..spec.clone()
-        };
-        assert_ne!(
-            evaluation_protocol(&spec, size).seed,
-            evaluation_protocol(&reseeded, size).seed
-        );
-        // Rollouts and evaluations never share initial scenes.
-        assert_ne!(
-            rollout_protocol(&spec, size).seed,
-            evaluation_protocol(&spec, size).seed
-        );
+        let reseeded = CampaignSpec { seed: 2, ..spec };
         assert_eq!(
-            evaluation_protocol(&spec, size).trials,
-            spec.eval.trials_per_size as usize
+            transition_params(&reseeded, size).seed,
+            9_687_531_487_394_353_260
         );
     }
 }

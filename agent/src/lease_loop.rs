@@ -1,0 +1,327 @@
+//! The loop: register, lease, heartbeat, complete.
+//!
+//! One job runs at a time per agent (a sim job is itself multi-threaded). While it runs, a
+//! heartbeat every `heartbeat_interval` (the coordinator's, at least 50 ms) renews its lease
+//! and reports its progress; a heartbeat the coordinator refuses is logged and the job goes on
+//! (the lease stays valid until it expires, and the next beat may get through). When the
+//! coordinator says the lease is gone (expired and re-granted, cancelled), the job's
+//! [`JobContext::lease_lost`] turns true, the job's task is aborted and nothing is reported:
+//! the new holder's results are the ones that count. Shutdown (the `shutdown` watch turning
+//! true) stops leasing; the current job may finish within `drain_timeout`, after which it is
+//! released back to the queue.
+
+use crate::client::{Connection, CoordinatorClient, GrpcCoordinator};
+use crate::job::{JobContext, JobError, JobExecutor, is_fenced, to_proto_ref};
+use anyhow::Context;
+use pushgen_artifacts::ArtifactStore;
+use pushgen_proto::{CampaignSpec, JobParams, v1};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tonic::Code;
+
+/// What an agent runs and how it paces itself.
+#[derive(Debug, Clone)]
+pub struct AgentConfig {
+    /// A name for logs and the coordinator's worker list.
+    pub name: String,
+    /// Job kinds it runs.
+    pub kinds: Vec<v1::JobKind>,
+    /// Policies of the `evaluate` jobs it runs.
+    pub eval_policies: Vec<v1::EvalPolicy>,
+    /// How long one lease request may wait on the coordinator for a job.
+    pub lease_wait: Duration,
+    /// After shutdown is asked for, how long the current job may still run before it is
+    /// released back to the queue.
+    pub drain_timeout: Duration,
+    /// Stop after this many jobs completed or failed (None: until shutdown).
+    pub max_jobs: Option<u64>,
+}
+
+/// What an agent did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct AgentStats {
+    /// Jobs completed (and accepted by the coordinator).
+    pub completed: u64,
+    /// Jobs reported failed.
+    pub failed: u64,
+    /// Jobs abandoned because their lease was lost or the coordinator fenced the report.
+    pub lost: u64,
+    /// Jobs released at shutdown.
+    pub released: u64,
+}
+
+/// The shortest heartbeat interval the agent uses, whatever the coordinator asks for.
+const MIN_HEARTBEAT: Duration = Duration::from_millis(50);
+/// The wait before leasing again after a failed lease request; it doubles with each failure
+/// in a row, up to [`LEASE_BACKOFF_MAX`].
+const LEASE_BACKOFF_FIRST: Duration = Duration::from_millis(100);
+/// The longest wait between failed lease requests.
+const LEASE_BACKOFF_MAX: Duration = Duration::from_secs(5);
+
+/// Connects to the coordinator (retrying while it is unreachable) and runs
+/// [`run_agent_with`] on it. Errors name the endpoint.
+pub async fn run_agent<E: JobExecutor>(
+    connection: &Connection,
+    config: AgentConfig,
+    executor: Arc<E>,
+    mut shutdown: watch::Receiver<bool>,
+) -> anyhow::Result<AgentStats> {
+    let client = GrpcCoordinator::connect_with_retry(connection, &mut shutdown)
+        .await
+        .with_context(|| format!("connecting to the coordinator at {}", connection.endpoint))?;
+    let Some(client) = client else {
+        return Ok(AgentStats::default());
+    };
+    run_agent_with(Arc::new(client), config, executor, shutdown)
+        .await
+        .with_context(|| format!("working for the coordinator at {}", connection.endpoint))
+}
+
+/// Registers with `client` and runs jobs until `shutdown` turns true (or `max_jobs` jobs are
+/// done). A failed lease request is retried with backoff; a refused token ends it with an
+/// error.
+pub async fn run_agent_with<E: JobExecutor>(
+    client: Arc<dyn CoordinatorClient>,
+    config: AgentConfig,
+    executor: Arc<E>,
+    mut shutdown: watch::Receiver<bool>,
+) -> anyhow::Result<AgentStats> {
+    let reg = client
+        .register(v1::RegisterWorkerRequest {
+            name: config.name.clone(),
+            kinds: config.kinds.iter().map(|k| *k as i32).collect(),
+            eval_policies: config.eval_policies.iter().map(|p| *p as i32).collect(),
+        })
+        .await
+        .map_err(|s| anyhow::anyhow!("registering: {}", s.message()))?;
+    let store = ArtifactStore::open(&reg.artifact_root)?;
+    let heartbeat = Duration::from_millis(u64::from(reg.heartbeat_interval_ms)).max(MIN_HEARTBEAT);
+    tracing::info!(worker_id = %reg.worker_id, name = %config.name, artifacts = %reg.artifact_root, "registered");
+    let agent = Agent {
+        config,
+        executor,
+        client,
+        worker_id: reg.worker_id,
+        store,
+        heartbeat,
+    };
+    let mut stats = AgentStats::default();
+    let mut backoff = LEASE_BACKOFF_FIRST;
+    loop {
+        if *shutdown.borrow() {
+            break;
+        }
+        if agent
+            .config
+            .max_jobs
+            .is_some_and(|m| stats.completed + stats.failed >= m)
+        {
+            break;
+        }
+        let request = v1::LeaseJobsRequest {
+            worker_id: agent.worker_id.clone(),
+            kinds: agent.config.kinds.iter().map(|k| *k as i32).collect(),
+            eval_policies: agent
+                .config
+                .eval_policies
+                .iter()
+                .map(|p| *p as i32)
+                .collect(),
+            max_jobs: 1,
+            wait_ms: agent.config.lease_wait.as_millis() as u32,
+        };
+        let leased = tokio::select! {
+            _ = shutdown.changed() => continue,
+            r = agent.client.lease(request) => r,
+        };
+        let jobs = match leased {
+            Ok(r) => {
+                backoff = LEASE_BACKOFF_FIRST;
+                r.jobs
+            }
+            Err(s) if s.code() == Code::Unauthenticated || s.code() == Code::PermissionDenied => {
+                anyhow::bail!("the coordinator refused the token: {}", s.message());
+            }
+            Err(s) => {
+                tracing::warn!(code = ?s.code(), error = %s.message(), "lease failed; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(LEASE_BACKOFF_MAX);
+                continue;
+            }
+        };
+        for job in jobs {
+            match agent.run_one(job, &mut shutdown).await {
+                Finished::Completed => stats.completed += 1,
+                Finished::Failed => stats.failed += 1,
+                Finished::Lost => stats.lost += 1,
+                Finished::Released => stats.released += 1,
+            }
+        }
+    }
+    tracing::info!(?stats, "agent stopped");
+    Ok(stats)
+}
+
+/// How one job ended, for [`AgentStats`].
+enum Finished {
+    Completed,
+    Failed,
+    Lost,
+    Released,
+}
+
+/// A registered agent: what [`Agent::run_one`] needs for every job.
+struct Agent<E> {
+    config: AgentConfig,
+    executor: Arc<E>,
+    client: Arc<dyn CoordinatorClient>,
+    worker_id: String,
+    store: ArtifactStore,
+    heartbeat: Duration,
+}
+
+/// The typed parameters and spec of a lease.
+fn prepare(job: &v1::LeasedJob) -> Result<(JobParams, CampaignSpec), JobError> {
+    let params = job
+        .params
+        .as_ref()
+        .ok_or_else(|| JobError::permanent("the lease has no parameters"))
+        .and_then(|p| JobParams::from_proto(p).map_err(JobError::permanent))?;
+    let spec = job
+        .spec
+        .as_ref()
+        .ok_or_else(|| JobError::permanent("the lease has no campaign spec"))
+        .and_then(|s| CampaignSpec::from_proto(s).map_err(JobError::permanent))?;
+    Ok((params, spec))
+}
+
+impl<E: JobExecutor> Agent<E> {
+    /// Runs one leased job to its end, heartbeating while it runs, and reports how it ended.
+    async fn run_one(&self, job: v1::LeasedJob, shutdown: &mut watch::Receiver<bool>) -> Finished {
+        let (job_id, token) = (job.job_id, job.lease_token.clone());
+        let span = tracing::info_span!("job", job_id, key = %job.key, attempt = job.attempt);
+        let _enter = span.enter();
+        let (params, spec) = match prepare(&job) {
+            Ok(p) => p,
+            Err(e) => return self.fail(job_id, &token, &e).await,
+        };
+        tracing::info!(stage = %params.stage(), "job started");
+        let started = Instant::now();
+        let ctx = JobContext::new(job, params, spec, self.store.clone(), self.client.clone());
+        let watched = ctx.clone();
+        let exec = self.executor.clone();
+        let mut task = tokio::spawn(async move { exec.run(ctx).await });
+        let mut ticker = tokio::time::interval(self.heartbeat);
+        ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut drain_deadline: Option<Instant> = None;
+        let joined = loop {
+            let drain = async {
+                match drain_deadline {
+                    Some(d) => tokio::time::sleep_until(d).await,
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                r = &mut task => break r,
+                _ = ticker.tick() => {
+                    let (progress, samples) = watched.progress();
+                    let beat = self.client.heartbeat(v1::HeartbeatRequest {
+                        worker_id: self.worker_id.clone(),
+                        leases: vec![v1::LeaseProgress {
+                            job_id,
+                            lease_token: token.clone(),
+                            progress,
+                            samples,
+                        }],
+                    }).await;
+                    match beat {
+                        Ok(r) if r.lost.iter().any(|l| l.job_id == job_id) => {
+                            tracing::warn!("lease lost; abandoning the job");
+                            watched.mark_lost();
+                            task.abort();
+                            return Finished::Lost;
+                        }
+                        Ok(_) => {}
+                        Err(s) => tracing::warn!(error = %s.message(), "heartbeat failed"),
+                    }
+                }
+                _ = shutdown.changed(), if drain_deadline.is_none() => {
+                    tracing::info!(timeout_s = self.config.drain_timeout.as_secs_f64(), "shutting down: finishing the current job");
+                    drain_deadline = Some(Instant::now() + self.config.drain_timeout);
+                }
+                _ = drain => {
+                    watched.mark_lost();
+                    task.abort();
+                    let released = self.client.release(v1::ReleaseJobRequest {
+                        job_id,
+                        lease_token: token.clone(),
+                    }).await;
+                    if let Err(s) = released {
+                        tracing::warn!(error = %s.message(), "releasing the job failed; its lease will expire");
+                    }
+                    return Finished::Released;
+                }
+            }
+        };
+        let outcome = match joined {
+            Ok(r) => r,
+            Err(e) if e.is_panic() => Err(JobError::permanent(format!("the job panicked: {e}"))),
+            Err(_) => Err(JobError::LeaseLost),
+        };
+        let out = match outcome {
+            Ok(out) => out,
+            Err(JobError::LeaseLost) => return Finished::Lost,
+            Err(e) => return self.fail(job_id, &token, &e).await,
+        };
+        let seconds = started.elapsed().as_secs_f64();
+        let reply = self
+            .client
+            .complete(v1::CompleteJobRequest {
+                job_id,
+                lease_token: token,
+                outputs: out.outputs.iter().map(to_proto_ref).collect(),
+                summary_json: out.summary_json,
+            })
+            .await;
+        match reply {
+            Ok(_) => {
+                tracing::info!(seconds, outputs = out.outputs.len(), "job completed");
+                Finished::Completed
+            }
+            Err(s) if is_fenced(&s) => {
+                tracing::warn!(error = %s.message(), "completion refused (lease fenced)");
+                Finished::Lost
+            }
+            Err(s) => {
+                // The coordinator may not have seen it: the lease expires and the job is
+                // redone, rewriting the same keys with the same bytes.
+                tracing::warn!(error = %s.message(), "completion failed");
+                Finished::Lost
+            }
+        }
+    }
+
+    /// Reports a failed job (retryable unless the error is permanent).
+    async fn fail(&self, job_id: u64, token: &str, error: &JobError) -> Finished {
+        let retryable = matches!(error, JobError::Retryable(_));
+        tracing::warn!(error = %error, retryable, "job failed");
+        let reply = self
+            .client
+            .fail(v1::FailJobRequest {
+                job_id,
+                lease_token: token.to_string(),
+                error: error.to_string(),
+                retryable,
+            })
+            .await;
+        match reply {
+            Ok(_) => Finished::Failed,
+            Err(s) => {
+                tracing::warn!(error = %s.message(), "reporting the failure failed");
+                Finished::Lost
+            }
+        }
+    }
+}

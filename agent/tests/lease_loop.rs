@@ -1,0 +1,929 @@
+//! The lease loop driven in-process by a scripted coordinator, on tokio's paused clock: each
+//! test scripts the coordinator's replies and a job's behaviour, then checks every call the
+//! coordinator saw, with the (virtual) time it came at, and the agent's stats.
+//!
+//! The coordinator in these tests asks for a heartbeat every second, so a job running from
+//! t = 0 beats at 0 s, 1 s, 2 s, ... (the first tick comes at once). Job durations and drain
+//! timeouts are chosen off the whole seconds so that no two timers fire together.
+
+use pushgen_agent::{
+    AgentConfig, AgentStats, CoordinatorClient, JobContext, JobError, JobExecutor, JobOutcome, Rpc,
+    run_agent_with,
+};
+use pushgen_artifacts::{ArtifactKind, ArtifactRef};
+use pushgen_proto::{CampaignSpec, JobParams, v1};
+use std::collections::VecDeque;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::{Instant, sleep};
+use tonic::Status;
+
+/// A call the coordinator saw.
+#[derive(Debug, Clone, PartialEq)]
+enum Call {
+    Register,
+    Lease,
+    Heartbeat {
+        job_id: u64,
+        token: String,
+        progress: f64,
+        samples: u64,
+    },
+    Complete {
+        job_id: u64,
+        token: String,
+        outputs: Vec<String>,
+        summary_json: String,
+    },
+    Fail {
+        job_id: u64,
+        token: String,
+        error: String,
+        retryable: bool,
+    },
+    Release {
+        job_id: u64,
+        token: String,
+    },
+    Publish {
+        job_id: u64,
+        token: String,
+        key: String,
+    },
+}
+
+/// The coordinator's scripted replies. A reply script that runs out answers as a healthy
+/// coordinator would (leases renewed, reports accepted), except leasing: once `leases` is
+/// used up the coordinator asks the agent to shut down, so every test ends by itself.
+struct Script {
+    heartbeat_interval_ms: u32,
+    leases: VecDeque<Result<Vec<v1::LeasedJob>, Status>>,
+    heartbeats: VecDeque<Result<v1::HeartbeatResponse, Status>>,
+    complete: Option<Status>,
+    publish: Option<Status>,
+}
+
+impl Default for Script {
+    fn default() -> Self {
+        Self {
+            heartbeat_interval_ms: 1000,
+            leases: VecDeque::new(),
+            heartbeats: VecDeque::new(),
+            complete: None,
+            publish: None,
+        }
+    }
+}
+
+struct FakeCoordinator {
+    script: Mutex<Script>,
+    calls: Mutex<Vec<(Duration, Call)>>,
+    started: Instant,
+    shutdown: Arc<watch::Sender<bool>>,
+}
+
+impl FakeCoordinator {
+    fn new(script: Script, shutdown: Arc<watch::Sender<bool>>) -> Arc<Self> {
+        Arc::new(Self {
+            script: Mutex::new(script),
+            calls: Mutex::default(),
+            started: Instant::now(),
+            shutdown,
+        })
+    }
+
+    fn record(&self, call: Call) {
+        let at = self.started.elapsed();
+        self.calls.lock().unwrap().push((at, call));
+    }
+
+    fn calls(&self) -> Vec<(Duration, Call)> {
+        self.calls.lock().unwrap().clone()
+    }
+
+    fn reply<T: Send + 'static>(&self, call: Call, reply: Result<T, Status>) -> Rpc<'_, T> {
+        self.record(call);
+        Box::pin(std::future::ready(reply))
+    }
+}
+
+impl CoordinatorClient for FakeCoordinator {
+    fn register(&self, _: v1::RegisterWorkerRequest) -> Rpc<'_, v1::RegisterWorkerResponse> {
+        let interval = self.script.lock().unwrap().heartbeat_interval_ms;
+        self.reply(
+            Call::Register,
+            Ok(v1::RegisterWorkerResponse {
+                worker_id: "w1".into(),
+                lease_ttl_ms: 30_000,
+                heartbeat_interval_ms: interval,
+                artifact_root: "memory://".into(),
+            }),
+        )
+    }
+
+    fn lease(&self, request: v1::LeaseJobsRequest) -> Rpc<'_, v1::LeaseJobsResponse> {
+        assert_eq!(request.worker_id, "w1");
+        assert_eq!(request.max_jobs, 1);
+        let next = self.script.lock().unwrap().leases.pop_front();
+        let reply = next.unwrap_or_else(|| {
+            self.shutdown.send_replace(true);
+            Ok(Vec::new())
+        });
+        self.reply(
+            Call::Lease,
+            reply.map(|jobs| v1::LeaseJobsResponse {
+                jobs,
+                lease_ttl_ms: 30_000,
+            }),
+        )
+    }
+
+    fn heartbeat(&self, request: v1::HeartbeatRequest) -> Rpc<'_, v1::HeartbeatResponse> {
+        assert_eq!(request.worker_id, "w1");
+        let [lease] = &request.leases[..] else {
+            panic!("one job at a time, one lease per heartbeat: {request:?}");
+        };
+        let next = self.script.lock().unwrap().heartbeats.pop_front();
+        self.reply(
+            Call::Heartbeat {
+                job_id: lease.job_id,
+                token: lease.lease_token.clone(),
+                progress: lease.progress,
+                samples: lease.samples,
+            },
+            next.unwrap_or_else(|| Ok(v1::HeartbeatResponse::default())),
+        )
+    }
+
+    fn complete(&self, request: v1::CompleteJobRequest) -> Rpc<'_, v1::CompleteJobResponse> {
+        let refusal = self.script.lock().unwrap().complete.take();
+        self.reply(
+            Call::Complete {
+                job_id: request.job_id,
+                token: request.lease_token,
+                outputs: request.outputs.into_iter().map(|r| r.key).collect(),
+                summary_json: request.summary_json,
+            },
+            refusal.map_or(Ok(v1::CompleteJobResponse::default()), Err),
+        )
+    }
+
+    fn fail(&self, request: v1::FailJobRequest) -> Rpc<'_, v1::FailJobResponse> {
+        self.reply(
+            Call::Fail {
+                job_id: request.job_id,
+                token: request.lease_token,
+                error: request.error,
+                retryable: request.retryable,
+            },
+            Ok(v1::FailJobResponse::default()),
+        )
+    }
+
+    fn release(&self, request: v1::ReleaseJobRequest) -> Rpc<'_, v1::ReleaseJobResponse> {
+        self.reply(
+            Call::Release {
+                job_id: request.job_id,
+                token: request.lease_token,
+            },
+            Ok(v1::ReleaseJobResponse::default()),
+        )
+    }
+
+    fn publish(&self, request: v1::PublishArtifactRequest) -> Rpc<'_, v1::PublishArtifactResponse> {
+        let refusal = self.script.lock().unwrap().publish.take();
+        self.reply(
+            Call::Publish {
+                job_id: request.job_id,
+                token: request.lease_token,
+                key: request.artifact.map(|a| a.key).unwrap_or_default(),
+            },
+            refusal.map_or(Ok(v1::PublishArtifactResponse::default()), Err),
+        )
+    }
+}
+
+/// A job runner from a closure.
+struct Jobs<F>(F);
+
+impl<F, Fut> JobExecutor for Jobs<F>
+where
+    F: Fn(JobContext) -> Fut + Send + Sync + 'static,
+    Fut: Future<Output = Result<JobOutcome, JobError>> + Send + 'static,
+{
+    fn run(&self, ctx: JobContext) -> impl Future<Output = Result<JobOutcome, JobError>> + Send {
+        (self.0)(ctx)
+    }
+}
+
+/// What a test can see of a job from outside: whether it ran to its end, whether its future
+/// was dropped (finished or aborted), and its lease-lost flag.
+#[derive(Clone, Default)]
+struct JobProbe {
+    finished: Arc<AtomicBool>,
+    dropped: Arc<AtomicBool>,
+    lost_flag: Arc<Mutex<Option<Arc<AtomicBool>>>>,
+}
+
+/// Sets the probe's `dropped` when the job's future goes away.
+struct DropGuard(Arc<AtomicBool>);
+
+impl Drop for DropGuard {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+impl JobProbe {
+    /// Called first thing in a job: keeps its lost flag and arms the drop guard.
+    fn enter(&self, ctx: &JobContext) -> DropGuard {
+        *self.lost_flag.lock().unwrap() = Some(ctx.lost_flag());
+        DropGuard(self.dropped.clone())
+    }
+
+    fn finished(&self) -> bool {
+        self.finished.load(Ordering::Relaxed)
+    }
+
+    fn dropped(&self) -> bool {
+        self.dropped.load(Ordering::Relaxed)
+    }
+
+    fn saw_lease_lost(&self) -> bool {
+        let flag = self.lost_flag.lock().unwrap();
+        flag.as_ref().expect("the job ran").load(Ordering::Relaxed)
+    }
+}
+
+fn token(job_id: u64) -> String {
+    format!("token-{job_id}")
+}
+
+/// A well-formed lease of a `report` job of the smoke campaign.
+fn leased(job_id: u64) -> v1::LeasedJob {
+    v1::LeasedJob {
+        job_id,
+        campaign_id: "c1".into(),
+        kind: v1::JobKind::Report as i32,
+        params: Some(JobParams::Report.to_proto()),
+        spec: Some(CampaignSpec::smoke().to_proto()),
+        lease_token: token(job_id),
+        attempt: 1,
+        key: JobParams::Report.key_stem(),
+        ..Default::default()
+    }
+}
+
+fn config(drain_timeout: Duration, max_jobs: Option<u64>) -> AgentConfig {
+    AgentConfig {
+        name: "agent-under-test".into(),
+        kinds: vec![v1::JobKind::Report],
+        eval_policies: Vec::new(),
+        lease_wait: Duration::from_secs(2),
+        drain_timeout,
+        max_jobs,
+    }
+}
+
+fn shard(key: &str) -> ArtifactRef {
+    ArtifactRef {
+        key: key.into(),
+        kind: ArtifactKind::Shard,
+        size_bytes: 100,
+        records: 30,
+        sha256: "00".repeat(32),
+    }
+}
+
+fn secs(s: f64) -> Duration {
+    Duration::from_secs_f64(s)
+}
+
+fn beat(job_id: u64, progress: f64, samples: u64) -> Call {
+    Call::Heartbeat {
+        job_id,
+        token: token(job_id),
+        progress,
+        samples,
+    }
+}
+
+/// The coordinator and the agent's shutdown channel, which the coordinator (and a job) can
+/// trigger.
+struct Harness {
+    coordinator: Arc<FakeCoordinator>,
+    shutdown_tx: Arc<watch::Sender<bool>>,
+    shutdown_rx: watch::Receiver<bool>,
+}
+
+impl Harness {
+    fn new(script: Script) -> Self {
+        let (tx, shutdown_rx) = watch::channel(false);
+        let shutdown_tx = Arc::new(tx);
+        Self {
+            coordinator: FakeCoordinator::new(script, shutdown_tx.clone()),
+            shutdown_tx,
+            shutdown_rx,
+        }
+    }
+
+    async fn run<E: JobExecutor>(
+        &self,
+        config: AgentConfig,
+        jobs: E,
+    ) -> anyhow::Result<AgentStats> {
+        run_agent_with(
+            self.coordinator.clone(),
+            config,
+            Arc::new(jobs),
+            self.shutdown_rx.clone(),
+        )
+        .await
+    }
+}
+
+/// Lets every timer a leftover task could still be waiting on fire: a job that was not
+/// aborted would finish here.
+async fn long_after() {
+    sleep(Duration::from_secs(24 * 3600)).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_lost_lease_aborts_the_job_and_reports_nothing() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(7)])].into(),
+        heartbeats: [
+            Ok(v1::HeartbeatResponse::default()),
+            Ok(v1::HeartbeatResponse {
+                lost: vec![v1::LostLease {
+                    job_id: 7,
+                    lease_token: token(7),
+                    reason: v1::LeaseLoss::Expired as i32,
+                }],
+                lease_ttl_ms: 30_000,
+            }),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let p = probe.clone();
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(move |ctx: JobContext| {
+                let p = p.clone();
+                async move {
+                    let _guard = p.enter(&ctx);
+                    sleep(Duration::from_secs(3600)).await;
+                    p.finished.store(true, Ordering::Relaxed);
+                    Ok(JobOutcome::default())
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    long_after().await;
+    assert_eq!(
+        stats,
+        AgentStats {
+            lost: 1,
+            ..AgentStats::default()
+        }
+    );
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(7, 0.0, 0)),
+            (secs(1.0), beat(7, 0.0, 0)),
+            // Abandoned at once: no complete, fail or release, straight back to leasing.
+            (secs(1.0), Call::Lease),
+        ]
+    );
+    assert!(probe.saw_lease_lost(), "the job's lost flag is set");
+    assert!(probe.dropped() && !probe.finished(), "the job was aborted");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_refused_heartbeat_is_logged_and_the_job_goes_on() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(3)])].into(),
+        heartbeats: [
+            Err(Status::unavailable("coordinator restarting")),
+            Err(Status::deadline_exceeded("slow store")),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let p = probe.clone();
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(move |ctx: JobContext| {
+                let p = p.clone();
+                async move {
+                    let _guard = p.enter(&ctx);
+                    sleep(secs(2.5)).await;
+                    Ok(JobOutcome {
+                        outputs: vec![shard("campaigns/c1/report/table1.md")],
+                        summary_json: "{}".into(),
+                    })
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        stats,
+        AgentStats {
+            completed: 1,
+            ..AgentStats::default()
+        }
+    );
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(3, 0.0, 0)),
+            (secs(1.0), beat(3, 0.0, 0)),
+            (secs(2.0), beat(3, 0.0, 0)),
+            (
+                secs(2.5),
+                Call::Complete {
+                    job_id: 3,
+                    token: token(3),
+                    outputs: vec!["campaigns/c1/report/table1.md".into()],
+                    summary_json: "{}".into(),
+                }
+            ),
+            (secs(2.5), Call::Lease),
+        ]
+    );
+    assert!(!probe.saw_lease_lost());
+}
+
+#[tokio::test(start_paused = true)]
+async fn shutdown_releases_a_job_that_outlives_the_drain_timeout() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(5)])].into(),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let (p, stop) = (probe.clone(), h.shutdown_tx.clone());
+    let stats = h
+        .run(
+            config(secs(2.5), None),
+            Jobs(move |ctx: JobContext| {
+                let (p, stop) = (p.clone(), stop.clone());
+                async move {
+                    let _guard = p.enter(&ctx);
+                    stop.send_replace(true);
+                    sleep(Duration::from_secs(3600)).await;
+                    p.finished.store(true, Ordering::Relaxed);
+                    Ok(JobOutcome::default())
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    long_after().await;
+    assert_eq!(
+        stats,
+        AgentStats {
+            released: 1,
+            ..AgentStats::default()
+        }
+    );
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(5, 0.0, 0)),
+            // Still renewing the lease while it drains.
+            (secs(1.0), beat(5, 0.0, 0)),
+            (secs(2.0), beat(5, 0.0, 0)),
+            (
+                secs(2.5),
+                Call::Release {
+                    job_id: 5,
+                    token: token(5),
+                }
+            ),
+            // No lease after shutdown.
+        ]
+    );
+    assert!(probe.saw_lease_lost(), "a released job is told to stop");
+    assert!(probe.dropped() && !probe.finished(), "the job was aborted");
+}
+
+#[tokio::test(start_paused = true)]
+async fn shutdown_lets_a_job_finish_within_the_drain_timeout() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(5)]), Ok(vec![leased(6)])].into(),
+        ..Script::default()
+    });
+    let stop = h.shutdown_tx.clone();
+    let stats = h
+        .run(
+            config(secs(2.5), None),
+            Jobs(move |_ctx: JobContext| {
+                let stop = stop.clone();
+                async move {
+                    stop.send_replace(true);
+                    sleep(secs(1.5)).await;
+                    Ok(JobOutcome {
+                        outputs: Vec::new(),
+                        summary_json: r#"{"done":true}"#.into(),
+                    })
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        stats,
+        AgentStats {
+            completed: 1,
+            ..AgentStats::default()
+        }
+    );
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(5, 0.0, 0)),
+            (secs(1.0), beat(5, 0.0, 0)),
+            (
+                secs(1.5),
+                Call::Complete {
+                    job_id: 5,
+                    token: token(5),
+                    outputs: Vec::new(),
+                    summary_json: r#"{"done":true}"#.into(),
+                }
+            ),
+            // Job 6 is never leased: shutdown stops leasing.
+        ]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn failed_jobs_are_reported_with_their_reason_and_retryability() {
+    let h = Harness::new(Script {
+        leases: [
+            Ok(vec![leased(1)]),
+            Ok(vec![leased(2)]),
+            Ok(vec![leased(3)]),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|ctx: JobContext| async move {
+                sleep(secs(0.5)).await;
+                match ctx.job.job_id {
+                    1 => Err(JobError::permanent("6x14 is not a size of this campaign")),
+                    2 => Err(JobError::Retryable(anyhow::anyhow!("the store timed out"))),
+                    _ => panic!("a bug in the job"),
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        stats,
+        AgentStats {
+            failed: 3,
+            ..AgentStats::default()
+        }
+    );
+    let fail = |job_id, error: &str, retryable| Call::Fail {
+        job_id,
+        token: token(job_id),
+        error: error.into(),
+        retryable,
+    };
+    let calls = h.coordinator.calls();
+    assert_eq!(
+        calls[..8],
+        [
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(1, 0.0, 0)),
+            (
+                secs(0.5),
+                fail(1, "6x14 is not a size of this campaign", false)
+            ),
+            (secs(0.5), Call::Lease),
+            (secs(0.5), beat(2, 0.0, 0)),
+            (secs(1.0), fail(2, "the store timed out", true)),
+            (secs(1.0), Call::Lease),
+        ]
+    );
+    assert_eq!(calls[8], (secs(1.0), beat(3, 0.0, 0)));
+    let (
+        at,
+        Call::Fail {
+            job_id: 3,
+            error,
+            retryable: false,
+            ..
+        },
+    ) = &calls[9]
+    else {
+        panic!("a panicking job fails permanently: {:?}", calls[9]);
+    };
+    assert_eq!(*at, secs(1.5));
+    assert!(
+        error.starts_with("the job panicked") && error.contains("a bug in the job"),
+        "{error}"
+    );
+    assert_eq!(calls[10..], [(secs(1.5), Call::Lease)]);
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_malformed_lease_fails_without_running_the_job() {
+    let no_params = v1::LeasedJob {
+        params: None,
+        ..leased(8)
+    };
+    let no_spec = v1::LeasedJob {
+        spec: None,
+        ..leased(9)
+    };
+    let h = Harness::new(Script {
+        leases: [Ok(vec![no_params]), Ok(vec![no_spec])].into(),
+        ..Script::default()
+    });
+    let ran = Arc::new(AtomicBool::new(false));
+    let r = ran.clone();
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(move |_ctx: JobContext| {
+                r.store(true, Ordering::Relaxed);
+                async { Ok(JobOutcome::default()) }
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats.failed, 2);
+    assert!(!ran.load(Ordering::Relaxed));
+    let fail = |job_id, error: &str| Call::Fail {
+        job_id,
+        token: token(job_id),
+        error: error.into(),
+        retryable: false,
+    };
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), fail(8, "the lease has no parameters")),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), fail(9, "the lease has no campaign spec")),
+            (secs(0.0), Call::Lease),
+        ]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_completed_job_reports_its_progress_and_outputs() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(4)]), Ok(vec![leased(5)])].into(),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            // Stops after one job, before the second lease.
+            config(secs(10.0), Some(1)),
+            Jobs(|ctx: JobContext| async move {
+                ctx.set_progress(0.25, 10);
+                sleep(secs(1.5)).await;
+                let report = ctx.progress_reporter();
+                std::thread::scope(|s| {
+                    s.spawn(|| report(0.75, 30));
+                });
+                sleep(secs(1.0)).await;
+                // Out-of-range fractions are clamped.
+                ctx.set_progress(1.5, 40);
+                sleep(secs(1.0)).await;
+                Ok(JobOutcome {
+                    outputs: vec![
+                        shard("campaigns/c1/shards/a.safetensors"),
+                        shard("campaigns/c1/shards/b.safetensors"),
+                    ],
+                    summary_json: r#"{"pairs":40}"#.into(),
+                })
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        stats,
+        AgentStats {
+            completed: 1,
+            ..AgentStats::default()
+        }
+    );
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(4, 0.0, 0)),
+            (secs(1.0), beat(4, 0.25, 10)),
+            (secs(2.0), beat(4, 0.75, 30)),
+            (secs(3.0), beat(4, 1.0, 40)),
+            (
+                secs(3.5),
+                Call::Complete {
+                    job_id: 4,
+                    token: token(4),
+                    outputs: vec![
+                        "campaigns/c1/shards/a.safetensors".into(),
+                        "campaigns/c1/shards/b.safetensors".into(),
+                    ],
+                    summary_json: r#"{"pairs":40}"#.into(),
+                }
+            ),
+        ]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_fenced_publish_marks_the_lease_lost_and_nothing_is_reported() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(2)])].into(),
+        publish: Some(Status::failed_precondition("the lease was re-granted")),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let p = probe.clone();
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(move |ctx: JobContext| {
+                let p = p.clone();
+                async move {
+                    let _guard = p.enter(&ctx);
+                    sleep(secs(0.5)).await;
+                    let published = ctx.publish(&shard("campaigns/c1/checkpoints/s.json")).await;
+                    assert!(
+                        matches!(published, Err(JobError::LeaseLost)),
+                        "{published:?}"
+                    );
+                    assert!(ctx.lease_lost());
+                    published.map(|()| JobOutcome::default())
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        stats,
+        AgentStats {
+            lost: 1,
+            ..AgentStats::default()
+        }
+    );
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(2, 0.0, 0)),
+            (
+                secs(0.5),
+                Call::Publish {
+                    job_id: 2,
+                    token: token(2),
+                    key: "campaigns/c1/checkpoints/s.json".into(),
+                }
+            ),
+            (secs(0.5), Call::Lease),
+        ]
+    );
+    assert!(probe.saw_lease_lost());
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_fenced_completion_counts_as_lost() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(6)])].into(),
+        complete: Some(Status::failed_precondition("already completed")),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        stats,
+        AgentStats {
+            lost: 1,
+            ..AgentStats::default()
+        }
+    );
+    let calls: Vec<Call> = h.coordinator.calls().into_iter().map(|(_, c)| c).collect();
+    assert_eq!(
+        calls,
+        vec![
+            Call::Register,
+            Call::Lease,
+            beat(6, 0.0, 0),
+            Call::Complete {
+                job_id: 6,
+                token: token(6),
+                outputs: Vec::new(),
+                summary_json: String::new(),
+            },
+            // Neither failed nor retried: the lease is someone else's.
+            Call::Lease,
+        ]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn failed_lease_requests_back_off_and_a_refused_token_ends_the_agent() {
+    let h = Harness::new(Script {
+        leases: [
+            Err(Status::unavailable("starting")),
+            Err(Status::unavailable("starting")),
+            Err(Status::internal("database locked")),
+            Ok(Vec::new()),
+            Err(Status::unavailable("restarting")),
+            Err(Status::unauthenticated("bad token")),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let err = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "the coordinator refused the token: bad token"
+    );
+    // 100 ms, doubling; a successful lease request starts over.
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.1), Call::Lease),
+            (secs(0.3), Call::Lease),
+            (secs(0.7), Call::Lease),
+            (secs(0.7), Call::Lease),
+            (secs(0.8), Call::Lease),
+        ]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn heartbeats_come_at_least_50_ms_apart() {
+    let h = Harness::new(Script {
+        // The coordinator asks for heartbeats as often as possible.
+        heartbeat_interval_ms: 0,
+        leases: [Ok(vec![leased(1)])].into(),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), Some(1)),
+            Jobs(|_ctx: JobContext| async {
+                sleep(Duration::from_millis(120)).await;
+                Ok(JobOutcome::default())
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats.completed, 1);
+    let beats: Vec<Duration> = h
+        .coordinator
+        .calls()
+        .into_iter()
+        .filter(|(_, c)| matches!(c, Call::Heartbeat { .. }))
+        .map(|(at, _)| at)
+        .collect();
+    assert_eq!(beats, [0, 50, 100].map(Duration::from_millis));
+}

@@ -258,6 +258,22 @@ impl JobProbe {
     }
 }
 
+/// A job that calls `on_start`, then would run for an hour unless it is aborted.
+fn hour_long(probe: &JobProbe, on_start: impl Fn() + Send + Sync + 'static) -> impl JobExecutor {
+    let probe = probe.clone();
+    Jobs(move |ctx: JobContext| {
+        let p = probe.clone();
+        let guard = p.enter(&ctx);
+        on_start();
+        async move {
+            let _guard = guard;
+            sleep(Duration::from_secs(3600)).await;
+            p.finished.store(true, Ordering::Relaxed);
+            Ok(JobOutcome::default())
+        }
+    })
+}
+
 fn token(job_id: u64) -> String {
     format!("token-{job_id}")
 }
@@ -300,6 +316,59 @@ fn shard(key: &str) -> ArtifactRef {
 
 fn secs(s: f64) -> Duration {
     Duration::from_secs_f64(s)
+}
+
+fn completed(job_id: u64, outputs: &[&str], summary_json: &str) -> Call {
+    Call::Complete {
+        job_id,
+        token: token(job_id),
+        outputs: outputs.iter().map(|k| k.to_string()).collect(),
+        summary_json: summary_json.into(),
+    }
+}
+
+fn failed(job_id: u64, error: &str, retryable: bool) -> Call {
+    Call::Fail {
+        job_id,
+        token: token(job_id),
+        error: error.into(),
+        retryable,
+    }
+}
+
+fn released(job_id: u64) -> Call {
+    Call::Release {
+        job_id,
+        token: token(job_id),
+    }
+}
+
+fn only_completed(n: u64) -> AgentStats {
+    AgentStats {
+        completed: n,
+        ..AgentStats::default()
+    }
+}
+
+fn only_failed(n: u64) -> AgentStats {
+    AgentStats {
+        failed: n,
+        ..AgentStats::default()
+    }
+}
+
+fn only_lost(n: u64) -> AgentStats {
+    AgentStats {
+        lost: n,
+        ..AgentStats::default()
+    }
+}
+
+fn only_released(n: u64) -> AgentStats {
+    AgentStats {
+        released: n,
+        ..AgentStats::default()
+    }
 }
 
 fn beat(job_id: u64, progress: f64, samples: u64) -> Call {
@@ -370,30 +439,12 @@ async fn a_lost_lease_aborts_the_job_and_reports_nothing() {
         ..Script::default()
     });
     let probe = JobProbe::default();
-    let p = probe.clone();
     let stats = h
-        .run(
-            config(secs(10.0), None),
-            Jobs(move |ctx: JobContext| {
-                let p = p.clone();
-                async move {
-                    let _guard = p.enter(&ctx);
-                    sleep(Duration::from_secs(3600)).await;
-                    p.finished.store(true, Ordering::Relaxed);
-                    Ok(JobOutcome::default())
-                }
-            }),
-        )
+        .run(config(secs(10.0), None), hour_long(&probe, || {}))
         .await
         .unwrap();
     long_after().await;
-    assert_eq!(
-        stats,
-        AgentStats {
-            lost: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_lost(1));
     assert_eq!(
         h.coordinator.calls(),
         vec![
@@ -439,13 +490,7 @@ async fn a_refused_heartbeat_is_logged_and_the_job_goes_on() {
         )
         .await
         .unwrap();
-    assert_eq!(
-        stats,
-        AgentStats {
-            completed: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_completed(1));
     assert_eq!(
         h.coordinator.calls(),
         vec![
@@ -456,12 +501,7 @@ async fn a_refused_heartbeat_is_logged_and_the_job_goes_on() {
             (secs(2.0), beat(3, 0.0, 0)),
             (
                 secs(2.5),
-                Call::Complete {
-                    job_id: 3,
-                    token: token(3),
-                    outputs: vec!["campaigns/c1/report/table1.md".into()],
-                    summary_json: "{}".into(),
-                }
+                completed(3, &["campaigns/c1/report/table1.md"], "{}")
             ),
             (secs(2.5), Call::Lease),
         ]
@@ -476,31 +516,18 @@ async fn shutdown_releases_a_job_that_outlives_the_drain_timeout() {
         ..Script::default()
     });
     let probe = JobProbe::default();
-    let (p, stop) = (probe.clone(), h.shutdown_tx.clone());
+    let stop = h.shutdown_tx.clone();
     let stats = h
         .run(
             config(secs(2.5), None),
-            Jobs(move |ctx: JobContext| {
-                let (p, stop) = (p.clone(), stop.clone());
-                async move {
-                    let _guard = p.enter(&ctx);
-                    stop.send_replace(true);
-                    sleep(Duration::from_secs(3600)).await;
-                    p.finished.store(true, Ordering::Relaxed);
-                    Ok(JobOutcome::default())
-                }
+            hour_long(&probe, move || {
+                stop.send_replace(true);
             }),
         )
         .await
         .unwrap();
     long_after().await;
-    assert_eq!(
-        stats,
-        AgentStats {
-            released: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_released(1));
     assert_eq!(
         h.coordinator.calls(),
         vec![
@@ -510,13 +537,7 @@ async fn shutdown_releases_a_job_that_outlives_the_drain_timeout() {
             // Still renewing the lease while it drains.
             (secs(1.0), beat(5, 0.0, 0)),
             (secs(2.0), beat(5, 0.0, 0)),
-            (
-                secs(2.5),
-                Call::Release {
-                    job_id: 5,
-                    token: token(5),
-                }
-            ),
+            (secs(2.5), released(5)),
             // No lease after shutdown.
         ]
     );
@@ -548,13 +569,7 @@ async fn shutdown_lets_a_job_finish_within_the_drain_timeout() {
         )
         .await
         .unwrap();
-    assert_eq!(
-        stats,
-        AgentStats {
-            completed: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_completed(1));
     assert_eq!(
         h.coordinator.calls(),
         vec![
@@ -562,15 +577,7 @@ async fn shutdown_lets_a_job_finish_within_the_drain_timeout() {
             (secs(0.0), Call::Lease),
             (secs(0.0), beat(5, 0.0, 0)),
             (secs(1.0), beat(5, 0.0, 0)),
-            (
-                secs(1.5),
-                Call::Complete {
-                    job_id: 5,
-                    token: token(5),
-                    outputs: Vec::new(),
-                    summary_json: r#"{"done":true}"#.into(),
-                }
-            ),
+            (secs(1.5), completed(5, &[], r#"{"done":true}"#)),
             // Job 6 is never leased: shutdown stops leasing.
         ]
     );
@@ -601,19 +608,7 @@ async fn failed_jobs_are_reported_with_their_reason_and_retryability() {
         )
         .await
         .unwrap();
-    assert_eq!(
-        stats,
-        AgentStats {
-            failed: 3,
-            ..AgentStats::default()
-        }
-    );
-    let fail = |job_id, error: &str, retryable| Call::Fail {
-        job_id,
-        token: token(job_id),
-        error: error.into(),
-        retryable,
-    };
+    assert_eq!(stats, only_failed(3));
     let calls = h.coordinator.calls();
     assert_eq!(
         calls[..8],
@@ -623,11 +618,11 @@ async fn failed_jobs_are_reported_with_their_reason_and_retryability() {
             (secs(0.0), beat(1, 0.0, 0)),
             (
                 secs(0.5),
-                fail(1, "6x14 is not a size of this campaign", false)
+                failed(1, "6x14 is not a size of this campaign", false)
             ),
             (secs(0.5), Call::Lease),
             (secs(0.5), beat(2, 0.0, 0)),
-            (secs(1.0), fail(2, "the store timed out", true)),
+            (secs(1.0), failed(2, "the store timed out", true)),
             (secs(1.0), Call::Lease),
         ]
     );
@@ -678,22 +673,19 @@ async fn a_malformed_lease_fails_without_running_the_job() {
         )
         .await
         .unwrap();
-    assert_eq!(stats.failed, 2);
+    assert_eq!(stats, only_failed(2));
     assert!(!ran.load(Ordering::Relaxed));
-    let fail = |job_id, error: &str| Call::Fail {
-        job_id,
-        token: token(job_id),
-        error: error.into(),
-        retryable: false,
-    };
     assert_eq!(
         h.coordinator.calls(),
         vec![
             (secs(0.0), Call::Register),
             (secs(0.0), Call::Lease),
-            (secs(0.0), fail(8, "the lease has no parameters")),
+            (secs(0.0), failed(8, "the lease has no parameters", false)),
             (secs(0.0), Call::Lease),
-            (secs(0.0), fail(9, "the lease has no campaign spec")),
+            (
+                secs(0.0),
+                failed(9, "the lease has no campaign spec", false)
+            ),
             (secs(0.0), Call::Lease),
         ]
     );
@@ -731,13 +723,7 @@ async fn a_completed_job_reports_its_progress_and_outputs() {
         )
         .await
         .unwrap();
-    assert_eq!(
-        stats,
-        AgentStats {
-            completed: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_completed(1));
     assert_eq!(
         h.coordinator.calls(),
         vec![
@@ -749,15 +735,14 @@ async fn a_completed_job_reports_its_progress_and_outputs() {
             (secs(3.0), beat(4, 1.0, 40)),
             (
                 secs(3.5),
-                Call::Complete {
-                    job_id: 4,
-                    token: token(4),
-                    outputs: vec![
-                        "campaigns/c1/shards/a.safetensors".into(),
-                        "campaigns/c1/shards/b.safetensors".into(),
+                completed(
+                    4,
+                    &[
+                        "campaigns/c1/shards/a.safetensors",
+                        "campaigns/c1/shards/b.safetensors"
                     ],
-                    summary_json: r#"{"pairs":40}"#.into(),
-                }
+                    r#"{"pairs":40}"#
+                )
             ),
         ]
     );
@@ -792,13 +777,7 @@ async fn a_fenced_publish_marks_the_lease_lost_and_nothing_is_reported() {
         )
         .await
         .unwrap();
-    assert_eq!(
-        stats,
-        AgentStats {
-            lost: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_lost(1));
     assert_eq!(
         h.coordinator.calls(),
         vec![
@@ -833,13 +812,7 @@ async fn a_fenced_completion_counts_as_lost() {
         )
         .await
         .unwrap();
-    assert_eq!(
-        stats,
-        AgentStats {
-            lost: 1,
-            ..AgentStats::default()
-        }
-    );
+    assert_eq!(stats, only_lost(1));
     let calls: Vec<Call> = h.coordinator.calls().into_iter().map(|(_, c)| c).collect();
     assert_eq!(
         calls,
@@ -847,12 +820,7 @@ async fn a_fenced_completion_counts_as_lost() {
             Call::Register,
             Call::Lease,
             beat(6, 0.0, 0),
-            Call::Complete {
-                job_id: 6,
-                token: token(6),
-                outputs: Vec::new(),
-                summary_json: String::new(),
-            },
+            completed(6, &[], ""),
             // Neither failed nor retried: the lease is someone else's.
             Call::Lease,
         ]
@@ -917,7 +885,7 @@ async fn heartbeats_come_at_least_50_ms_apart() {
         )
         .await
         .unwrap();
-    assert_eq!(stats.completed, 1);
+    assert_eq!(stats, only_completed(1));
     let beats: Vec<Duration> = h
         .coordinator
         .calls()

@@ -3,6 +3,7 @@
 //! [`GrpcCoordinator`], the real one over tonic's `WorkersClient`. The loop branches on status
 //! codes (a refused token, a fenced lease), so errors stay `Status` rather than a narrower type.
 
+use crate::AgentError;
 use futures::future::BoxFuture;
 use pushgen_proto::v1::workers_client::WorkersClient;
 use pushgen_proto::{AuthChannel, ClientError, ClientTls, connect_workers, v1};
@@ -66,7 +67,7 @@ impl GrpcCoordinator {
     pub async fn connect_with_retry(
         connection: &Connection,
         shutdown: &mut watch::Receiver<bool>,
-    ) -> anyhow::Result<Option<Self>> {
+    ) -> Result<Option<Self>, AgentError> {
         let mut backoff = Duration::from_millis(100);
         let started = Instant::now();
         loop {
@@ -78,11 +79,12 @@ impl GrpcCoordinator {
             .await
             {
                 Ok(client) => return Ok(Some(Self::new(client))),
-                Err(ClientError::BadToken) => {
-                    anyhow::bail!("the token must be printable ASCII without spaces")
-                }
-                Err(e) if started.elapsed() > CONNECT_GIVE_UP => {
-                    return Err(anyhow::Error::new(e).context("giving up after 60 s"));
+                Err(ClientError::BadToken) => return Err(AgentError::BadToken),
+                Err(source) if started.elapsed() > CONNECT_GIVE_UP => {
+                    return Err(AgentError::Unreachable {
+                        endpoint: connection.endpoint.clone(),
+                        source,
+                    });
                 }
                 Err(e) => tracing::warn!(error = %e, "cannot reach the coordinator yet; retrying"),
             }

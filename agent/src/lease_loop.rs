@@ -12,9 +12,8 @@
 
 use crate::client::{Connection, CoordinatorClient, GrpcCoordinator};
 use crate::job::{JobContext, JobError, JobExecutor, is_fenced, to_proto_ref};
-use anyhow::Context;
 use pushgen_artifacts::ArtifactStore;
-use pushgen_proto::{CampaignSpec, JobParams, v1};
+use pushgen_proto::{CampaignSpec, ClientError, JobParams, v1};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
@@ -52,6 +51,32 @@ pub struct AgentStats {
     pub released: u64,
 }
 
+/// Why an agent stopped before its shutdown was asked for.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The token cannot be sent as a header.
+    #[error("the token must be printable ASCII without spaces")]
+    BadToken,
+    /// The coordinator stayed unreachable.
+    #[error("cannot reach the coordinator at {endpoint}: gave up after 60 s")]
+    Unreachable {
+        /// The endpoint tried.
+        endpoint: String,
+        /// The last connection error.
+        #[source]
+        source: ClientError,
+    },
+    /// `RegisterWorker` failed.
+    #[error("registering with the coordinator: {}", .0.message())]
+    Register(tonic::Status),
+    /// The coordinator refused the token (unauthenticated or permission denied).
+    #[error("the coordinator refused the token: {}", .0.message())]
+    TokenRefused(tonic::Status),
+    /// The artifact store the coordinator named cannot be opened.
+    #[error("opening the coordinator's artifact store")]
+    ArtifactStore(#[source] pushgen_artifacts::Error),
+}
+
 /// The shortest heartbeat interval the agent uses, whatever the coordinator asks for.
 const MIN_HEARTBEAT: Duration = Duration::from_millis(50);
 /// The wait before leasing again after a failed lease request; it doubles with each failure
@@ -61,22 +86,17 @@ const LEASE_BACKOFF_FIRST: Duration = Duration::from_millis(100);
 const LEASE_BACKOFF_MAX: Duration = Duration::from_secs(5);
 
 /// Connects to the coordinator (retrying while it is unreachable) and runs
-/// [`run_agent_with`] on it. Errors name the endpoint.
+/// [`run_agent_with`] on it.
 pub async fn run_agent<E: JobExecutor>(
     connection: &Connection,
     config: AgentConfig,
     executor: Arc<E>,
     mut shutdown: watch::Receiver<bool>,
-) -> anyhow::Result<AgentStats> {
-    let client = GrpcCoordinator::connect_with_retry(connection, &mut shutdown)
-        .await
-        .with_context(|| format!("connecting to the coordinator at {}", connection.endpoint))?;
-    let Some(client) = client else {
-        return Ok(AgentStats::default());
-    };
-    run_agent_with(Arc::new(client), config, executor, shutdown)
-        .await
-        .with_context(|| format!("working for the coordinator at {}", connection.endpoint))
+) -> Result<AgentStats, AgentError> {
+    match GrpcCoordinator::connect_with_retry(connection, &mut shutdown).await? {
+        Some(client) => run_agent_with(Arc::new(client), config, executor, shutdown).await,
+        None => Ok(AgentStats::default()),
+    }
 }
 
 /// Registers with `client` and runs jobs until `shutdown` turns true (or `max_jobs` jobs are
@@ -87,7 +107,7 @@ pub async fn run_agent_with<E: JobExecutor>(
     config: AgentConfig,
     executor: Arc<E>,
     mut shutdown: watch::Receiver<bool>,
-) -> anyhow::Result<AgentStats> {
+) -> Result<AgentStats, AgentError> {
     let reg = client
         .register(v1::RegisterWorkerRequest {
             name: config.name.clone(),
@@ -95,8 +115,8 @@ pub async fn run_agent_with<E: JobExecutor>(
             eval_policies: config.eval_policies.iter().map(|p| *p as i32).collect(),
         })
         .await
-        .map_err(|s| anyhow::anyhow!("registering: {}", s.message()))?;
-    let store = ArtifactStore::open(&reg.artifact_root)?;
+        .map_err(AgentError::Register)?;
+    let store = ArtifactStore::open(&reg.artifact_root).map_err(AgentError::ArtifactStore)?;
     let heartbeat = Duration::from_millis(u64::from(reg.heartbeat_interval_ms)).max(MIN_HEARTBEAT);
     tracing::info!(worker_id = %reg.worker_id, name = %config.name, artifacts = %reg.artifact_root, "registered");
     let agent = Agent {
@@ -142,7 +162,7 @@ pub async fn run_agent_with<E: JobExecutor>(
                 r.jobs
             }
             Err(s) if s.code() == Code::Unauthenticated || s.code() == Code::PermissionDenied => {
-                anyhow::bail!("the coordinator refused the token: {}", s.message());
+                return Err(AgentError::TokenRefused(s));
             }
             Err(s) => {
                 tracing::warn!(code = ?s.code(), error = %s.message(), "lease failed; retrying");

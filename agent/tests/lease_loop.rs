@@ -7,8 +7,8 @@
 //! timeouts are chosen off the whole seconds so that no two timers fire together.
 
 use pushgen_agent::{
-    AgentConfig, AgentStats, CoordinatorClient, JobContext, JobError, JobExecutor, JobOutcome, Rpc,
-    run_agent_with,
+    AgentConfig, AgentError, AgentStats, CoordinatorClient, JobContext, JobError, JobExecutor,
+    JobOutcome, Rpc, run_agent_with,
 };
 use pushgen_artifacts::{ArtifactKind, ArtifactRef};
 use pushgen_proto::{CampaignSpec, JobParams, v1};
@@ -403,7 +403,7 @@ impl Harness {
         &self,
         config: AgentConfig,
         jobs: E,
-    ) -> anyhow::Result<AgentStats> {
+    ) -> Result<AgentStats, AgentError> {
         run_agent_with(
             self.coordinator.clone(),
             config,
@@ -848,6 +848,10 @@ async fn failed_lease_requests_back_off_and_a_refused_token_ends_the_agent() {
         )
         .await
         .unwrap_err();
+    assert!(
+        matches!(&err, AgentError::TokenRefused(s) if s.code() == tonic::Code::Unauthenticated),
+        "{err:?}"
+    );
     assert_eq!(
         err.to_string(),
         "the coordinator refused the token: bad token"

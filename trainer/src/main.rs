@@ -286,6 +286,7 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
         pushgen_agent::run_agent(&connection, config, executor, stop_rx)
             .await
             .map(|_| ())
+            .map_err(anyhow::Error::from)
     })
 }
 

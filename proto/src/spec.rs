@@ -32,8 +32,7 @@
 
 use crate::job::JobParams;
 use crate::v1;
-use pushgen_sim::CuboidSize;
-use pushgen_sim::mdp::StateSpace;
+use pushgen_core::{CuboidSize, StateSpace};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -62,7 +61,7 @@ impl SpecError {
     }
 }
 
-/// The discretised MDP of the expert (see `pushgen_sim::mdp`).
+/// The discretised MDP of the expert (see `pushgen_core::state_space` and `pushgen_sim::mdp`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MdpSpec {
@@ -114,6 +113,11 @@ impl MdpSpec {
     /// The state ranges of the `transitions` jobs of one size, in order.
     pub fn state_ranges(&self) -> Vec<(u64, u64)> {
         ranges(self.states(), self.states_per_job as u64)
+    }
+
+    /// How many `transitions` jobs one size has: `state_ranges().len()`, without building them.
+    pub fn transitions_jobs_per_size(&self) -> usize {
+        range_count(self.states(), self.states_per_job as u64)
     }
 
     fn validate(&self) -> Result<(), SpecError> {
@@ -199,6 +203,14 @@ impl RolloutSpec {
         )
     }
 
+    /// How many `rollouts` jobs one size has: `sequence_ranges().len()`, without building them.
+    pub fn rollouts_jobs_per_size(&self) -> usize {
+        range_count(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
     fn validate(&self) -> Result<(), SpecError> {
         let n = self.sequences_per_size;
         if !(1..=1_000_000).contains(&n) {
@@ -238,7 +250,7 @@ pub struct EvalSpec {
 impl Default for EvalSpec {
     /// The paper's 50 trials and the simulator's 50-push budget.
     fn default() -> Self {
-        let p = pushgen_sim::evaluation::EvalProtocol::default();
+        let p = pushgen_core::EvalProtocol::default();
         Self {
             trials_per_size: p.trials as u32,
             push_budget: p.push_budget as u32,
@@ -558,8 +570,8 @@ impl CampaignSpec {
         }
         let jobs = self.job_count();
         if jobs > MAX_JOBS {
-            let per_size_t = self.mdp.state_ranges().len();
-            let per_size_r = self.rollouts.sequence_ranges().len();
+            let per_size_t = self.mdp.transitions_jobs_per_size();
+            let per_size_r = self.rollouts.rollouts_jobs_per_size();
             let field = if per_size_t >= per_size_r {
                 "mdp.states_per_job"
             } else {
@@ -580,11 +592,13 @@ impl CampaignSpec {
         self.train.is_some()
     }
 
-    /// How many jobs the campaign's DAG has.
+    /// How many jobs the campaign's DAG has, computed without building any of them (so that
+    /// validation refuses a huge spec in microseconds, before anything is allocated for it).
     pub fn job_count(&self) -> usize {
         let t = self.training_sizes.len();
         let all = t + self.novel_sizes.len();
-        let per_size = self.mdp.state_ranges().len() + 1 + self.rollouts.sequence_ranges().len();
+        let per_size =
+            self.mdp.transitions_jobs_per_size() + 1 + self.rollouts.rollouts_jobs_per_size();
         let learned = if self.trains() { 1 + all } else { 0 };
         t * per_size + all + t + learned + 1
     }
@@ -733,6 +747,11 @@ fn validate_sizes(field: &str, list: &[CuboidSize], min: usize) -> Result<(), Sp
 }
 
 /// Splits `0..total` into consecutive ranges of `per` (the last may be shorter).
+/// The number of ranges [`ranges`] splits `total` into.
+fn range_count(total: u64, per: u64) -> usize {
+    total.div_ceil(per.max(1)) as usize
+}
+
 fn ranges(total: u64, per: u64) -> Vec<(u64, u64)> {
     let per = per.max(1);
     (0..total.div_ceil(per))
@@ -761,7 +780,7 @@ pub fn size_from_proto(s: Option<&v1::CuboidSize>, field: &str) -> Result<Cuboid
 
 /// Serde for `Vec<CuboidSize>` as `["6x14", ...]`.
 mod sizes_cm {
-    use pushgen_sim::CuboidSize;
+    use pushgen_core::CuboidSize;
     use serde::{Deserialize, Deserializer, Serializer, de::Error, ser::SerializeSeq};
 
     pub fn serialize<S: Serializer>(v: &[CuboidSize], s: S) -> Result<S::Ok, S::Error> {
@@ -794,8 +813,8 @@ impl CampaignSpec {
     /// The protocol of the initial scenes of `size`'s rollout sequences: sequence `i` starts
     /// from `initial_scene(world, &protocol, i)`, the evaluation's distribution with its own
     /// seed.
-    pub fn rollout_protocol(&self, size: CuboidSize) -> pushgen_sim::evaluation::EvalProtocol {
-        pushgen_sim::evaluation::EvalProtocol {
+    pub fn rollout_protocol(&self, size: CuboidSize) -> pushgen_core::EvalProtocol {
+        pushgen_core::EvalProtocol {
             trials: self.rollouts.sequences_per_size as usize,
             seed: crate::derive_seed(self.seed, &format!("shards/{size}")),
             push_budget: self.rollouts.max_steps as usize,
@@ -804,8 +823,8 @@ impl CampaignSpec {
     }
 
     /// The evaluation protocol of `size`, the same for every policy.
-    pub fn evaluation_protocol(&self, size: CuboidSize) -> pushgen_sim::evaluation::EvalProtocol {
-        pushgen_sim::evaluation::EvalProtocol {
+    pub fn evaluation_protocol(&self, size: CuboidSize) -> pushgen_core::EvalProtocol {
+        pushgen_core::EvalProtocol {
             trials: self.eval.trials_per_size as usize,
             seed: crate::derive_seed(self.seed, &format!("eval/{size}")),
             push_budget: self.eval.push_budget as usize,
@@ -836,6 +855,45 @@ mod tests {
         assert_eq!(paper.training_sizes[0].to_string(), "4x10");
         assert_eq!(paper.novel_sizes[7].to_string(), "7x20");
         assert!(CampaignSpec::preset("huge").is_err());
+    }
+
+    #[test]
+    fn job_counts_per_size_equal_the_ranges_they_stand_for() {
+        for name in PRESETS {
+            let s = CampaignSpec::preset(name).unwrap();
+            assert_eq!(
+                s.mdp.transitions_jobs_per_size(),
+                s.mdp.state_ranges().len()
+            );
+            assert_eq!(
+                s.rollouts.rollouts_jobs_per_size(),
+                s.rollouts.sequence_ranges().len()
+            );
+        }
+        let mut odd = CampaignSpec::smoke();
+        odd.mdp.states_per_job = 1000; // 6,912 states: 6 full ranges and a partial one
+        odd.rollouts.sequences_per_job = 3; // 8 sequences: 3 + 3 + 2
+        assert_eq!(odd.mdp.transitions_jobs_per_size(), 7);
+        assert_eq!(odd.rollouts.rollouts_jobs_per_size(), 3);
+    }
+
+    #[test]
+    fn a_spec_of_hundreds_of_millions_of_jobs_is_refused_without_building_them() {
+        // The spec that used to take 10 s and 5.6 GB to refuse: 2 mm cells over +-1 m, 360
+        // bins and one state per job is 360,000,000 transitions jobs for smoke's one training
+        // size, plus its solve, 2 rollouts, 2 baseline, 1 expert, train, 2 learned and report.
+        let mut s = CampaignSpec::smoke();
+        s.mdp.resolution_m = 0.002;
+        s.mdp.bound_m = 1.0;
+        s.mdp.ori_bins = 360;
+        s.mdp.states_per_job = 1;
+        let e = s.validate().unwrap_err();
+        assert_eq!(e.field, "mdp.states_per_job");
+        assert!(
+            e.message
+                .contains("the campaign would have 360000010 jobs, [1, 100000] allowed"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -991,7 +1049,7 @@ mod tests {
     /// `derive_seed` shows here; the other fields come from their own spec fields.
     #[test]
     fn protocols_are_pinned_per_size_and_seed() {
-        use pushgen_sim::evaluation::EvalProtocol;
+        use pushgen_core::EvalProtocol;
         let mut spec = CampaignSpec::smoke();
         spec.rollouts.max_steps = 25;
         spec.eval.push_budget = 40;

@@ -2,8 +2,9 @@
 //!
 //! - dependencies point down: `pushgen-core` depends on no other pushgen crate and links no
 //!   physics, no async runtime, no network and no storage;
-//! - no physics in the contract or the coordinator: `pushgen-proto`, `pushgen-coordinator`
-//!   and `pushgen-agent` have neither rapier3d nor `pushgen-sim` among their dependencies;
+//! - no physics in the contract or the coordinator: `pushgen-proto` and `pushgen-coordinator`
+//!   have neither rapier3d nor `pushgen-sim` among their dependencies (the agent does, through
+//!   `pushgen-artifacts`' shard format: every runner simulates or reads shards anyway);
 //! - no libtorch outside the trainer: only `pushgen-trainer` has `tch` / `torch-sys`;
 //! - the simulator knows no network and no files: no async, gRPC, SQL or object-store crate in
 //!   its dependencies, and no `std::fs`, `std::net` or `File` in its library source;

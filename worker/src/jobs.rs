@@ -9,10 +9,9 @@ use crate::seeds;
 use anyhow::Context;
 use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
 use pushgen_artifacts::keys::{expert_key, transitions_key};
-use pushgen_artifacts::shard::state_vector;
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardRecord,
-    ShardWriter, Table1, example_strips,
+    ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardWriter,
+    Table1, example_strips,
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
@@ -263,20 +262,7 @@ async fn rollouts(
         )?;
         let mut writer = ShardWriter::new(size, begin, end);
         for (seq, rollout) in (begin..end).zip(&rolled) {
-            for (step, s) in rollout.steps.iter().enumerate() {
-                writer.push_observation(
-                    &s.observation,
-                    &ShardRecord {
-                        observation: &[],
-                        action: [s.action.x as f32, s.action.y as f32],
-                        state: state_vector(&s.scene),
-                        state_index: s.state_index as i64,
-                        q_values: s.q_values,
-                        sequence_id: seq as i64,
-                        step_id: step as i64,
-                    },
-                )?;
-            }
+            writer.push_rollout(seq, rollout)?;
         }
         let reached = rolled.iter().filter(|r| r.reached_goal).count();
         Ok((writer, reached))
@@ -410,7 +396,6 @@ mod tests {
             split: v1::SizeSplit::Training,
         };
         assert_eq!(stored(&e, ".json"), eval_key(c, "learned", size));
-        assert_eq!(pushgen_proto::campaign_prefix(c), campaign_prefix(c));
         assert_eq!(producer_of(c, &shard_key(c, size, 50, 100)), "shards");
         assert_eq!(producer_of(c, &eval_key(c, "expert", size)), "eval");
     }

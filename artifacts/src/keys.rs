@@ -61,19 +61,36 @@ pub fn eval_key(campaign_id: &str, policy: &str, size: CuboidSize) -> String {
     )
 }
 
+/// `step-{step:08}`: the file stem of a checkpoint's weights (`.safetensors`) and metadata
+/// (`.json`), under a campaign's `checkpoints/` and in a local checkpoint directory alike.
+pub fn checkpoint_stem(step: u64) -> String {
+    format!("step-{step:08}")
+}
+
+/// The step of a checkpoint metadata file name (`step-00001200.json` -> 1200).
+pub fn parse_checkpoint_meta_file(name: &str) -> Option<u64> {
+    let digits = name.strip_prefix("step-")?.strip_suffix(".json")?;
+    if digits.len() < 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
 /// `campaigns/{id}/checkpoints/step-{step:08}.safetensors`: checkpoint weights.
 pub fn checkpoint_weights_key(campaign_id: &str, step: u64) -> String {
     format!(
-        "{}checkpoints/step-{step:08}.safetensors",
-        campaign_prefix(campaign_id)
+        "{}checkpoints/{}.safetensors",
+        campaign_prefix(campaign_id),
+        checkpoint_stem(step)
     )
 }
 
 /// `campaigns/{id}/checkpoints/step-{step:08}.json`: checkpoint metadata.
 pub fn checkpoint_meta_key(campaign_id: &str, step: u64) -> String {
     format!(
-        "{}checkpoints/step-{step:08}.json",
-        campaign_prefix(campaign_id)
+        "{}checkpoints/{}.json",
+        campaign_prefix(campaign_id),
+        checkpoint_stem(step)
     )
 }
 
@@ -155,6 +172,13 @@ mod tests {
             checkpoint_meta_key(c, 1200),
             "campaigns/c42/checkpoints/step-00001200.json"
         );
+        assert_eq!(parse_checkpoint_meta_file("step-00001200.json"), Some(1200));
+        assert_eq!(
+            parse_checkpoint_meta_file("step-00001200.safetensors"),
+            None
+        );
+        assert_eq!(parse_checkpoint_meta_file("step-12.json"), None);
+        assert_eq!(parse_checkpoint_meta_file("step-0000120x.json"), None);
         assert_eq!(report_key(c, "table1.md"), "campaigns/c42/report/table1.md");
         assert_eq!(manifest_key(c), "campaigns/c42/manifest.json");
     }

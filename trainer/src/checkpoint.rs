@@ -15,6 +15,7 @@ use crate::adam::{Adam, AdamConfig};
 use crate::arch::Architecture;
 use crate::data::DataConfig;
 use crate::model::{ModelError, Normalisation, PushNet};
+use pushgen_artifacts::keys::{checkpoint_stem, parse_checkpoint_meta_file};
 use pushgen_artifacts::sha256_hex;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
@@ -175,11 +176,6 @@ pub struct Checkpoint {
     pub meta: CheckpointMeta,
     /// The safetensors bytes (weights, then Adam's moments).
     pub weights: Vec<u8>,
-}
-
-/// `step-{step:08}`: the stem of a checkpoint's two keys.
-pub fn checkpoint_stem(step: u64) -> String {
-    format!("step-{step:08}")
 }
 
 fn tensor_bytes(t: &Tensor) -> Result<(Vec<usize>, Vec<u8>), ModelError> {
@@ -426,13 +422,7 @@ impl DirCheckpointStore {
         };
         let mut steps: Vec<u64> = entries
             .filter_map(|e| e.ok())
-            .filter_map(|e| {
-                let name = e.file_name().into_string().ok()?;
-                name.strip_prefix("step-")?
-                    .strip_suffix(".json")?
-                    .parse()
-                    .ok()
-            })
+            .filter_map(|e| parse_checkpoint_meta_file(&e.file_name().into_string().ok()?))
             .collect();
         steps.sort_unstable();
         steps

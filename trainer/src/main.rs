@@ -524,7 +524,7 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
         "wall_s": t0.elapsed().as_secs_f64(),
         "dataset": outcome.dataset,
         "manifest": manifest,
-        "checkpoint": store.dir().join(format!("{}.json", pushgen_trainer::checkpoint::checkpoint_stem(ck.meta.step))),
+        "checkpoint": store.dir().join(format!("{}.json", pushgen_artifacts::keys::checkpoint_stem(ck.meta.step))),
         "architecture": spec.architecture,
     });
     if a.json {

@@ -1,0 +1,314 @@
+//! The sections of a campaign spec: `[mdp]`, `[rollouts]`, `[eval]` and `[train]`, each with
+//! its defaults and a validation that names the field and its allowed range.
+
+use super::SpecError;
+use pushgen_core::StateSpace;
+use serde::{Deserialize, Serialize};
+
+/// The discretised MDP of the expert (see `pushgen_core::state_space` and `pushgen_sim::mdp`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MdpSpec {
+    /// Grid cell side of the relative fingertip position, m, in [0.002, 0.05].
+    pub resolution_m: f64,
+    /// Half width of the grid, m, in [0.05, 1.0]; `2 * bound_m / resolution_m` must be whole.
+    pub bound_m: f64,
+    /// Orientation bins over [0, 180) degrees: a multiple of 12 in [12, 360].
+    pub ori_bins: u32,
+    /// Continuous samples per (state, action), in [1, 1000].
+    pub samples_per_state_action: u32,
+    /// States per `transitions` job, >= 1.
+    pub states_per_job: u32,
+}
+
+impl Default for MdpSpec {
+    /// The simulator's default MDP (1 cm over +-32 cm, 36 bins: 147,456 states), 4 samples,
+    /// 9 transitions jobs per size.
+    fn default() -> Self {
+        let s = StateSpace::default();
+        Self {
+            resolution_m: s.cell,
+            bound_m: s.x_max,
+            ori_bins: s.ori_bins as u32,
+            samples_per_state_action: 4,
+            states_per_job: 16_384,
+        }
+    }
+}
+
+impl MdpSpec {
+    /// The simulator's state space.
+    pub fn state_space(&self) -> StateSpace {
+        StateSpace {
+            x_min: -self.bound_m,
+            x_max: self.bound_m,
+            y_min: -self.bound_m,
+            y_max: self.bound_m,
+            cell: self.resolution_m,
+            ori_bins: self.ori_bins as usize,
+        }
+    }
+
+    /// Number of MDP states.
+    pub fn states(&self) -> u64 {
+        self.state_space().len() as u64
+    }
+
+    /// The state ranges of the `transitions` jobs of one size, in order.
+    pub fn state_ranges(&self) -> Vec<(u64, u64)> {
+        ranges(self.states(), self.states_per_job as u64)
+    }
+
+    /// How many `transitions` jobs one size has: `state_ranges().len()`, without building them.
+    pub fn transitions_jobs_per_size(&self) -> usize {
+        range_count(self.states(), self.states_per_job as u64)
+    }
+
+    pub(super) fn validate(&self) -> Result<(), SpecError> {
+        let r = self.resolution_m;
+        if !(r.is_finite() && (0.002..=0.05).contains(&r)) {
+            return Err(SpecError::new(
+                "mdp.resolution_m",
+                format!("{r} m is outside [0.002, 0.05] m"),
+            ));
+        }
+        let b = self.bound_m;
+        if !(b.is_finite() && (0.05..=1.0).contains(&b)) {
+            return Err(SpecError::new(
+                "mdp.bound_m",
+                format!("{b} m is outside [0.05, 1.0] m"),
+            ));
+        }
+        let cells = 2.0 * b / r;
+        if (cells - cells.round()).abs() > 1e-6 {
+            return Err(SpecError::new(
+                "mdp.bound_m",
+                format!("2 * bound_m / resolution_m = {cells:.4} must be a whole number of cells"),
+            ));
+        }
+        if cells.round() > 2000.0 {
+            return Err(SpecError::new(
+                "mdp.resolution_m",
+                format!("{} cells per axis; at most 2000 allowed", cells.round()),
+            ));
+        }
+        let o = self.ori_bins;
+        if !(12..=360).contains(&o) || !o.is_multiple_of(12) {
+            return Err(SpecError::new(
+                "mdp.ori_bins",
+                format!("{o} must be a multiple of 12 in [12, 360]"),
+            ));
+        }
+        let n = self.samples_per_state_action;
+        if !(1..=1000).contains(&n) {
+            return Err(SpecError::new(
+                "mdp.samples_per_state_action",
+                format!("{n} is outside [1, 1000]"),
+            ));
+        }
+        if self.states_per_job == 0 {
+            return Err(SpecError::new(
+                "mdp.states_per_job",
+                format!("0 is outside [1, {}]", u32::MAX),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Expert rollouts (image/action shards).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RolloutSpec {
+    /// Sequences per training size, in [1, 1000000].
+    pub sequences_per_size: u32,
+    /// Sequences per `rollouts` job (one shard each), in [1, sequences_per_size].
+    pub sequences_per_job: u32,
+    /// Pushes after which a sequence is cut off, in [1, 1000].
+    pub max_steps: u32,
+}
+
+impl Default for RolloutSpec {
+    fn default() -> Self {
+        Self {
+            sequences_per_size: 100,
+            sequences_per_job: 25,
+            max_steps: 50,
+        }
+    }
+}
+
+impl RolloutSpec {
+    /// The sequence ranges of the `rollouts` jobs of one size, in order.
+    pub fn sequence_ranges(&self) -> Vec<(u64, u64)> {
+        ranges(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
+    /// How many `rollouts` jobs one size has: `sequence_ranges().len()`, without building them.
+    pub fn rollouts_jobs_per_size(&self) -> usize {
+        range_count(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
+    pub(super) fn validate(&self) -> Result<(), SpecError> {
+        let n = self.sequences_per_size;
+        if !(1..=1_000_000).contains(&n) {
+            return Err(SpecError::new(
+                "rollouts.sequences_per_size",
+                format!("{n} is outside [1, 1000000]"),
+            ));
+        }
+        let j = self.sequences_per_job;
+        if !(1..=n).contains(&j) {
+            return Err(SpecError::new(
+                "rollouts.sequences_per_job",
+                format!("{j} is outside [1, {n}] (at most sequences_per_size)"),
+            ));
+        }
+        let m = self.max_steps;
+        if !(1..=1000).contains(&m) {
+            return Err(SpecError::new(
+                "rollouts.max_steps",
+                format!("{m} is outside [1, 1000]"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Closed-loop evaluation (see `pushgen_sim::evaluation`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalSpec {
+    /// Seeded trials per (policy, size), in [1, 100000].
+    pub trials_per_size: u32,
+    /// Pushes allowed per trial, in [1, 1000].
+    pub push_budget: u32,
+}
+
+impl Default for EvalSpec {
+    /// The paper's 50 trials and the simulator's 50-push budget.
+    fn default() -> Self {
+        let p = pushgen_core::EvalProtocol::default();
+        Self {
+            trials_per_size: p.trials as u32,
+            push_budget: p.push_budget as u32,
+        }
+    }
+}
+
+impl EvalSpec {
+    pub(super) fn validate(&self) -> Result<(), SpecError> {
+        let t = self.trials_per_size;
+        if !(1..=100_000).contains(&t) {
+            return Err(SpecError::new(
+                "eval.trials_per_size",
+                format!("{t} is outside [1, 100000]"),
+            ));
+        }
+        let b = self.push_budget;
+        if !(1..=1000).contains(&b) {
+            return Err(SpecError::new(
+                "eval.push_budget",
+                format!("{b} is outside [1, 1000]"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// CNN training settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainSpec {
+    /// Optimiser steps, in [1, 100000000].
+    pub steps: u64,
+    /// Samples per step, in [1, 65536].
+    pub batch_size: u32,
+    /// Adam's learning rate, in (0, 1].
+    pub learning_rate: f64,
+    /// Checkpoint period in steps, in [1, steps].
+    pub checkpoint_every: u64,
+    /// Fraction of sequences held out for validation, in [0, 0.5].
+    pub validation_fraction: f64,
+    /// Trainer threads, 0 = all cores, at most 1024.
+    pub threads: u32,
+}
+
+impl Default for TrainSpec {
+    fn default() -> Self {
+        Self {
+            steps: 5_000,
+            batch_size: 64,
+            learning_rate: 1e-3,
+            checkpoint_every: 1_000,
+            validation_fraction: 0.1,
+            threads: 0,
+        }
+    }
+}
+
+impl TrainSpec {
+    pub(super) fn validate(&self) -> Result<(), SpecError> {
+        let s = self.steps;
+        if !(1..=100_000_000).contains(&s) {
+            return Err(SpecError::new(
+                "train.steps",
+                format!("{s} is outside [1, 100000000]"),
+            ));
+        }
+        let b = self.batch_size;
+        if !(1..=65_536).contains(&b) {
+            return Err(SpecError::new(
+                "train.batch_size",
+                format!("{b} is outside [1, 65536]"),
+            ));
+        }
+        let lr = self.learning_rate;
+        if !(lr.is_finite() && lr > 0.0 && lr <= 1.0) {
+            return Err(SpecError::new(
+                "train.learning_rate",
+                format!("{lr} is outside (0, 1]"),
+            ));
+        }
+        let c = self.checkpoint_every;
+        if !(1..=s).contains(&c) {
+            return Err(SpecError::new(
+                "train.checkpoint_every",
+                format!("{c} is outside [1, {s}] (at most train.steps)"),
+            ));
+        }
+        let v = self.validation_fraction;
+        if !(v.is_finite() && (0.0..=0.5).contains(&v)) {
+            return Err(SpecError::new(
+                "train.validation_fraction",
+                format!("{v} is outside [0, 0.5]"),
+            ));
+        }
+        if self.threads > 1024 {
+            return Err(SpecError::new(
+                "train.threads",
+                format!("{} is outside [0, 1024] (0 = all cores)", self.threads),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The number of ranges [`ranges`] splits `total` into.
+fn range_count(total: u64, per: u64) -> usize {
+    total.div_ceil(per.max(1)) as usize
+}
+
+/// Splits `0..total` into consecutive ranges of `per` (the last may be shorter).
+fn ranges(total: u64, per: u64) -> Vec<(u64, u64)> {
+    let per = per.max(1);
+    (0..total.div_ceil(per))
+        .map(|i| (i * per, ((i + 1) * per).min(total)))
+        .collect()
+}

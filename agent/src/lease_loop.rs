@@ -9,12 +9,19 @@
 //! the new holder's results are the ones that count. Shutdown (the `shutdown` watch turning
 //! true) stops leasing; the current job may finish within `drain_timeout`, after which it is
 //! released back to the queue.
+//!
+//! The coordinator keeps its worker registry in memory, so after it restarts it answers
+//! `NOT_FOUND` to the worker id the agent registered under. The agent then registers again and
+//! carries on under the new id, its running job included: the store fences a lease by its
+//! token, not by the worker id, so the job's heartbeats and completion still count once they
+//! come under the new id (or, if the coordinator stayed down past the lease TTL, the lease has
+//! expired, the heartbeat says it is lost and the job is abandoned for its new holder).
 
 use crate::client::{Connection, CoordinatorClient, GrpcCoordinator};
 use crate::job::{JobContext, JobError, JobExecutor, is_fenced, to_proto_ref};
 use pushgen_artifacts::ArtifactStore;
 use pushgen_proto::{CampaignSpec, ClientError, JobParams, v1};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio::time::Instant;
@@ -109,11 +116,7 @@ pub async fn run_agent_with<E: JobExecutor>(
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<AgentStats, AgentError> {
     let reg = client
-        .register(v1::RegisterWorkerRequest {
-            name: config.name.clone(),
-            kinds: config.kinds.iter().map(|k| *k as i32).collect(),
-            eval_policies: config.eval_policies.iter().map(|p| *p as i32).collect(),
-        })
+        .register(registration(&config))
         .await
         .map_err(AgentError::Register)?;
     let store = ArtifactStore::open(&reg.artifact_root).map_err(AgentError::ArtifactStore)?;
@@ -123,7 +126,7 @@ pub async fn run_agent_with<E: JobExecutor>(
         config,
         executor,
         client,
-        worker_id: reg.worker_id,
+        worker_id: Mutex::new(reg.worker_id),
         store,
         heartbeat,
     };
@@ -141,7 +144,7 @@ pub async fn run_agent_with<E: JobExecutor>(
             break;
         }
         let request = v1::LeaseJobsRequest {
-            worker_id: agent.worker_id.clone(),
+            worker_id: agent.worker_id(),
             kinds: agent.config.kinds.iter().map(|k| *k as i32).collect(),
             eval_policies: agent
                 .config
@@ -163,6 +166,18 @@ pub async fn run_agent_with<E: JobExecutor>(
             }
             Err(s) if s.code() == Code::Unauthenticated || s.code() == Code::PermissionDenied => {
                 return Err(AgentError::TokenRefused(s));
+            }
+            Err(s) if s.code() == Code::NotFound => {
+                tracing::warn!(error = %s.message(), "the coordinator does not know this worker; registering again");
+                if let Err(e) = agent.register_again().await {
+                    if e.code() == Code::Unauthenticated || e.code() == Code::PermissionDenied {
+                        return Err(AgentError::TokenRefused(e));
+                    }
+                    tracing::warn!(code = ?e.code(), error = %e.message(), "registering again failed; retrying");
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(LEASE_BACKOFF_MAX);
+                }
+                continue;
             }
             Err(s) => {
                 tracing::warn!(code = ?s.code(), error = %s.message(), "lease failed; retrying");
@@ -192,12 +207,22 @@ enum Finished {
     Released,
 }
 
+/// The `RegisterWorker` request of an agent with `config`.
+fn registration(config: &AgentConfig) -> v1::RegisterWorkerRequest {
+    v1::RegisterWorkerRequest {
+        name: config.name.clone(),
+        kinds: config.kinds.iter().map(|k| *k as i32).collect(),
+        eval_policies: config.eval_policies.iter().map(|p| *p as i32).collect(),
+    }
+}
+
 /// A registered agent: what [`Agent::run_one`] needs for every job.
 struct Agent<E> {
     config: AgentConfig,
     executor: Arc<E>,
     client: Arc<dyn CoordinatorClient>,
-    worker_id: String,
+    /// The id of the latest registration; replaced when a restarted coordinator forgot it.
+    worker_id: Mutex<String>,
     store: ArtifactStore,
     heartbeat: Duration,
 }
@@ -218,6 +243,28 @@ fn prepare(job: &v1::LeasedJob) -> Result<(JobParams, CampaignSpec), JobError> {
 }
 
 impl<E: JobExecutor> Agent<E> {
+    /// The id the agent is registered under now.
+    fn worker_id(&self) -> String {
+        self.worker_id
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// Registers again (the coordinator answered `NOT_FOUND` to the current id: it restarted)
+    /// and uses the new id from then on. The artifact store and heartbeat interval of the
+    /// first registration are kept: they are the coordinator's configuration, not the
+    /// registration's.
+    async fn register_again(&self) -> Result<(), tonic::Status> {
+        let reg = self.client.register(registration(&self.config)).await?;
+        let old = std::mem::replace(
+            &mut *self.worker_id.lock().unwrap_or_else(|e| e.into_inner()),
+            reg.worker_id.clone(),
+        );
+        tracing::info!(worker_id = %reg.worker_id, previous = %old, name = %self.config.name, "registered again");
+        Ok(())
+    }
+
     /// Runs one leased job to its end, heartbeating while it runs, and reports how it ended.
     async fn run_one(&self, job: v1::LeasedJob, shutdown: &mut watch::Receiver<bool>) -> Finished {
         let (job_id, token) = (job.job_id, job.lease_token.clone());
@@ -248,7 +295,7 @@ impl<E: JobExecutor> Agent<E> {
                 _ = ticker.tick() => {
                     let (progress, samples) = watched.progress();
                     let beat = self.client.heartbeat(v1::HeartbeatRequest {
-                        worker_id: self.worker_id.clone(),
+                        worker_id: self.worker_id(),
                         leases: vec![v1::LeaseProgress {
                             job_id,
                             lease_token: token.clone(),
@@ -264,6 +311,14 @@ impl<E: JobExecutor> Agent<E> {
                             return Finished::Lost;
                         }
                         Ok(_) => {}
+                        Err(s) if s.code() == Code::NotFound => {
+                            // The lease is still the job's until it expires: the next beat,
+                            // under the new id, renews it.
+                            tracing::warn!(error = %s.message(), "the coordinator does not know this worker; registering again");
+                            if let Err(e) = self.register_again().await {
+                                tracing::warn!(code = ?e.code(), error = %e.message(), "registering again failed");
+                            }
+                        }
                         Err(s) => tracing::warn!(error = %s.message(), "heartbeat failed"),
                     }
                 }

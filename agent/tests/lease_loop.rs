@@ -56,10 +56,16 @@ enum Call {
 }
 
 /// The coordinator's scripted replies. A reply script that runs out answers as a healthy
-/// coordinator would (leases renewed, reports accepted), except leasing: once `leases` is
-/// used up the coordinator asks the agent to shut down, so every test ends by itself.
+/// coordinator would (registrations and reports accepted, leases renewed), except leasing:
+/// once `leases` is used up the coordinator asks the agent to shut down, so every test ends
+/// by itself.
+///
+/// Each accepted registration gets the next id (`w1`, `w2`, ...), and every lease and
+/// heartbeat must come under the latest one: a test scripts `NOT_FOUND` (a restarted
+/// coordinator that forgot the agent) and the fake checks that the agent moved to its new id.
 struct Script {
     heartbeat_interval_ms: u32,
+    registers: VecDeque<Result<(), Status>>,
     leases: VecDeque<Result<Vec<v1::LeasedJob>, Status>>,
     heartbeats: VecDeque<Result<v1::HeartbeatResponse, Status>>,
     complete: Option<Status>,
@@ -70,6 +76,7 @@ impl Default for Script {
     fn default() -> Self {
         Self {
             heartbeat_interval_ms: 1000,
+            registers: VecDeque::new(),
             leases: VecDeque::new(),
             heartbeats: VecDeque::new(),
             complete: None,
@@ -80,6 +87,7 @@ impl Default for Script {
 
 struct FakeCoordinator {
     script: Mutex<Script>,
+    registrations: Mutex<u32>,
     calls: Mutex<Vec<(Duration, Call)>>,
     started: Instant,
     shutdown: Arc<watch::Sender<bool>>,
@@ -89,6 +97,7 @@ impl FakeCoordinator {
     fn new(script: Script, shutdown: Arc<watch::Sender<bool>>) -> Arc<Self> {
         Arc::new(Self {
             script: Mutex::new(script),
+            registrations: Mutex::default(),
             calls: Mutex::default(),
             started: Instant::now(),
             shutdown,
@@ -104,6 +113,11 @@ impl FakeCoordinator {
         self.calls.lock().unwrap().clone()
     }
 
+    /// The id of the latest accepted registration.
+    fn worker_id(&self) -> String {
+        format!("w{}", self.registrations.lock().unwrap())
+    }
+
     fn reply<T: Send + 'static>(&self, call: Call, reply: Result<T, Status>) -> Rpc<'_, T> {
         self.record(call);
         Box::pin(std::future::ready(reply))
@@ -112,20 +126,30 @@ impl FakeCoordinator {
 
 impl CoordinatorClient for FakeCoordinator {
     fn register(&self, _: v1::RegisterWorkerRequest) -> Rpc<'_, v1::RegisterWorkerResponse> {
-        let interval = self.script.lock().unwrap().heartbeat_interval_ms;
-        self.reply(
-            Call::Register,
-            Ok(v1::RegisterWorkerResponse {
-                worker_id: "w1".into(),
-                lease_ttl_ms: 30_000,
-                heartbeat_interval_ms: interval,
-                artifact_root: "memory://".into(),
-            }),
-        )
+        let (interval, refusal) = {
+            let mut script = self.script.lock().unwrap();
+            let refusal = script.registers.pop_front().and_then(Result::err);
+            (script.heartbeat_interval_ms, refusal)
+        };
+        if refusal.is_none() {
+            *self.registrations.lock().unwrap() += 1;
+        }
+        let reply = refusal.map_or_else(
+            || {
+                Ok(v1::RegisterWorkerResponse {
+                    worker_id: self.worker_id(),
+                    lease_ttl_ms: 30_000,
+                    heartbeat_interval_ms: interval,
+                    artifact_root: "memory://".into(),
+                })
+            },
+            Err,
+        );
+        self.reply(Call::Register, reply)
     }
 
     fn lease(&self, request: v1::LeaseJobsRequest) -> Rpc<'_, v1::LeaseJobsResponse> {
-        assert_eq!(request.worker_id, "w1");
+        assert_eq!(request.worker_id, self.worker_id());
         assert_eq!(request.max_jobs, 1);
         let next = self.script.lock().unwrap().leases.pop_front();
         let reply = next.unwrap_or_else(|| {
@@ -142,7 +166,7 @@ impl CoordinatorClient for FakeCoordinator {
     }
 
     fn heartbeat(&self, request: v1::HeartbeatRequest) -> Rpc<'_, v1::HeartbeatResponse> {
-        assert_eq!(request.worker_id, "w1");
+        assert_eq!(request.worker_id, self.worker_id());
         let [lease] = &request.leases[..] else {
             panic!("one job at a time, one lease per heartbeat: {request:?}");
         };
@@ -898,4 +922,168 @@ async fn heartbeats_come_at_least_50_ms_apart() {
         .map(|(at, _)| at)
         .collect();
     assert_eq!(beats, [0, 50, 100].map(Duration::from_millis));
+}
+
+#[tokio::test(start_paused = true)]
+async fn an_unknown_worker_id_registers_again_and_leases_on() {
+    let h = Harness::new(Script {
+        leases: [
+            Err(Status::not_found("unknown worker id \"w1\"")),
+            Ok(vec![leased(2)]),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, only_completed(1));
+    // Registered again at once (no backoff); the fake checked that the lease, heartbeat and
+    // next lease after it came as `w2`.
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(2, 0.0, 0)),
+            (secs(0.0), completed(2, &[], "")),
+            (secs(0.0), Call::Lease),
+        ]
+    );
+    assert_eq!(h.coordinator.worker_id(), "w2");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_running_job_keeps_its_lease_across_a_coordinator_restart() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(4)])].into(),
+        heartbeats: [
+            Ok(v1::HeartbeatResponse::default()),
+            Err(Status::not_found("unknown worker id \"w1\"")),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let p = probe.clone();
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(move |ctx: JobContext| {
+                let p = p.clone();
+                async move {
+                    let _guard = p.enter(&ctx);
+                    sleep(secs(2.5)).await;
+                    Ok(JobOutcome::default())
+                }
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, only_completed(1));
+    // The job is not interrupted: the beat after the new registration renews the same lease
+    // token under `w2`, and the completion carries that token.
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(4, 0.0, 0)),
+            (secs(1.0), beat(4, 0.0, 0)),
+            (secs(1.0), Call::Register),
+            (secs(2.0), beat(4, 0.0, 0)),
+            (secs(2.5), completed(4, &[], "")),
+            (secs(2.5), Call::Lease),
+        ]
+    );
+    assert!(!probe.saw_lease_lost());
+    assert_eq!(h.coordinator.worker_id(), "w2");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_lease_that_expired_while_the_coordinator_was_down_is_abandoned_after_registering_again()
+{
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(6)])].into(),
+        heartbeats: [
+            Ok(v1::HeartbeatResponse::default()),
+            Err(Status::unavailable("connection refused")),
+            Err(Status::unavailable("connection refused")),
+            Err(Status::not_found("unknown worker id \"w1\"")),
+            Ok(v1::HeartbeatResponse {
+                lost: vec![v1::LostLease {
+                    job_id: 6,
+                    lease_token: token(6),
+                    reason: v1::LeaseLoss::Expired as i32,
+                }],
+                lease_ttl_ms: 30_000,
+            }),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let stats = h
+        .run(config(secs(10.0), None), hour_long(&probe, || {}))
+        .await
+        .unwrap();
+    long_after().await;
+    assert_eq!(stats, only_lost(1));
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(6, 0.0, 0)),
+            (secs(1.0), beat(6, 0.0, 0)),
+            (secs(2.0), beat(6, 0.0, 0)),
+            (secs(3.0), beat(6, 0.0, 0)),
+            (secs(3.0), Call::Register),
+            (secs(4.0), beat(6, 0.0, 0)),
+            // The new holder's results count: nothing reported, back to leasing as `w2`.
+            (secs(4.0), Call::Lease),
+        ]
+    );
+    assert!(probe.saw_lease_lost() && probe.dropped() && !probe.finished());
+}
+
+#[tokio::test(start_paused = true)]
+async fn registering_again_backs_off_while_the_coordinator_refuses_it() {
+    let unknown = || Err(Status::not_found("unknown worker id \"w1\""));
+    let h = Harness::new(Script {
+        registers: [Ok(()), Err(Status::unavailable("store not ready"))].into(),
+        leases: [unknown(), unknown(), Ok(vec![leased(1)])].into(),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, only_completed(1));
+    // A refused registration waits the lease backoff (100 ms) and leases again under the old
+    // id, which a restarted coordinator answers with `NOT_FOUND` again.
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), Call::Register),
+            (secs(0.1), Call::Lease),
+            (secs(0.1), Call::Register),
+            (secs(0.1), Call::Lease),
+            (secs(0.1), beat(1, 0.0, 0)),
+            (secs(0.1), completed(1, &[], "")),
+            (secs(0.1), Call::Lease),
+        ]
+    );
+    assert_eq!(h.coordinator.worker_id(), "w2");
 }

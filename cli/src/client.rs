@@ -1,6 +1,9 @@
 //! The service's client commands: `submit`, `watch`, `status`, `report`, `cancel`. The
 //! endpoint and token come from flags, from `PUSHGEN_ENDPOINT` / `PUSHGEN_TOKEN`, or from the
 //! files `pushgen up` writes under `--data`.
+//!
+//! A coordinator that cannot be reached is named with what to do about it; `watch` rides out
+//! a coordinator restart by reconnecting for up to [`WATCH_RECONNECT_FOR`].
 
 use anyhow::Context;
 use clap::Args;
@@ -10,6 +13,7 @@ use pushgen_proto::{AuthChannel, CampaignSpec, connect_campaigns, v1};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 /// The file `pushgen up` writes under `--data` with the addresses it serves on.
 pub const ENDPOINT_FILE: &str = "endpoint.json";
@@ -49,7 +53,27 @@ impl ConnectArgs {
         let (endpoint, token) = self.resolve()?;
         connect_campaigns(&endpoint, &token, None)
             .await
-            .with_context(|| format!("connecting to the coordinator at {endpoint}"))
+            .map_err(|e| match e {
+                pushgen_proto::ClientError::Connect { .. } => {
+                    anyhow::Error::new(e).context(self.unreachable(&endpoint))
+                }
+                e => anyhow::Error::new(e)
+                    .context(format!("connecting to the coordinator at {endpoint}")),
+            })
+    }
+
+    /// What to say when the coordinator at `endpoint` does not answer.
+    fn unreachable(&self, endpoint: &str) -> String {
+        let hint = if self.endpoint.is_some() {
+            "check that `pushgen-coordinator serve` (or `pushgen up`) is running there and that --endpoint is right".to_string()
+        } else {
+            format!(
+                "{} names it but nothing answers: start the service with `pushgen up --data {}`, or pass --endpoint",
+                self.data.join(ENDPOINT_FILE).display(),
+                self.data.display()
+            )
+        };
+        format!("the coordinator at {endpoint} is unreachable: {hint}")
     }
 }
 
@@ -94,7 +118,45 @@ pub fn read_token(data: &Path) -> anyhow::Result<String> {
 
 /// gRPC errors as one readable line.
 pub fn status_error(what: &str, s: tonic::Status) -> anyhow::Error {
-    anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
+    RpcError {
+        what: what.to_string(),
+        status: s,
+    }
+    .into()
+}
+
+/// A refused or failed RPC: what was being done and the status, kept so that a caller can
+/// branch on the code.
+#[derive(Debug)]
+pub struct RpcError {
+    /// What was being done (`watching ID`).
+    pub what: String,
+    /// The status the call ended with.
+    pub status: tonic::Status,
+}
+
+impl std::fmt::Display for RpcError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let s = &self.status;
+        write!(f, "{}: {} ({:?})", self.what, s.message(), s.code())
+    }
+}
+
+impl std::error::Error for RpcError {}
+
+/// How long `pushgen watch` keeps reconnecting to a coordinator that went away (a restart
+/// takes seconds; this also covers one that stays down longer than a lease TTL).
+pub const WATCH_RECONNECT_FOR: Duration = Duration::from_secs(120);
+
+/// Whether an error means the coordinator went away (connection refused or reset), rather
+/// than that it answered with a refusal.
+fn coordinator_gone(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<RpcError>().is_some_and(|r| {
+        matches!(
+            r.status.code(),
+            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled
+        )
+    })
 }
 
 /// `submit` flags.
@@ -368,11 +430,46 @@ pub async fn cancel(a: CampaignArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `pushgen watch`.
+/// `pushgen watch`. When the coordinator goes away mid-watch (it restarted), the watch says so
+/// on stderr and reconnects with backoff for up to [`WATCH_RECONNECT_FOR`] (tonic's channel
+/// reconnects by itself; the watch is simply asked for again), then gives up naming the
+/// endpoint.
 pub async fn watch(a: CampaignArgs) -> anyhow::Result<()> {
     let mut client = a.connect.connect().await?;
-    let state = watch_campaign(&mut client, &a.id, !a.json).await?;
-    let c = get_campaign(&mut client, &a.id).await?;
+    let mut lost_since: Option<Instant> = None;
+    let mut backoff = Duration::from_millis(200);
+    let (state, c) = loop {
+        let watched = match watch_campaign(&mut client, &a.id, !a.json).await {
+            Ok(state) => get_campaign(&mut client, &a.id).await.map(|c| (state, c)),
+            Err(e) => Err(e),
+        };
+        match watched {
+            Ok(done) => break done,
+            Err(e) if coordinator_gone(&e) => {
+                let endpoint = a.connect.resolve()?.0;
+                let since = *lost_since.get_or_insert_with(|| {
+                    eprintln!(
+                        "lost the coordinator at {endpoint} ({e:#}); reconnecting for up to {} s",
+                        WATCH_RECONNECT_FOR.as_secs()
+                    );
+                    Instant::now()
+                });
+                if since.elapsed() > WATCH_RECONNECT_FOR {
+                    return Err(e.context(format!(
+                        "{}; `pushgen watch {}` again once it is back",
+                        a.connect.unreachable(&endpoint),
+                        a.id
+                    )));
+                }
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+            }
+            Err(e) => return Err(e),
+        }
+    };
+    if lost_since.is_some() {
+        eprintln!("reconnected to the coordinator");
+    }
     if a.json {
         println!("{}", campaign_json(&c));
     } else {

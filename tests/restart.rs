@@ -5,13 +5,17 @@
 //! workers register again and carry on, `pushgen watch` reconnects, and the campaign ends
 //! `succeeded` with every artifact byte-identical to an undisturbed run of the same spec.
 //! Once with the coordinator started again at once, once with it down for longer than a
-//! lease TTL (the held leases expire and their jobs are redone).
+//! lease TTL (the held leases expire and their jobs are redone), and once more at once on
+//! PostgreSQL (a new database on the server `PUSHGEN_TEST_POSTGRES_URL` names; skipped, and
+//! said so, when that is unset).
 
 use pushgen_artifacts::{ArtifactStore, Manifest, verify_manifest};
 use pushgen_e2e::{Proc, bin, json_of, pushgen, wait_for};
 use pushgen_proto::v1;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 /// The whole campaign, restart included, must end within this.
@@ -28,16 +32,15 @@ struct Coordinator {
 }
 
 impl Coordinator {
-    /// Starts `pushgen-coordinator serve` on `listen` (port 0: a free one) with its SQLite
-    /// file and artifacts under `data`, short leases (2 s TTL, heartbeats every 0.3 s) and a
+    /// Starts `pushgen-coordinator serve` on `listen` (port 0: a free one) with the job store
+    /// `db` and artifacts under `data`, short leases (2 s TTL, heartbeats every 0.3 s) and a
     /// 0.2 s retry backoff; returns once it listens. `run` numbers the log file.
-    fn start(data: &Path, listen: &str, run: u32) -> Self {
+    fn start(data: &Path, db: &str, listen: &str, run: u32) -> Self {
         let token_file = data.join("token");
         std::fs::write(&token_file, TOKEN).unwrap();
         let ready = data.join("ready.json");
         // A stale file from the previous run would be read as this one's.
         let _ = std::fs::remove_file(&ready);
-        let db = format!("sqlite://{}", data.join("jobs.db").display());
         let ttl = LEASE_TTL.as_secs().to_string();
         let proc = Proc::start_with_env(
             "coordinator",
@@ -45,7 +48,7 @@ impl Coordinator {
             &[
                 "serve",
                 "--db",
-                &db,
+                db,
                 "--artifacts",
                 data.join("artifacts").to_str().unwrap(),
                 "--listen",
@@ -187,13 +190,85 @@ fn lines_with(log: &Path, needle: &str) -> Vec<String> {
         .collect()
 }
 
+/// A new PostgreSQL database on the server `PUSHGEN_TEST_POSTGRES_URL` names, dropped when
+/// this is dropped (made and dropped with PostgreSQL's `createdb` and `dropdb`, from
+/// `PUSHGEN_PG_BIN`, as `scripts/postgres-test.sh` finds them).
+struct PostgresDatabase {
+    server: String,
+    name: String,
+    /// The database's URL.
+    url: String,
+}
+
+impl PostgresDatabase {
+    /// `None`, said on stderr, when `PUSHGEN_TEST_POSTGRES_URL` is unset (a panic when
+    /// `PUSHGEN_REQUIRE_POSTGRES=1`).
+    fn create(test: &str) -> Option<Self> {
+        let Ok(server) = std::env::var("PUSHGEN_TEST_POSTGRES_URL") else {
+            assert_ne!(
+                std::env::var("PUSHGEN_REQUIRE_POSTGRES").as_deref(),
+                Ok("1"),
+                "PUSHGEN_REQUIRE_POSTGRES=1 but PUSHGEN_TEST_POSTGRES_URL is unset: \
+                 source scripts/postgres-test.sh first"
+            );
+            // Straight to stderr: the test harness would hide an `eprintln!` of a passing test.
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED: {test}: PUSHGEN_TEST_POSTGRES_URL unset \
+                 (source scripts/postgres-test.sh to run it)"
+            );
+            return None;
+        };
+        let name = format!("pushgen_restart_{}", std::process::id());
+        Self::pg_tool("createdb", &server, &name);
+        // The server URL with its database (the path) replaced; query parameters dropped.
+        let base = server.split('?').next().unwrap_or_default();
+        let host_at = base.find("://").map_or(0, |i| i + 3);
+        let root = base[host_at..]
+            .find('/')
+            .map_or(base, |i| &base[..host_at + i]);
+        let url = format!("{root}/{name}");
+        Some(Self { server, name, url })
+    }
+
+    fn pg_tool(tool: &str, server: &str, name: &str) {
+        let bin = std::env::var("PUSHGEN_PG_BIN").map_or_else(
+            |_| PathBuf::from("/usr/lib/postgresql/15/bin"),
+            PathBuf::from,
+        );
+        let mut cmd = Command::new(bin.join(tool));
+        if tool == "dropdb" {
+            cmd.arg("--force");
+        }
+        let out = cmd
+            .arg(format!("--maintenance-db={server}"))
+            .arg(name)
+            .output()
+            .unwrap_or_else(|e| panic!("running {tool}: {e}"));
+        assert!(
+            out.status.success(),
+            "{tool} {name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+impl Drop for PostgresDatabase {
+    fn drop(&mut self) {
+        Self::pg_tool("dropdb", &self.server, &self.name);
+    }
+}
+
 /// Runs the smoke campaign through a coordinator SIGKILL; the coordinator is started again
-/// after `down_for` (zero: at once).
-fn campaign_survives_a_coordinator_restart(down_for: Duration) {
+/// on the same store after `down_for` (zero: at once). `db` is the job store's URL (`None`:
+/// a SQLite file in the test's directory).
+fn campaign_survives_a_coordinator_restart(db: Option<&str>, down_for: Duration) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path();
     let artifacts = data.join("artifacts");
-    let first = Coordinator::start(data, "127.0.0.1:0", 1);
+    let sqlite = format!("sqlite://{}", data.join("jobs.db").display());
+    let db = db.unwrap_or(&sqlite);
+    let first = Coordinator::start(data, db, "127.0.0.1:0", 1);
     let endpoint = first.endpoint();
     let workers = ["worker-a", "worker-b"];
     let _workers: Vec<Proc> = workers
@@ -239,7 +314,7 @@ fn campaign_survives_a_coordinator_restart(down_for: Duration) {
         std::thread::sleep(down_for);
     }
 
-    let restarted = Coordinator::start(data, &grpc_addr, 2);
+    let restarted = Coordinator::start(data, db, &grpc_addr, 2);
     let up_at = Instant::now();
     eprintln!(
         "coordinator down {:.1} s ({} of {} jobs done when killed)",
@@ -324,10 +399,19 @@ fn campaign_survives_a_coordinator_restart(down_for: Duration) {
 
 #[test]
 fn workers_carry_on_after_the_coordinator_is_killed_and_restarted() {
-    campaign_survives_a_coordinator_restart(Duration::ZERO);
+    campaign_survives_a_coordinator_restart(None, Duration::ZERO);
 }
 
 #[test]
 fn workers_carry_on_after_the_coordinator_is_down_longer_than_a_lease_ttl() {
-    campaign_survives_a_coordinator_restart(LEASE_TTL * 2);
+    campaign_survives_a_coordinator_restart(None, LEASE_TTL * 2);
+}
+
+#[test]
+fn workers_carry_on_after_a_coordinator_on_postgres_is_killed_and_restarted() {
+    let test = "workers_carry_on_after_a_coordinator_on_postgres_is_killed_and_restarted";
+    let Some(database) = PostgresDatabase::create(test) else {
+        return;
+    };
+    campaign_survives_a_coordinator_restart(Some(&database.url), Duration::ZERO);
 }

@@ -107,8 +107,8 @@ pub async fn run_agent<E: JobExecutor>(
 }
 
 /// Registers with `client` and runs jobs until `shutdown` turns true (or `max_jobs` jobs are
-/// done). A failed lease request is retried with backoff; a refused token ends it with an
-/// error.
+/// done). A failed lease request is retried with backoff; an unknown worker id (the
+/// coordinator restarted) registers again; a refused token ends it with an error.
 pub async fn run_agent_with<E: JobExecutor>(
     client: Arc<dyn CoordinatorClient>,
     config: AgentConfig,

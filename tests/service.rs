@@ -4,13 +4,16 @@
 //! with a trainer, and a trainer killed after its first checkpoint resuming from it.
 
 use pushgen_artifacts::{ArtifactKind, ArtifactStore, Manifest, ShardReader, verify_manifest};
-use pushgen_e2e::{Proc, bin, http_get, json_of, pushgen, wait_for};
+use pushgen_e2e::{Proc, Up, assert_all_end, bin, http_get, json_of, pushgen, wait_for};
 use pushgen_proto::{CampaignSpec, v1};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::time::Duration;
 
 const CAMPAIGN_TIMEOUT: Duration = Duration::from_secs(300);
+
+/// `pushgen up` flags for two one-thread workers and no trainer.
+const TWO_WORKERS: &[&str] = &["--workers", "2", "--trainers", "0", "--worker-threads", "1"];
 
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread()
@@ -76,30 +79,12 @@ fn submit_and_watch(conn: &[&str], spec_args: &[&str]) -> String {
 #[test]
 fn smoke_campaign_end_to_end_with_two_workers() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
+    let mut up = Up::start(dir.path(), TWO_WORKERS, 3);
+    let data = up.data.clone();
     let data_s = data.to_str().unwrap().to_string();
-    let log = dir.path().join("up.log");
-    let mut up = Proc::start(
-        "up",
-        &bin("pushgen"),
-        &[
-            "up",
-            "--data",
-            &data_s,
-            "--workers",
-            "2",
-            "--trainers",
-            "0",
-            "--worker-threads",
-            "1",
-        ],
-        &log,
-    );
-    let endpoint: serde_json::Value = wait_for("endpoint.json", Duration::from_secs(60), || {
-        std::fs::read_to_string(data.join("endpoint.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-    });
+    let endpoint: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("endpoint.json")).unwrap())
+            .unwrap();
     let d = ["--data", data_s.as_str()];
     let id = submit_and_watch(&d, &["--preset", "smoke", "--no-train"]);
 
@@ -177,13 +162,19 @@ fn smoke_campaign_end_to_end_with_two_workers() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("Unauthenticated"), "{err}");
 
-    // Clean shutdown on SIGTERM, children included.
-    up.signal(nix::sys::signal::Signal::SIGTERM);
-    let exit = up.wait_timeout(Duration::from_secs(60));
+    stop_with_sigterm(&mut up);
+}
+
+/// SIGTERM to `pushgen up`: it exits in success within 60 s, removes `endpoint.json`, and
+/// every child it had has ended.
+fn stop_with_sigterm(up: &mut Up) {
+    let children = up.children();
+    up.proc.signal(nix::sys::signal::Signal::SIGTERM);
+    let exit = up.proc.wait_timeout(Duration::from_secs(60));
     assert!(exit.is_some(), "pushgen up did not stop on SIGTERM");
-    assert!(!data.join("endpoint.json").exists());
-    let logs = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(exit.unwrap().success(), "{logs}");
+    assert!(!up.data.join("endpoint.json").exists());
+    assert!(exit.unwrap().success(), "{}", up.log_text());
+    assert_all_end(&children, Duration::from_secs(10));
 }
 
 /// Starts `pushgen-coordinator serve` on loopback with short leases (2 s TTL, heartbeats every
@@ -384,15 +375,9 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
 #[test]
 fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    let data_s = data.to_str().unwrap().to_string();
-    let _up = Proc::start(
-        "up",
-        &bin("pushgen"),
+    let up = Up::start(
+        dir.path(),
         &[
-            "up",
-            "--data",
-            &data_s,
             "--workers",
             "1",
             "--trainers",
@@ -402,11 +387,10 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
             "--trainer-threads",
             "1",
         ],
-        &dir.path().join("up.log"),
+        3,
     );
-    wait_for("endpoint.json", Duration::from_secs(60), || {
-        data.join("endpoint.json").exists().then_some(())
-    });
+    let data = up.data.clone();
+    let data_s = data.to_str().unwrap().to_string();
     let d = ["--data", data_s.as_str()];
     let id = submit_and_watch(&d, &["--preset", "smoke"]);
     let spec = CampaignSpec::smoke();
@@ -564,4 +548,102 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
         checkpoints(&verified_manifest(&artifacts, &reference)),
         killed
     );
+}
+
+/// Every artifact of a manifest: key (relative to the campaign) -> sha256.
+fn artifact_digests(m: &Manifest) -> BTreeMap<String, String> {
+    let prefix = format!("campaigns/{}/", m.campaign_id);
+    m.artifacts
+        .iter()
+        .map(|e| {
+            (
+                e.key.strip_prefix(&prefix).unwrap().to_string(),
+                e.sha256.clone(),
+            )
+        })
+        .collect()
+}
+
+/// `pushgen up` supervises: a worker SIGKILLed while both workers hold leases is logged and
+/// started again, the other processes keep running, the campaign succeeds with every
+/// artifact byte-identical to an undisturbed run, and SIGTERM still stops everything.
+#[test]
+fn a_sigkilled_worker_is_restarted_and_the_campaign_keeps_its_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = TWO_WORKERS.to_vec();
+    // Short leases, so the killed worker's job is retried within seconds.
+    args.extend(["--lease-ttl-s", "3", "--heartbeat-s", "0.5"]);
+    let mut up = Up::start(dir.path(), &args, 3);
+    let data_s = up.data.to_str().unwrap().to_string();
+    let d = ["--data", data_s.as_str()];
+    let (grpc, token) = up.connection();
+    let id = submit(&d, &["--preset", "smoke", "--no-train"]);
+
+    // Kill worker-0 while both workers hold a lease, so that it takes a job with it.
+    let both_busy = wait_for("both workers holding a lease", CAMPAIGN_TIMEOUT, || {
+        let jobs = list_jobs(&grpc, &token, &id);
+        let holders: BTreeSet<&str> = jobs
+            .iter()
+            .filter(|j| j.state == v1::JobState::Leased as i32)
+            .map(|j| j.worker_id.as_str())
+            .collect();
+        let over = jobs.iter().all(|j| {
+            [
+                v1::JobState::Succeeded,
+                v1::JobState::Failed,
+                v1::JobState::Cancelled,
+            ]
+            .iter()
+            .any(|s| j.state == *s as i32)
+        });
+        (holders.len() >= 2 || over).then_some(holders.len() >= 2)
+    });
+    assert!(
+        both_busy,
+        "the campaign ended before both workers held a lease"
+    );
+    let victim = up.child_named("worker-0").expect("worker-0 runs");
+    let others: Vec<i32> = up.children().into_iter().filter(|p| *p != victim).collect();
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(victim),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .unwrap();
+    let exit = up.wait_for_line("pushgen: worker-0 exited ", Duration::from_secs(60));
+    assert!(
+        exit.starts_with("(signal: 9 (SIGKILL)); restarting it in 1s"),
+        "{exit}"
+    );
+    let restarted: i32 = up
+        .wait_for_line("pushgen: worker-0 restarted (pid ", Duration::from_secs(60))
+        .trim_end_matches(')')
+        .parse()
+        .unwrap();
+    assert_eq!(
+        up.child_named("worker-0"),
+        Some(restarted),
+        "{}",
+        up.log_text()
+    );
+    assert_eq!(watch_json(&d, &id)["state"], "succeeded");
+    // The coordinator and the other worker were never restarted.
+    assert!(
+        others.iter().all(|p| up.children().contains(p)),
+        "{}",
+        up.log_text()
+    );
+    let jobs = list_jobs(&grpc, &token, &id);
+    assert!(
+        jobs.iter().any(|j| j.attempt >= 2),
+        "no job was leased again: {jobs:#?}"
+    );
+
+    // An undisturbed run of the same spec: the same artifacts, byte for byte.
+    let reference = submit_and_watch(&d, &["--preset", "smoke", "--no-train"]);
+    let artifacts = up.data.join("artifacts");
+    assert_eq!(
+        artifact_digests(&verified_manifest(&artifacts, &id)),
+        artifact_digests(&verified_manifest(&artifacts, &reference))
+    );
+    stop_with_sigterm(&mut up);
 }

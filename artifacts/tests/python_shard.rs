@@ -27,8 +27,9 @@ async fn run(cmd: &mut tokio::process::Command) -> std::process::Output {
         .expect("python could not be started")
 }
 
-/// Whether the Python has safetensors and numpy; panics under `PUSHGEN_REQUIRE_PYTHON=1`.
-async fn python_ready() -> bool {
+/// Whether the Python has safetensors and numpy; else `test` is skipped, or fails under
+/// `PUSHGEN_REQUIRE_PYTHON=1`.
+async fn python_ready(test: &str) -> bool {
     let py = python();
     let ok = py.exists()
         && run(tokio::process::Command::new(&py).args(["-c", "import numpy, safetensors.numpy"]))
@@ -40,10 +41,7 @@ async fn python_ready() -> bool {
             "{} lacks numpy/safetensors; run scripts/setup-python.sh",
             py.display()
         );
-        if std::env::var("PUSHGEN_REQUIRE_PYTHON").as_deref() == Ok("1") {
-            panic!("PUSHGEN_REQUIRE_PYTHON=1 but {msg}");
-        }
-        eprintln!("SKIPPED python_shard: {msg}");
+        common::skip_or_fail("PUSHGEN_REQUIRE_PYTHON", test, &msg);
     }
     ok
 }
@@ -57,7 +55,7 @@ fn le_i64(v: &[i64]) -> Vec<u8> {
 
 #[tokio::test]
 async fn python_reads_the_same_shard() {
-    if !python_ready().await {
+    if !python_ready("python_reads_the_same_shard").await {
         return;
     }
     let w = common::sample_shard("6.5x14", 40, 4, 9);

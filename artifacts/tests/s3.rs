@@ -14,13 +14,6 @@ use tokio::process::{Child, Command};
 
 const BUCKET: &str = "pushgen-test";
 
-fn skip_or_fail(msg: &str) {
-    if std::env::var("PUSHGEN_REQUIRE_S3").as_deref() == Ok("1") {
-        panic!("PUSHGEN_REQUIRE_S3=1 but {msg}");
-    }
-    eprintln!("SKIPPED s3: {msg}");
-}
-
 /// A moto server this test started; killed when dropped.
 struct Moto {
     _child: Child,
@@ -130,7 +123,13 @@ async fn s3_store_passes_the_artifact_path() {
                     _moto = Some(m);
                     e
                 }
-                Err(msg) => return skip_or_fail(&msg),
+                Err(msg) => {
+                    return common::skip_or_fail(
+                        "PUSHGEN_REQUIRE_S3",
+                        "s3_store_passes_the_artifact_path",
+                        &msg,
+                    );
+                }
             },
         };
         create_bucket(&endpoint).await.unwrap();

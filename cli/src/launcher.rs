@@ -1,8 +1,20 @@
 //! `pushgen up` and `pushgen run`: the local launcher. It starts the coordinator, N workers
 //! and M trainers as child processes on the embedded default (a SQLite file and a local
 //! artifact directory under `--data`), writes the endpoint and the token there for the other
-//! subcommands, and on Ctrl-C or SIGTERM stops the children (SIGTERM, then SIGKILL after a
-//! grace period). `run` is `up` + `submit` + `watch` + `report` in one.
+//! subcommands, supervises the children and on Ctrl-C or SIGTERM stops them (SIGTERM, then
+//! SIGKILL after a grace period). `run` is `up` + `submit` + `watch` + `report` in one.
+//!
+//! Supervision: a child that exits without being asked to is logged and started again after
+//! an exponential backoff ([`RestartHistory`]: 1 s, 2 s, 4 s, ... capped at 30 s). A child
+//! that exits [`CRASH_LOOP_EXITS`] times within [`CRASH_LOOP_WINDOW`] is in a crash loop: it
+//! is reported and given up on. The others keep running; `up` itself fails (stopping every
+//! other child, exit code non-zero) only when it gives up on the coordinator, since nothing
+//! works without it. A restarted coordinator listens on the addresses its first run got, so
+//! the workers' endpoint and `endpoint.json` stay valid.
+//!
+//! Children die with the launcher even when it is SIGKILLed: each is started through
+//! `pushgen __exec-child` (see [`exec_child`]), which sets `PR_SET_PDEATHSIG` on itself and
+//! then `exec`s the service binary (the setting survives `execve`).
 
 use crate::client::{
     self, ENDPOINT_FILE, EndpointFile, TOKEN_FILE, campaign_json, fetch_report, get_campaign,
@@ -11,10 +23,15 @@ use crate::client::{
 use anyhow::Context;
 use clap::Args;
 use pushgen_proto::v1;
+use std::collections::VecDeque;
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
 use tokio::process::{Child, Command};
+use tokio::time::Instant;
 
 /// `up` flags.
 #[derive(Args, Debug, Clone)]
@@ -54,12 +71,118 @@ pub struct UpArgs {
     pub heartbeat_s: f64,
 }
 
+/// `pushgen __exec-child` flags (internal: how the launcher starts each child).
+#[derive(Args, Debug)]
+pub struct ExecChildArgs {
+    /// The launcher's pid: if it is already gone when the death signal is armed, exit.
+    #[arg(long)]
+    pub parent_pid: i32,
+    /// The program and its arguments.
+    #[arg(last = true, required = true)]
+    pub command: Vec<String>,
+}
+
+/// Arms `PR_SET_PDEATHSIG` (SIGKILL) on this process, then replaces it with the child's
+/// program. This is the safe way to get the death signal into a child: setting it between
+/// `fork` and `exec` needs `CommandExt::pre_exec`, which is `unsafe` (the workspace forbids
+/// it), while here it is an ordinary call in a process of its own, and Linux keeps the setting
+/// across `execve`. A process group would not do: nobody is left to kill it when the launcher
+/// is SIGKILLed. SIGKILL rather than SIGTERM because a service without its launcher has no
+/// one to report to, and every service survives a SIGKILL by design (leases expire, jobs are
+/// retried).
+pub fn exec_child(a: ExecChildArgs) -> anyhow::Result<()> {
+    use std::os::unix::process::CommandExt;
+    nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGKILL)
+        .context("setting PR_SET_PDEATHSIG")?;
+    // The launcher may have died between the fork and the line above.
+    anyhow::ensure!(
+        nix::unistd::getppid().as_raw() == a.parent_pid,
+        "the launcher (pid {}) is gone",
+        a.parent_pid
+    );
+    let (program, args) = a.command.split_first().context("no program")?;
+    let err = std::process::Command::new(program).args(args).exec();
+    Err(err).with_context(|| format!("running {program}"))
+}
+
+/// Exits of one child within this window count towards a crash loop.
+pub const CRASH_LOOP_WINDOW: Duration = Duration::from_secs(300);
+/// This many exits of one child within [`CRASH_LOOP_WINDOW`] make a crash loop: the child is
+/// given up on (with the backoff below, about 90 s after its first exit).
+pub const CRASH_LOOP_EXITS: usize = 8;
+/// The backoff before the first restart; it doubles with each exit in the window.
+const FIRST_BACKOFF: Duration = Duration::from_secs(1);
+/// The longest backoff.
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
+
+/// What to do about a child that exited.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Restart {
+    /// Start it again after this delay.
+    After(Duration),
+    /// It is in a crash loop: leave it stopped.
+    GiveUp,
+}
+
+/// The recent exits of one child, which decide its next backoff and when to give up.
+#[derive(Debug, Default)]
+pub struct RestartHistory {
+    exits: VecDeque<Instant>,
+}
+
+impl RestartHistory {
+    /// Records an exit at `now` and says what to do.
+    pub fn on_exit(&mut self, now: Instant) -> Restart {
+        while self
+            .exits
+            .front()
+            .is_some_and(|t| now.duration_since(*t) >= CRASH_LOOP_WINDOW)
+        {
+            self.exits.pop_front();
+        }
+        self.exits.push_back(now);
+        if self.exits.len() >= CRASH_LOOP_EXITS {
+            return Restart::GiveUp;
+        }
+        let doublings = (self.exits.len() - 1) as u32;
+        Restart::After(
+            FIRST_BACKOFF
+                .saturating_mul(1 << doublings.min(16))
+                .min(MAX_BACKOFF),
+        )
+    }
+
+    /// Exits within the window, the last one included.
+    pub fn recent_exits(&self) -> usize {
+        self.exits.len()
+    }
+}
+
+/// A supervised child: how to start it, and its current process if it runs.
+struct Supervised {
+    name: String,
+    program: PathBuf,
+    args: Vec<String>,
+    child: Option<Child>,
+    history: RestartHistory,
+    /// When a child waiting to be restarted is due; `None` with no process: given up on.
+    restart_at: Option<Instant>,
+}
+
+impl Supervised {
+    fn log_path(&self, logs: &Path) -> PathBuf {
+        logs.join(format!("{}.log", self.name))
+    }
+}
+
 /// The running service: the children and where they serve.
 pub struct Service {
-    children: Vec<(String, Child)>,
+    /// The coordinator first.
+    children: Vec<Supervised>,
     /// Where clients connect.
     pub endpoint: EndpointFile,
     data: PathBuf,
+    logs: PathBuf,
 }
 
 /// Finds a sibling binary of this executable (cargo puts them side by side), else on PATH.
@@ -75,42 +198,60 @@ pub fn binary(name: &str) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// Reads or creates the token file (owner-only permissions).
+/// Whether `program` (a path, or a bare name looked up on PATH) is a file.
+fn found(program: &Path) -> bool {
+    if program.components().count() > 1 {
+        return program.is_file();
+    }
+    std::env::var_os("PATH")
+        .is_some_and(|paths| std::env::split_paths(&paths).any(|d| d.join(program).is_file()))
+}
+
+/// Reads or creates the token file. A new one is created owner-only (0600) before the token
+/// is written, so it is never readable by others, not even for a moment.
 fn ensure_token(data: &Path) -> anyhow::Result<PathBuf> {
     let path = data.join(TOKEN_FILE);
-    if !path.exists() {
-        let token = format!(
-            "{}{}",
-            uuid::Uuid::new_v4().simple(),
-            uuid::Uuid::new_v4().simple()
-        );
-        std::fs::write(&path, format!("{token}\n"))
-            .with_context(|| format!("writing {}", path.display()))?;
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt;
-            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
-        }
+    let token = format!(
+        "{}{}",
+        uuid::Uuid::new_v4().simple(),
+        uuid::Uuid::new_v4().simple()
+    );
+    match OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&path)
+    {
+        Ok(mut f) => f
+            .write_all(format!("{token}\n").as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?,
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
     }
     Ok(path)
 }
 
-fn spawn_logged(name: &str, program: &Path, args: &[String], logs: &Path) -> anyhow::Result<Child> {
-    let log = std::fs::File::create(logs.join(format!("{name}.log")))
-        .with_context(|| format!("creating the log of {name}"))?;
-    Command::new(program)
+/// Starts `program args` through `pushgen __exec-child`, output appended to `log`.
+fn spawn_logged(name: &str, program: &Path, args: &[String], log: &Path) -> anyhow::Result<Child> {
+    let log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("opening the log of {name}"))?;
+    let launcher = std::env::current_exe().context("finding the pushgen executable")?;
+    Command::new(launcher)
+        .arg("__exec-child")
+        .arg("--parent-pid")
+        .arg(std::process::id().to_string())
+        .arg("--")
+        .arg(program)
         .args(args)
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)
         .kill_on_drop(true)
         .spawn()
-        .with_context(|| {
-            format!(
-                "starting {name} ({}); build it with `cargo build --release` so it sits next to `pushgen`",
-                program.display()
-            )
-        })
+        .with_context(|| format!("starting {name} ({})", program.display()))
 }
 
 impl Service {
@@ -121,7 +262,7 @@ impl Service {
         let data = a.data.canonicalize()?;
         let logs = data.join("logs");
         std::fs::create_dir_all(&logs)?;
-        let token_file = ensure_token(&data)?;
+        let token_file = ensure_token(&data)?.display().to_string();
         let db =
             a.db.clone()
                 .unwrap_or_else(|| format!("sqlite://{}", data.join("jobs.db").display()));
@@ -140,76 +281,73 @@ impl Service {
                 pid: std::process::id(),
             },
             data: data.clone(),
+            logs,
         };
-        let coordinator = spawn_logged(
+        let coordinator_args = |listen: &str, metrics_listen: &str| -> Vec<String> {
+            [
+                "serve",
+                "--db",
+                &db,
+                "--artifacts",
+                &artifacts,
+                "--listen",
+                listen,
+                "--metrics-listen",
+                metrics_listen,
+                "--token-file",
+                &token_file,
+                "--ready-file",
+                &ready.display().to_string(),
+                "--lease-ttl-s",
+                &a.lease_ttl_s.to_string(),
+                "--heartbeat-s",
+                &a.heartbeat_s.to_string(),
+            ]
+            .map(String::from)
+            .to_vec()
+        };
+        service.add(
             "coordinator",
-            &binary("pushgen-coordinator"),
-            &[
-                "serve".into(),
-                "--db".into(),
-                db,
-                "--artifacts".into(),
-                artifacts,
-                "--listen".into(),
-                a.listen.clone(),
-                "--metrics-listen".into(),
-                a.metrics_listen.clone(),
-                "--token-file".into(),
-                token_file.display().to_string(),
-                "--ready-file".into(),
-                ready.display().to_string(),
-                "--lease-ttl-s".into(),
-                a.lease_ttl_s.to_string(),
-                "--heartbeat-s".into(),
-                a.heartbeat_s.to_string(),
-            ],
-            &logs,
+            "pushgen-coordinator",
+            coordinator_args(&a.listen, &a.metrics_listen),
         )?;
-        service.children.push(("coordinator".into(), coordinator));
-        let addrs = service.wait_ready(&ready, &logs).await?;
-        service.endpoint.grpc = format!("http://{}", addrs.0);
-        service.endpoint.metrics = format!("http://{}", addrs.1);
-        let token_arg = token_file.display().to_string();
+        let (grpc, metrics) = service.wait_ready(&ready).await?;
+        // A restarted coordinator must serve where the workers and clients already connect.
+        service.children[0].args = coordinator_args(&grpc, &metrics);
+        service.endpoint.grpc = format!("http://{grpc}");
+        service.endpoint.metrics = format!("http://{metrics}");
+        let connection = |name: &str| -> Vec<String> {
+            [
+                "--endpoint",
+                &service.endpoint.grpc,
+                "--token-file",
+                &token_file,
+                "--name",
+                name,
+            ]
+            .map(String::from)
+            .to_vec()
+        };
+        let mut planned = Vec::new();
         for i in 0..a.workers {
-            let mut args = vec![
-                "--endpoint".to_string(),
-                service.endpoint.grpc.clone(),
-                "--token-file".into(),
-                token_arg.clone(),
-                "--name".into(),
-                format!("worker-{i}"),
-            ];
+            let name = format!("worker-{i}");
+            let mut args = connection(&name);
             if let Some(t) = a.worker_threads {
                 args.extend(["--threads".into(), t.to_string()]);
             }
-            let child = spawn_logged(
-                &format!("worker-{i}"),
-                &binary("pushgen-worker"),
-                &args,
-                &logs,
-            )?;
-            service.children.push((format!("worker-{i}"), child));
+            planned.push((name, "pushgen-worker", args));
         }
         for i in 0..a.trainers {
-            let mut args = vec![
-                "serve".to_string(),
-                "--endpoint".into(),
-                service.endpoint.grpc.clone(),
-                "--token-file".into(),
-                token_arg.clone(),
-                "--name".into(),
-                format!("trainer-{i}"),
-            ];
+            let name = format!("trainer-{i}");
+            let mut args = vec!["serve".to_string()];
+            args.extend(connection(&name));
             if let Some(t) = a.trainer_threads {
                 args.extend(["--threads".into(), t.to_string()]);
             }
-            let child = spawn_logged(
-                &format!("trainer-{i}"),
-                &binary("pushgen-trainer"),
-                &args,
-                &logs,
-            )?;
-            service.children.push((format!("trainer-{i}"), child));
+            planned.push((name, "pushgen-trainer", args));
+        }
+        for (name, program, args) in planned {
+            service.add(&name, program, args)?;
         }
         let endpoint_path = data.join(ENDPOINT_FILE);
         std::fs::write(
@@ -220,9 +358,34 @@ impl Service {
         Ok(service)
     }
 
-    /// Waits for the coordinator's ready file; fails early if the coordinator exits.
-    async fn wait_ready(&mut self, ready: &Path, logs: &Path) -> anyhow::Result<(String, String)> {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    /// Starts a new child `name` running the sibling binary `program` with `args`; its log
+    /// (`logs/{name}.log`) starts empty.
+    fn add(&mut self, name: &str, program: &str, args: Vec<String>) -> anyhow::Result<()> {
+        let program = binary(program);
+        anyhow::ensure!(
+            found(&program),
+            "{} is not next to `pushgen` nor on PATH; build it with `cargo build --release`",
+            program.display()
+        );
+        let log = self.logs.join(format!("{name}.log"));
+        std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let child = spawn_logged(name, &program, &args, &log)?;
+        self.children.push(Supervised {
+            name: name.to_string(),
+            program,
+            args,
+            child: Some(child),
+            history: RestartHistory::default(),
+            restart_at: None,
+        });
+        Ok(())
+    }
+
+    /// Waits for the coordinator's ready file (its gRPC and metrics addresses); fails early
+    /// if the coordinator exits.
+    async fn wait_ready(&mut self, ready: &Path) -> anyhow::Result<(String, String)> {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let log = self.children[0].log_path(&self.logs);
         loop {
             if let Ok(text) = std::fs::read_to_string(ready)
                 && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
@@ -230,34 +393,89 @@ impl Service {
             {
                 return Ok((g.to_string(), m.to_string()));
             }
-            if let Some(status) = self.children[0].1.try_wait()? {
-                let log = std::fs::read_to_string(logs.join("coordinator.log")).unwrap_or_default();
+            let coordinator = self.children[0].child.as_mut().context("no coordinator")?;
+            if let Some(status) = coordinator.try_wait()? {
+                let text = std::fs::read_to_string(&log).unwrap_or_default();
+                let lines: Vec<&str> = text.lines().collect();
                 anyhow::bail!(
                     "the coordinator exited ({status}) before listening:\n{}",
-                    log.lines()
-                        .rev()
-                        .take(20)
-                        .collect::<Vec<_>>()
-                        .into_iter()
-                        .rev()
-                        .collect::<Vec<_>>()
-                        .join("\n")
+                    lines[lines.len().saturating_sub(20)..].join("\n")
                 );
             }
             anyhow::ensure!(
-                tokio::time::Instant::now() < deadline,
+                Instant::now() < deadline,
                 "the coordinator did not start listening within 60 s; see {}",
-                logs.join("coordinator.log").display()
+                log.display()
             );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
 
-    /// The first child that exited, if any.
-    pub fn exited(&mut self) -> Option<(String, std::process::ExitStatus)> {
-        self.children
-            .iter_mut()
-            .find_map(|(name, c)| c.try_wait().ok().flatten().map(|s| (name.clone(), s)))
+    /// Watches the children until the coordinator is given up on (the error says why);
+    /// restarts the others as [`RestartHistory`] says. Cancel-safe: only its sleep awaits.
+    pub async fn supervise(&mut self) -> anyhow::Error {
+        loop {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            if let Err(e) = self.check_children(Instant::now()) {
+                return e;
+            }
+        }
+    }
+
+    /// One round of supervision at `now`: records exits, starts children whose backoff has
+    /// passed. An error when the coordinator is given up on.
+    fn check_children(&mut self, now: Instant) -> anyhow::Result<()> {
+        for (index, s) in self.children.iter_mut().enumerate() {
+            let log = s.log_path(&self.logs);
+            let failure = if let Some(child) = s.child.as_mut() {
+                let Ok(Some(status)) = child.try_wait() else {
+                    continue;
+                };
+                s.child = None;
+                format!("exited ({status})")
+            } else if s.restart_at.is_some_and(|t| t <= now) {
+                s.restart_at = None;
+                match spawn_logged(&s.name, &s.program, &s.args, &log) {
+                    Ok(child) => {
+                        note(&format!(
+                            "{} restarted (pid {})",
+                            s.name,
+                            child.id().unwrap_or(0)
+                        ));
+                        s.child = Some(child);
+                        continue;
+                    }
+                    // Counted like an exit: a child that cannot start is a crash loop too.
+                    Err(e) => format!("could not be restarted ({e:#})"),
+                }
+            } else {
+                continue;
+            };
+            match s.history.on_exit(now) {
+                Restart::After(delay) => {
+                    note(&format!(
+                        "{} {failure}; restarting it in {delay:?} (exit {} of {CRASH_LOOP_EXITS} allowed within {CRASH_LOOP_WINDOW:?}); see {}",
+                        s.name,
+                        s.history.recent_exits(),
+                        log.display()
+                    ));
+                    s.restart_at = Some(now + delay);
+                }
+                // Left with neither a process nor a restart time: never started again.
+                Restart::GiveUp => {
+                    let msg = format!(
+                        "{} {failure}: exit {CRASH_LOOP_EXITS} within {CRASH_LOOP_WINDOW:?}, a crash loop; giving up on it; see {}",
+                        s.name,
+                        log.display()
+                    );
+                    note(&msg);
+                    if index == 0 {
+                        anyhow::bail!("{msg}");
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Stops every child: SIGTERM, then SIGKILL after `grace`. Workers and trainers first, so
@@ -269,8 +487,8 @@ impl Service {
         let _ = std::fs::remove_file(self.data.join(ENDPOINT_FILE));
     }
 
-    async fn stop_all(children: &mut [(String, Child)], grace: Duration) {
-        for (_, c) in children.iter() {
+    async fn stop_all(children: &mut [Supervised], grace: Duration) {
+        for c in children.iter().filter_map(|s| s.child.as_ref()) {
             if let Some(pid) = c.id() {
                 let _ = nix::sys::signal::kill(
                     nix::unistd::Pid::from_raw(pid as i32),
@@ -278,19 +496,20 @@ impl Service {
                 );
             }
         }
-        for (name, c) in children.iter_mut() {
-            match tokio::time::timeout(grace, c.wait()).await {
-                Ok(_) => {}
-                Err(_) => {
-                    tracing_note(&format!("{name} did not stop within {grace:?}; killing it"));
-                    let _ = c.kill().await;
-                }
+        for s in children.iter_mut() {
+            let Some(c) = s.child.as_mut() else { continue };
+            if tokio::time::timeout(grace, c.wait()).await.is_err() {
+                note(&format!(
+                    "{} did not stop within {grace:?}; killing it",
+                    s.name
+                ));
+                let _ = c.kill().await;
             }
         }
     }
 }
 
-fn tracing_note(msg: &str) {
+fn note(msg: &str) {
     eprintln!("pushgen: {msg}");
 }
 
@@ -302,6 +521,18 @@ pub async fn shutdown_signal() {
         _ = tokio::signal::ctrl_c() => {}
         _ = term.recv() => {}
     }
+}
+
+/// Runs `up` or `run` on a current-thread runtime: every child is then spawned from the main
+/// thread, which lives as long as the launcher. That matters because `PR_SET_PDEATHSIG` fires
+/// when the *thread* that forked the child ends, and a multi-thread runtime may retire threads.
+pub fn on_launcher_runtime(
+    f: impl std::future::Future<Output = anyhow::Result<()>>,
+) -> anyhow::Result<()> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?
+        .block_on(f)
 }
 
 /// `pushgen up`.
@@ -317,21 +548,11 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
         "submit with: pushgen submit --data {} --preset smoke",
         a.data.display()
     );
-    let mut tick = tokio::time::interval(Duration::from_millis(500));
-    let result = loop {
-        tokio::select! {
-            _ = shutdown_signal() => break Ok(()),
-            _ = tick.tick() => {
-                if let Some((name, status)) = service.exited() {
-                    break Err(anyhow::anyhow!(
-                        "{name} exited ({status}); see {}",
-                        a.data.join("logs").join(format!("{name}.log")).display()
-                    ));
-                }
-            }
-        }
+    let result = tokio::select! {
+        _ = shutdown_signal() => Ok(()),
+        e = service.supervise() => Err(e),
     };
-    eprintln!("pushgen: stopping");
+    note("stopping");
     service.stop(Duration::from_secs(40)).await;
     result
 }
@@ -355,25 +576,30 @@ pub async fn run(a: RunArgs) -> anyhow::Result<()> {
     if spec.train.is_none() {
         up.trainers = 0;
     }
-    let service = Service::start(&up).await?;
-    let outcome = run_campaign(&service, &up, &spec, a.json).await;
+    let mut service = Service::start(&up).await?;
+    let (endpoint, data) = (service.endpoint.clone(), service.data.clone());
+    let outcome = tokio::select! {
+        outcome = run_campaign(&endpoint, &data, &up, &spec, a.json) => outcome,
+        e = service.supervise() => Err(e),
+    };
     service.stop(Duration::from_secs(40)).await;
     outcome
 }
 
 async fn run_campaign(
-    service: &Service,
+    endpoint: &EndpointFile,
+    data: &Path,
     up: &UpArgs,
     spec: &pushgen_proto::CampaignSpec,
     json: bool,
 ) -> anyhow::Result<()> {
-    let token = client::read_token(&service.data)?;
-    let mut c = pushgen_proto::connect_campaigns(&service.endpoint.grpc, &token, None).await?;
+    let token = client::read_token(data)?;
+    let mut c = pushgen_proto::connect_campaigns(&endpoint.grpc, &token, None).await?;
     let id = submit_spec(&mut c, spec).await?;
     if !json {
         println!(
             "campaign {id} ({}) on {} workers, {} trainers; metrics {}/metrics",
-            spec.name, up.workers, up.trainers, service.endpoint.metrics
+            spec.name, up.workers, up.trainers, endpoint.metrics
         );
     }
     let state = tokio::select! {
@@ -409,5 +635,58 @@ async fn run_campaign(
             client::state_name(camp.state),
             camp.error
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn the_token_file_is_owner_only_and_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = ensure_token(dir.path()).unwrap();
+        let meta = std::fs::metadata(&path).unwrap();
+        assert_eq!(meta.permissions().mode() & 0o777, 0o600);
+        let token = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(token.trim().len(), 64, "{token:?}");
+        ensure_token(dir.path()).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), token);
+    }
+
+    #[test]
+    fn restarts_back_off_and_a_crash_loop_is_given_up() {
+        let mut h = RestartHistory::default();
+        let t0 = Instant::now();
+        let delays: Vec<Restart> = (0..CRASH_LOOP_EXITS as u64)
+            .map(|i| h.on_exit(t0 + Duration::from_secs(i)))
+            .collect();
+        let secs = |s| Restart::After(Duration::from_secs(s));
+        let expected = [1, 2, 4, 8, 16, 30, 30].map(secs);
+        assert_eq!(delays[..CRASH_LOOP_EXITS - 1], expected);
+        assert_eq!(delays[CRASH_LOOP_EXITS - 1], Restart::GiveUp);
+    }
+
+    #[test]
+    fn exits_outside_the_window_are_forgotten() {
+        let mut h = RestartHistory::default();
+        let t0 = Instant::now();
+        for i in 0..CRASH_LOOP_EXITS as u32 - 1 {
+            h.on_exit(t0 + i * Duration::from_secs(1));
+        }
+        // Long after: the backoff starts again from the first step.
+        let later = t0 + CRASH_LOOP_WINDOW + Duration::from_secs(10);
+        assert_eq!(h.on_exit(later), Restart::After(FIRST_BACKOFF));
+        assert_eq!(h.recent_exits(), 1);
+        assert_eq!(
+            h.on_exit(later + Duration::from_secs(1)),
+            Restart::After(FIRST_BACKOFF * 2)
+        );
+        // A child that dies once per window, however often in all, is never given up on.
+        for k in 1..20u32 {
+            let t = later + k * CRASH_LOOP_WINDOW + Duration::from_secs(2);
+            assert_eq!(h.on_exit(t), Restart::After(FIRST_BACKOFF));
+        }
     }
 }

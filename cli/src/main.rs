@@ -51,13 +51,17 @@ enum Command {
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Internal: how `up` starts a child, so that it dies with the launcher.
+    #[command(name = "__exec-child", hide = true)]
+    ExecChild(launcher::ExecChildArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Up(a) => service(launcher::up(a)),
-        Command::Run(a) => service(launcher::run(a)),
+        Command::Up(a) => launcher::on_launcher_runtime(launcher::up(a)),
+        Command::Run(a) => launcher::on_launcher_runtime(launcher::run(a)),
+        Command::ExecChild(a) => launcher::exec_child(a),
         Command::Submit(a) => service(client::submit(a)),
         Command::Watch(a) => service(client::watch(a)),
         Command::Status(a) => service(client::status(a)),

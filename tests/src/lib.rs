@@ -1,6 +1,7 @@
 //! Helpers of the whole-system tests: finding the workspace's binaries, starting processes
-//! that are killed when the test ends, waiting on files and campaigns with deadlines, and a
-//! minimal HTTP GET for the metrics endpoint.
+//! that are killed when the test ends (with every process they started), finding a process's
+//! children, waiting on files and campaigns with deadlines, and a minimal HTTP GET for the
+//! metrics endpoint.
 //!
 //! The binaries are the ones `cargo test --workspace` builds (every crate with a binary has
 //! integration tests, so cargo builds its binary before any test runs) next to the test
@@ -12,13 +13,20 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-/// A workspace binary (`pushgen`, `pushgen-coordinator`, `pushgen-worker`).
+/// A workspace binary (`pushgen`, `pushgen-coordinator`, `pushgen-worker`), from
+/// `PUSHGEN_E2E_BIN_DIR` when set (e.g. a release build, or a copy that a concurrent build in
+/// the same target directory cannot replace mid-test), else next to the test executable.
 pub fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/<profile>/deps");
+    let dir = match std::env::var_os("PUSHGEN_E2E_BIN_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        None => {
+            let exe = std::env::current_exe().expect("test executable path");
+            exe.parent()
+                .and_then(Path::parent)
+                .expect("target/<profile>/deps")
+                .to_path_buf()
+        }
+    };
     let p = dir.join(name);
     assert!(
         p.is_file(),
@@ -28,7 +36,9 @@ pub fn bin(name: &str) -> PathBuf {
     p
 }
 
-/// A child process killed (SIGKILL) when dropped.
+/// A child process in a process group of its own; the whole group (the child and whatever it
+/// started, unless that moved to another group) is killed with SIGKILL when this is dropped,
+/// whether the test passed, failed or panicked.
 pub struct Proc {
     /// The child.
     pub child: Child,
@@ -50,8 +60,10 @@ impl Proc {
         env: &[(&str, &str)],
         log: &Path,
     ) -> Self {
+        use std::os::unix::process::CommandExt;
         let f = std::fs::File::create(log).expect("log file");
         let child = Command::new(program)
+            .process_group(0)
             .args(args)
             .envs(env.iter().copied())
             .stdin(Stdio::null())
@@ -65,10 +77,14 @@ impl Proc {
         }
     }
 
-    /// Sends a signal.
+    /// The child's pid (also its process group's id).
+    pub fn pid(&self) -> i32 {
+        self.child.id() as i32
+    }
+
+    /// Sends a signal to the child alone (not its group).
     pub fn signal(&self, signal: nix::sys::signal::Signal) {
-        nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.child.id() as i32), signal)
-            .expect("signal");
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.pid()), signal).expect("signal");
     }
 
     /// Waits for exit at most `timeout`; `None` if it is still running.
@@ -88,8 +104,73 @@ impl Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
+        // The group outlives its leader: kill it even when the child itself has exited.
+        let _ = nix::sys::signal::killpg(
+            nix::unistd::Pid::from_raw(self.pid()),
+            nix::sys::signal::Signal::SIGKILL,
+        );
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// The pids of `pid`'s children (from `/proc/PID/task/*/children`); empty once it is gone.
+pub fn children_of(pid: i32) -> Vec<i32> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    let mut out: Vec<i32> = tasks
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("children")).ok())
+        .flat_map(|text| {
+            text.split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect::<Vec<i32>>()
+        })
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// Whether `pid` is a live process (a zombie, dead but not yet reaped, is not).
+pub fn is_alive(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        // `pid (comm) STATE ...`: the state follows the last ')', since comm may hold one.
+        stat.rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|state| state != "Z" && state != "X")
+    })
+}
+
+/// `pid`'s command line, arguments joined by spaces (empty once it is gone).
+pub fn cmdline(pid: i32) -> String {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .map(|b| {
+            b.split(|c| *c == 0)
+                .map(String::from_utf8_lossy)
+                .collect::<Vec<_>>()
+                .join(" ")
+                .trim()
+                .to_string()
+        })
+        .unwrap_or_default()
+}
+
+/// Waits at most `timeout` until none of `pids` is alive; panics naming those still alive.
+pub fn assert_all_end(pids: &[i32], timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let alive: Vec<i32> = pids.iter().copied().filter(|p| is_alive(*p)).collect();
+        if alive.is_empty() {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "still running {timeout:?} later: {:?}",
+            alive.iter().map(|p| (p, cmdline(*p))).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(20));
     }
 }
 
@@ -142,4 +223,99 @@ pub fn json_of(out: &Output) -> serde_json::Value {
     );
     serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// `pushgen up` under a [`Proc`], with its data directory and its log.
+pub struct Up {
+    /// The launcher.
+    pub proc: Proc,
+    /// Its `--data` directory.
+    pub data: PathBuf,
+    /// Its stdout and stderr.
+    pub log: PathBuf,
+}
+
+impl Up {
+    /// Starts `pushgen up --data DIR/data ARGS...` and waits (60 s at most) until
+    /// `endpoint.json` exists and `children` children run their service binaries.
+    pub fn start(dir: &Path, args: &[&str], children: usize) -> Self {
+        let data = dir.join("data");
+        let log = dir.join("up.log");
+        let mut all = vec!["up", "--data", data.to_str().unwrap()];
+        all.extend_from_slice(args);
+        let up = Up {
+            proc: Proc::start("up", &bin("pushgen"), &all, &log),
+            data,
+            log,
+        };
+        wait_for("endpoint.json", Duration::from_secs(60), || {
+            up.data.join("endpoint.json").exists().then_some(())
+        });
+        wait_for(
+            &format!("{children} children of pushgen up"),
+            Duration::from_secs(60),
+            || {
+                let pids = up.children();
+                // A child starts as `pushgen __exec-child` and then execs its binary.
+                let started = pids.iter().all(|p| !cmdline(*p).contains("__exec-child"));
+                (pids.len() == children && started).then_some(())
+            },
+        );
+        up
+    }
+
+    /// The pids of the launcher's children.
+    pub fn children(&self) -> Vec<i32> {
+        children_of(self.proc.pid())
+    }
+
+    /// The child started with `--name name` (or the coordinator for `"coordinator"`).
+    pub fn child_named(&self, name: &str) -> Option<i32> {
+        self.children().into_iter().find(|p| {
+            let cmd = cmdline(*p);
+            if name == "coordinator" {
+                cmd.contains("pushgen-coordinator")
+            } else {
+                cmd.split_whitespace()
+                    .collect::<Vec<_>>()
+                    .windows(2)
+                    .any(|w| w == ["--name", name])
+            }
+        })
+    }
+
+    /// What the launcher printed so far.
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits at most `timeout` for a line of the launcher's output that starts with `prefix`;
+    /// the rest of that line. Panics with the whole output on timeout.
+    pub fn wait_for_line(&self, prefix: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let text = self.log_text();
+            if let Some(rest) = text.lines().find_map(|l| l.strip_prefix(prefix)) {
+                return rest.to_string();
+            }
+            assert!(
+                Instant::now() < deadline,
+                "no line {prefix:?} from pushgen up within {timeout:?}:\n{text}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// The coordinator's gRPC URL and the token, from `endpoint.json` and `token`.
+    pub fn connection(&self) -> (String, String) {
+        let endpoint: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(self.data.join("endpoint.json")).unwrap(),
+        )
+        .unwrap();
+        let token = std::fs::read_to_string(self.data.join("token")).unwrap();
+        (
+            endpoint["grpc"].as_str().unwrap().to_string(),
+            token.trim().to_string(),
+        )
+    }
 }

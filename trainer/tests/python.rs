@@ -1,6 +1,7 @@
 //! The Python module `trainer/python/pushgen_model.py` rebuilds the network from a checkpoint's
 //! metadata and gives the Rust model's outputs on the same input (needs `.venv`, from
-//! `scripts/setup-torch.sh`).
+//! `scripts/setup-torch.sh`; skipped with a `SKIPPED:` line without it, a failure under
+//! `PUSHGEN_REQUIRE_PYTHON=1`).
 
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::synthetic_records;
@@ -12,14 +13,26 @@ use std::path::PathBuf;
 use std::process::Command;
 use tch::Device;
 
-fn python() -> PathBuf {
+/// The workspace's Python if it has torch; else `None` after a `SKIPPED: test: ...` line, or a
+/// panic under `PUSHGEN_REQUIRE_PYTHON=1`.
+fn python(test: &str) -> Option<PathBuf> {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
-    assert!(
-        p.exists(),
-        "{} is missing: run scripts/setup-torch.sh",
-        p.display()
-    );
-    p
+    let ready = Command::new(&p)
+        .args(["-c", "import torch, safetensors"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if ready {
+        return Some(p);
+    }
+    let reason = format!("{} lacks torch; run scripts/setup-torch.sh", p.display());
+    if std::env::var("PUSHGEN_REQUIRE_PYTHON").as_deref() == Ok("1") {
+        panic!("PUSHGEN_REQUIRE_PYTHON=1 but {test} cannot run: {reason}");
+    }
+    // Straight to the process's stderr: the test harness captures `eprintln!` and shows it
+    // only for failed tests, and a skip must be visible in a passing run.
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {reason}");
+    None
 }
 
 fn meta() -> CheckpointMeta {
@@ -44,6 +57,9 @@ fn meta() -> CheckpointMeta {
 
 #[test]
 fn python_rebuild_matches_the_rust_model() {
+    let Some(python) = python("python_rebuild_matches_the_rust_model") else {
+        return;
+    };
     let arch = ArchConfig::default().build().unwrap();
     let norm = Normalisation {
         input_mean: [0.001, 0.004],
@@ -68,7 +84,7 @@ fn python_rebuild_matches_the_rust_model() {
     .unwrap();
     let out = dir.path().join("pushes.safetensors");
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/pushgen_model.py");
-    let status = Command::new(python())
+    let status = Command::new(python)
         .arg(&script)
         .arg(&json)
         .arg(&images)

@@ -1,5 +1,6 @@
-//! Helpers shared by the integration tests: sample shards and the store path every backend
-//! must pass (put, get_verified, list, manifest, verify, corruption detection).
+//! Helpers shared by the integration tests: sample shards, the store path every backend
+//! must pass (put, get_verified, list, manifest, verify, corruption detection), and how a test
+//! that needs a server or Python says it is skipped.
 
 #![allow(dead_code)]
 
@@ -10,6 +11,19 @@ use pushgen_artifacts::{
     ShardWriter, verify_manifest,
 };
 use pushgen_sim::CuboidSize;
+
+/// Reports that `test` cannot run for `reason`: a `SKIPPED: test: reason` line on stderr
+/// (visible in `cargo test` output), or a panic when the environment variable `require`
+/// (`PUSHGEN_REQUIRE_S3`, `PUSHGEN_REQUIRE_PYTHON`; scripts/test.sh sets them) is `1`.
+pub fn skip_or_fail(require: &str, test: &str, reason: &str) {
+    if std::env::var(require).as_deref() == Ok("1") {
+        panic!("{require}=1 but {test} cannot run: {reason}");
+    }
+    // Straight to the process's stderr: the test harness captures `eprintln!` and shows it
+    // only for failed tests, and a skip must be visible in a passing run.
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {reason}");
+}
 
 /// A shard of `seqs` sequences of 3 steps each, values a function of (seed, record, index).
 pub fn sample_shard(size: &str, begin: u64, seqs: u64, seed: u32) -> ShardWriter {

@@ -5,7 +5,8 @@
 //! SIGKILL after a grace period). `run` is `up` + `submit` + `watch` + `report` in one.
 //!
 //! Supervision: a child that exits without being asked to is logged and started again after
-//! an exponential backoff ([`RestartHistory`]: 1 s, 2 s, 4 s, ... capped at 30 s). A child
+//! an exponential backoff ([`RestartHistory`]: 1 s, 2 s, 4 s, ... capped at 30 s by default,
+//! `--restart-backoff-s` scales it). A child
 //! that exits [`CRASH_LOOP_EXITS`] times within [`CRASH_LOOP_WINDOW`] is in a crash loop: it
 //! is reported and given up on. The others keep running; `up` itself fails (stopping every
 //! other child, exit code non-zero) only when it gives up on the coordinator, since nothing
@@ -69,6 +70,10 @@ pub struct UpArgs {
     /// Heartbeat interval handed to the coordinator, seconds.
     #[arg(long, env = "PUSHGEN_HEARTBEAT_S", default_value_t = 5.0)]
     pub heartbeat_s: f64,
+    /// Backoff before restarting a child that exited, seconds; it doubles with each exit of
+    /// that child within 300 s, up to 30 times this, and the 8th exit is a crash loop.
+    #[arg(long, env = "PUSHGEN_RESTART_BACKOFF_S", default_value_t = 1.0)]
+    pub restart_backoff_s: f64,
 }
 
 /// `pushgen __exec-child` flags (internal: how the launcher starts each child).
@@ -108,12 +113,10 @@ pub fn exec_child(a: ExecChildArgs) -> anyhow::Result<()> {
 /// Exits of one child within this window count towards a crash loop.
 pub const CRASH_LOOP_WINDOW: Duration = Duration::from_secs(300);
 /// This many exits of one child within [`CRASH_LOOP_WINDOW`] make a crash loop: the child is
-/// given up on (with the backoff below, about 90 s after its first exit).
+/// given up on (with the default backoff, about 90 s after its first exit).
 pub const CRASH_LOOP_EXITS: usize = 8;
-/// The backoff before the first restart; it doubles with each exit in the window.
-const FIRST_BACKOFF: Duration = Duration::from_secs(1);
-/// The longest backoff.
-const MAX_BACKOFF: Duration = Duration::from_secs(30);
+/// The longest backoff, in units of the first one (`--restart-backoff-s`).
+const MAX_BACKOFF_FACTOR: u32 = 30;
 
 /// What to do about a child that exited.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -125,12 +128,23 @@ pub enum Restart {
 }
 
 /// The recent exits of one child, which decide its next backoff and when to give up.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct RestartHistory {
+    /// The backoff before the first restart; it doubles with each exit in the window, up to
+    /// [`MAX_BACKOFF_FACTOR`] times this.
+    first_backoff: Duration,
     exits: VecDeque<Instant>,
 }
 
 impl RestartHistory {
+    /// No exits yet; restarts back off from `first_backoff`.
+    pub fn new(first_backoff: Duration) -> Self {
+        Self {
+            first_backoff,
+            exits: VecDeque::new(),
+        }
+    }
+
     /// Records an exit at `now` and says what to do.
     pub fn on_exit(&mut self, now: Instant) -> Restart {
         while self
@@ -146,9 +160,9 @@ impl RestartHistory {
         }
         let doublings = (self.exits.len() - 1) as u32;
         Restart::After(
-            FIRST_BACKOFF
+            self.first_backoff
                 .saturating_mul(1 << doublings.min(16))
-                .min(MAX_BACKOFF),
+                .min(self.first_backoff * MAX_BACKOFF_FACTOR),
         )
     }
 
@@ -183,6 +197,8 @@ pub struct Service {
     pub endpoint: EndpointFile,
     data: PathBuf,
     logs: PathBuf,
+    /// The first backoff of every child's [`RestartHistory`].
+    restart_backoff: Duration,
 }
 
 /// Finds a sibling binary of this executable (cargo puts them side by side), else on PATH.
@@ -282,6 +298,10 @@ impl Service {
             },
             data: data.clone(),
             logs,
+            restart_backoff: Duration::try_from_secs_f64(a.restart_backoff_s)
+                .ok()
+                .filter(|d| !d.is_zero())
+                .context("--restart-backoff-s must be a positive number of seconds")?,
         };
         let coordinator_args = |listen: &str, metrics_listen: &str| -> Vec<String> {
             [
@@ -375,7 +395,7 @@ impl Service {
             program,
             args,
             child: Some(child),
-            history: RestartHistory::default(),
+            history: RestartHistory::new(self.restart_backoff),
             restart_at: None,
         });
         Ok(())
@@ -643,6 +663,8 @@ mod tests {
     use super::*;
     use std::os::unix::fs::PermissionsExt;
 
+    const FIRST: Duration = Duration::from_secs(1);
+
     #[test]
     fn the_token_file_is_owner_only_and_kept() {
         let dir = tempfile::tempdir().unwrap();
@@ -657,7 +679,7 @@ mod tests {
 
     #[test]
     fn restarts_back_off_and_a_crash_loop_is_given_up() {
-        let mut h = RestartHistory::default();
+        let mut h = RestartHistory::new(FIRST);
         let t0 = Instant::now();
         let delays: Vec<Restart> = (0..CRASH_LOOP_EXITS as u64)
             .map(|i| h.on_exit(t0 + Duration::from_secs(i)))
@@ -670,23 +692,23 @@ mod tests {
 
     #[test]
     fn exits_outside_the_window_are_forgotten() {
-        let mut h = RestartHistory::default();
+        let mut h = RestartHistory::new(FIRST);
         let t0 = Instant::now();
         for i in 0..CRASH_LOOP_EXITS as u32 - 1 {
             h.on_exit(t0 + i * Duration::from_secs(1));
         }
         // Long after: the backoff starts again from the first step.
         let later = t0 + CRASH_LOOP_WINDOW + Duration::from_secs(10);
-        assert_eq!(h.on_exit(later), Restart::After(FIRST_BACKOFF));
+        assert_eq!(h.on_exit(later), Restart::After(FIRST));
         assert_eq!(h.recent_exits(), 1);
         assert_eq!(
             h.on_exit(later + Duration::from_secs(1)),
-            Restart::After(FIRST_BACKOFF * 2)
+            Restart::After(FIRST * 2)
         );
         // A child that dies once per window, however often in all, is never given up on.
         for k in 1..20u32 {
             let t = later + k * CRASH_LOOP_WINDOW + Duration::from_secs(2);
-            assert_eq!(h.on_exit(t), Restart::After(FIRST_BACKOFF));
+            assert_eq!(h.on_exit(t), Restart::After(FIRST));
         }
     }
 }

@@ -18,11 +18,16 @@ pub enum BenchCommand {
     /// --workers 64, --jobs N, --json).
     #[command(disable_help_flag = true)]
     Coordinator(CoordinatorBenchArgs),
+    /// Load test of a coordinator process: many heartbeating workers and watchers for a fixed
+    /// time (runs `pushgen-coordinator load`; `pushgen bench load --help` lists its flags:
+    /// --backend sqlite|postgres, --workers 1000, --watchers 50, --duration-s 60, --json).
+    #[command(disable_help_flag = true)]
+    Load(CoordinatorBenchArgs),
 }
 
 #[derive(Args)]
 pub struct CoordinatorBenchArgs {
-    /// Flags for `pushgen-coordinator bench`.
+    /// Flags for `pushgen-coordinator bench` (or `load`).
     #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
     args: Vec<String>,
 }
@@ -43,16 +48,17 @@ pub struct SimBenchArgs {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Sim(a) => sim(a),
-        BenchCommand::Coordinator(a) => coordinator(a),
+        BenchCommand::Coordinator(a) => coordinator("bench", a),
+        BenchCommand::Load(a) => coordinator("load", a),
     }
 }
 
-/// Runs the coordinator's own benchmark binary with the same flags, so both commands measure
-/// one thing in one place.
-fn coordinator(a: CoordinatorBenchArgs) -> anyhow::Result<()> {
+/// Runs the coordinator binary's own `subcommand` (`bench` or `load`) with the same flags, so
+/// both commands measure one thing in one place.
+fn coordinator(subcommand: &str, a: CoordinatorBenchArgs) -> anyhow::Result<()> {
     let program = crate::launcher::binary("pushgen-coordinator");
     let status = std::process::Command::new(&program)
-        .arg("bench")
+        .arg(subcommand)
         .args(&a.args)
         .status()
         .map_err(|e| {
@@ -63,7 +69,7 @@ fn coordinator(a: CoordinatorBenchArgs) -> anyhow::Result<()> {
         })?;
     anyhow::ensure!(
         status.success(),
-        "pushgen-coordinator bench failed ({status})"
+        "pushgen-coordinator {subcommand} failed ({status})"
     );
     Ok(())
 }

@@ -2,6 +2,11 @@
 //! simulated workers (each with its own connection) doing lease -> complete of empty jobs
 //! until `jobs` are done. The jobs are `noop` jobs of one bench campaign inserted directly
 //! through the store; at the end the campaign must have succeeded with every job done.
+//!
+//! [`load`] is the load test beside it: a coordinator process, many heartbeating workers and
+//! watchers for a fixed time (`pushgen-coordinator load`).
+
+pub mod load;
 
 use crate::server::{Config, new_campaign_id};
 use crate::store::{self, NewCampaign, NewJob, SharedStore};

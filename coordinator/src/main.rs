@@ -1,7 +1,9 @@
-//! `pushgen-coordinator`: `serve` runs the coordinator; `bench` measures it on loopback.
+//! `pushgen-coordinator`: `serve` runs the coordinator; `bench` measures its throughput on
+//! loopback; `load` starts one as a child process and puts a fleet of workers on it.
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
+use pushgen_coordinator::bench::load::LoadConfig;
 use pushgen_coordinator::bench::{BenchBackend, BenchConfig};
 use pushgen_coordinator::{Config, RetryPolicy, TlsFiles, store};
 use std::io::IsTerminal;
@@ -25,6 +27,9 @@ enum Command {
     Serve(ServeArgs),
     /// Loopback gRPC throughput: concurrent simulated workers leasing and completing empty jobs.
     Bench(BenchArgs),
+    /// Load test: a `serve` child process, N heartbeating workers and W watchers on loopback
+    /// for a fixed time; latencies, errors and the coordinator's peak RSS.
+    Load(LoadArgs),
 }
 
 #[derive(clap::Args)]
@@ -98,6 +103,39 @@ struct BenchArgs {
     /// Jobs per LeaseJobs call.
     #[arg(long, env = "PUSHGEN_BENCH_LEASE_MAX", default_value_t = 1)]
     lease_max: u32,
+    /// Print one JSON object.
+    #[arg(long, env = "PUSHGEN_JSON")]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct LoadArgs {
+    /// Job store backend.
+    #[arg(
+        long,
+        env = "PUSHGEN_BENCH_BACKEND",
+        value_enum,
+        default_value = "sqlite"
+    )]
+    backend: Backend,
+    /// PostgreSQL URL (for --backend postgres).
+    #[arg(long, env = "PUSHGEN_TEST_POSTGRES_URL")]
+    postgres_url: Option<String>,
+    /// Simulated workers, each on its own connection.
+    #[arg(long, default_value_t = 1000)]
+    workers: usize,
+    /// Clients streaming WatchCampaign on the bench campaign.
+    #[arg(long, default_value_t = 50)]
+    watchers: usize,
+    /// How long the workers keep leasing, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    duration_s: f64,
+    /// How long each job "runs", seconds.
+    #[arg(long, default_value_t = 2.0)]
+    job_s: f64,
+    /// Heartbeat interval while a job runs, seconds.
+    #[arg(long, default_value_t = 0.5)]
+    heartbeat_s: f64,
     /// Print one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
@@ -189,14 +227,18 @@ async fn shutdown_signal() {
     tracing::info!("shutting down");
 }
 
-async fn bench(a: BenchArgs) -> anyhow::Result<()> {
-    let backend = match a.backend {
+fn bench_backend(backend: Backend, postgres_url: Option<String>) -> anyhow::Result<BenchBackend> {
+    Ok(match backend {
         Backend::Sqlite => BenchBackend::Sqlite,
-        Backend::Postgres => BenchBackend::Postgres(a.postgres_url.context(
+        Backend::Postgres => BenchBackend::Postgres(postgres_url.context(
             "--backend postgres needs --postgres-url or PUSHGEN_TEST_POSTGRES_URL \
              (scripts/postgres-test.sh starts a throwaway server and sets it)",
         )?),
-    };
+    })
+}
+
+async fn bench(a: BenchArgs) -> anyhow::Result<()> {
+    let backend = bench_backend(a.backend, a.postgres_url)?;
     anyhow::ensure!(
         a.workers >= 1 && a.workers <= 4096,
         "--workers must be in [1, 4096]"
@@ -236,6 +278,74 @@ async fn bench(a: BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+async fn load(a: LoadArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        (1..=10_000).contains(&a.workers),
+        "--workers must be in [1, 10000]"
+    );
+    anyhow::ensure!(a.watchers <= 1000, "--watchers must be at most 1000");
+    let duration = secs("duration-s", a.duration_s)?;
+    let job_time = secs("job-s", a.job_s)?;
+    let heartbeat = secs("heartbeat-s", a.heartbeat_s)?;
+    // Every worker can finish a job per job time, plus the one it holds at the end; a quarter
+    // more so that no worker ever finds the queue empty.
+    let jobs = (a.workers as f64 * (duration.as_secs_f64() / job_time.as_secs_f64() + 1.0) * 1.25)
+        .ceil() as usize;
+    let r = pushgen_coordinator::bench::load::run(LoadConfig {
+        coordinator: std::env::current_exe().context("finding this binary")?,
+        backend: bench_backend(a.backend, a.postgres_url)?,
+        workers: a.workers,
+        watchers: a.watchers,
+        duration,
+        job_time,
+        heartbeat,
+        jobs,
+    })
+    .await?;
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{}: {} workers ({} s jobs, heartbeat every {} s), {} watchers, {:.0} s: \
+             {} jobs, {:.0} jobs/s",
+            r.backend,
+            r.workers,
+            r.job_time_s,
+            r.heartbeat_s,
+            r.watchers,
+            r.seconds,
+            r.jobs_done,
+            r.jobs_per_s
+        );
+        for (rpc, l) in [
+            ("LeaseJobs", &r.lease),
+            ("Heartbeat", &r.heartbeat),
+            ("CompleteJob", &r.complete),
+        ] {
+            println!(
+                "{rpc}: {} calls, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+                l.calls, l.p50_ms, l.p99_ms, l.max_ms
+            );
+        }
+        println!(
+            "errors: {} {:?}; leases lost: {}; watch events: {}",
+            r.error_total, r.errors, r.leases_lost, r.watch_events
+        );
+        println!(
+            "coordinator peak RSS {:.1} MB (load generator {:.1} MB); SIGTERM to exit {:.2} s; \
+             RLIMIT_NOFILE {}",
+            r.coordinator_peak_rss_mb, r.client_peak_rss_mb, r.shutdown_s, r.nofile_limit
+        );
+    }
+    anyhow::ensure!(
+        r.error_total == 0 && r.leases_lost == 0,
+        "{} calls failed and {} leases were lost",
+        r.error_total,
+        r.leases_lost
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -253,5 +363,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => rt.block_on(serve(a)),
         Command::Bench(a) => rt.block_on(bench(a)),
+        Command::Load(a) => rt.block_on(load(a)),
     }
 }

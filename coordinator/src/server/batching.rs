@@ -1,6 +1,7 @@
 //! Group commit: `LeaseJobs` and `CompleteJob` calls are queued to batcher tasks that each
 //! drain whatever is waiting (up to [`MAX_BATCH`]) into one store transaction, so under load
-//! many workers share a commit and at low load a call goes straight through.
+//! many workers share a commit and at low load a call goes straight through. The batchers run
+//! in the caller's [`JoinSet`] until told to stop, so `run` can wait for them to end.
 
 use super::MAX_BATCH;
 use super::errors::{shutting_down, store_status};
@@ -8,7 +9,8 @@ use super::shared::Core;
 use crate::now_ms;
 use crate::store::{Completed, Completion, Lease, LeaseRequest, StoreError};
 use std::sync::Arc;
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::task::JoinSet;
 use tonic::Status;
 
 /// Consecutive yields without a new call after which a batch is closed.
@@ -71,15 +73,42 @@ impl BatchQueues {
     }
 }
 
-/// Starts `per_queue` batchers on each queue. SQLite has one writer, so it gets one per
-/// queue; PostgreSQL commits concurrent transactions in parallel (and flushes their WAL
-/// together), so it gets a few.
-pub(crate) fn spawn(core: Arc<Core>, receivers: BatchReceivers, per_queue: usize) {
+/// Starts `per_queue` batchers on each queue in `tasks`; they end once `stop` turns true (or
+/// its sender is dropped). SQLite has one writer, so it gets one per queue; PostgreSQL commits
+/// concurrent transactions in parallel (and flushes their WAL together), so it gets a few.
+///
+/// The batchers cannot wait for their queues to close instead: the senders live in [`Core`],
+/// which the batchers themselves (and every other task) hold.
+pub(crate) fn spawn(
+    tasks: &mut JoinSet<()>,
+    core: Arc<Core>,
+    receivers: BatchReceivers,
+    per_queue: usize,
+    stop: watch::Receiver<bool>,
+) {
     let lease_rx = Arc::new(tokio::sync::Mutex::new(receivers.lease));
     let complete_rx = Arc::new(tokio::sync::Mutex::new(receivers.complete));
     for _ in 0..per_queue.max(1) {
-        tokio::spawn(lease_batcher(core.clone(), lease_rx.clone()));
-        tokio::spawn(complete_batcher(core.clone(), complete_rx.clone()));
+        tasks.spawn(lease_batcher(core.clone(), lease_rx.clone(), stop.clone()));
+        tasks.spawn(complete_batcher(
+            core.clone(),
+            complete_rx.clone(),
+            stop.clone(),
+        ));
+    }
+}
+
+/// The next batch, or `None` once `stop` says so. A batch being gathered when the stop comes
+/// is dropped before reaching the store, so its callers are told the coordinator is shutting
+/// down (by then the gRPC server has already answered every call it accepted).
+async fn next_batch_or_stop<T>(
+    rx: &tokio::sync::Mutex<mpsc::Receiver<T>>,
+    stop: &mut watch::Receiver<bool>,
+) -> Option<Vec<T>> {
+    tokio::select! {
+        biased;
+        _ = stop.wait_for(|s| *s) => None,
+        calls = next_batch(rx) => calls,
     }
 }
 
@@ -114,8 +143,8 @@ fn fail_batch<T, R>(calls: Vec<(T, oneshot::Sender<Result<R, Status>>)>, e: Stor
     }
 }
 
-async fn lease_batcher(core: Arc<Core>, rx: Queue<LeaseCall>) {
-    while let Some(calls) = next_batch(&rx).await {
+async fn lease_batcher(core: Arc<Core>, rx: Queue<LeaseCall>, mut stop: watch::Receiver<bool>) {
+    while let Some(calls) = next_batch_or_stop(&rx, &mut stop).await {
         core.metrics.observe_batch("lease", calls.len());
         let reqs: Vec<LeaseRequest> = calls.iter().map(|(r, _)| r.clone()).collect();
         match core.store.lease(&reqs, now_ms()).await {
@@ -137,8 +166,12 @@ async fn lease_batcher(core: Arc<Core>, rx: Queue<LeaseCall>) {
     }
 }
 
-async fn complete_batcher(core: Arc<Core>, rx: Queue<CompleteCall>) {
-    while let Some(calls) = next_batch(&rx).await {
+async fn complete_batcher(
+    core: Arc<Core>,
+    rx: Queue<CompleteCall>,
+    mut stop: watch::Receiver<bool>,
+) {
+    while let Some(calls) = next_batch_or_stop(&rx, &mut stop).await {
         core.metrics.observe_batch("complete", calls.len());
         let batch: Vec<Completion> = calls.iter().map(|(c, _)| c.clone()).collect();
         match core.store.complete(&batch, now_ms()).await {

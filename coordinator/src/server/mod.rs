@@ -150,17 +150,31 @@ where
     }
     let (queues, receivers) = batching::queues();
     let core = Arc::new(Core::new(config.clone(), queues));
+    // `stop` turns true when `shutdown` resolves; its sender is dropped (which the receivers
+    // also take as a stop) when the gRPC server ends for another reason. The batchers get
+    // their own signal, sent only after the gRPC server has finished its in-flight calls,
+    // which still need them.
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    tokio::spawn(async move {
+    let (batchers_stop_tx, batchers_stop_rx) = tokio::sync::watch::channel(false);
+    let stop_everything = async move {
         shutdown.await;
         let _ = stop_tx.send(true);
-    });
+    };
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
 
-    batching::spawn(core.clone(), receivers, config.store.parallel_batches());
-    let reaper = tokio::spawn(reaper::run(core.clone(), stop_rx.clone()));
+    // Every task started here is in `tasks` (or is `metrics_task`) and is awaited before
+    // `run` returns, so nothing the coordinator started outlives it.
+    let mut tasks = tokio::task::JoinSet::new();
+    batching::spawn(
+        &mut tasks,
+        core.clone(),
+        receivers,
+        config.store.parallel_batches(),
+        batchers_stop_rx,
+    );
+    tasks.spawn(reaper::run(core.clone(), stop_rx.clone()));
 
     let metrics_task = match metrics {
         Some(l) => {
@@ -212,10 +226,17 @@ where
             // TCP_NODELAY on every accepted connection: without it, Nagle's algorithm and
             // delayed ACKs hold small responses back for ~40 ms.
             tonic::transport::server::TcpIncoming::from(grpc).with_nodelay(Some(true)),
-            stopped(stop_rx.clone()),
+            stop_everything,
         )
         .await;
-    reaper.abort();
+    // The server has returned, so `stop_everything` was dropped: the reaper and the metrics
+    // server have been told to stop either way.
+    let _ = batchers_stop_tx.send(true);
+    while let Some(ended) = tasks.join_next().await {
+        if let Err(e) = ended {
+            tracing::warn!(error = %e, "a coordinator task ended abnormally");
+        }
+    }
     if let Some(m) = metrics_task {
         match m.await {
             Ok(r) => r?,
@@ -224,4 +245,105 @@ where
     }
     result?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pushgen_proto::v1;
+
+    /// `run` must not return while a task it started is alive: the server runs on its own
+    /// runtime (the client on another), and once `run` has returned that runtime must have
+    /// exactly the tasks it had before `run` started. The batchers, the reaper and the
+    /// metrics server all ran, because the client leased, heartbeated and completed a job.
+    /// The runtime is single-threaded so that a task that has just finished has also been
+    /// released when `run` is polled again.
+    #[test]
+    fn run_returns_only_after_every_task_it_started_has_ended() {
+        let dir = tempfile::tempdir().unwrap();
+        let server_rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        server_rt.block_on(async {
+            let db = format!("sqlite://{}", dir.path().join("tasks.db").display());
+            let store = crate::store::open(&db).await.unwrap();
+            store
+                .create_campaign(crate::bench::bench_campaign(2), crate::now_ms())
+                .await
+                .unwrap();
+            let grpc = TcpListener::bind("127.0.0.1:0").await.unwrap();
+            let metrics = TcpListener::bind("127.0.0.1:0").await.unwrap();
+            let endpoint = format!("http://{}", grpc.local_addr().unwrap());
+            let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+            let client = std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                    .unwrap();
+                let outcome = rt.block_on(async {
+                    let mut c = pushgen_proto::connect_workers(&endpoint, "t0ken", None).await?;
+                    let worker_id = c
+                        .register_worker(v1::RegisterWorkerRequest {
+                            name: "tasks".into(),
+                            kinds: vec![v1::JobKind::Noop as i32],
+                            eval_policies: vec![],
+                        })
+                        .await?
+                        .into_inner()
+                        .worker_id;
+                    let job = c
+                        .lease_jobs(v1::LeaseJobsRequest {
+                            worker_id: worker_id.clone(),
+                            kinds: vec![],
+                            eval_policies: vec![],
+                            max_jobs: 1,
+                            wait_ms: 0,
+                        })
+                        .await?
+                        .into_inner()
+                        .jobs
+                        .pop()
+                        .ok_or_else(|| anyhow::anyhow!("no job leased"))?;
+                    c.heartbeat(v1::HeartbeatRequest {
+                        worker_id,
+                        leases: vec![v1::LeaseProgress {
+                            job_id: job.job_id,
+                            lease_token: job.lease_token.clone(),
+                            progress: 0.5,
+                            samples: 0,
+                        }],
+                    })
+                    .await?;
+                    c.complete_job(v1::CompleteJobRequest {
+                        job_id: job.job_id,
+                        lease_token: job.lease_token,
+                        outputs: vec![],
+                        summary_json: String::new(),
+                    })
+                    .await?;
+                    anyhow::Ok(())
+                });
+                let _ = stop_tx.send(());
+                outcome
+            });
+            let before = tokio::runtime::Handle::current()
+                .metrics()
+                .num_alive_tasks();
+            let config = Config::new(store, "t0ken", "bench://none");
+            run(grpc, Some(metrics), config, async {
+                let _ = stop_rx.await;
+            })
+            .await
+            .unwrap();
+            let after = tokio::runtime::Handle::current()
+                .metrics()
+                .num_alive_tasks();
+            client.join().unwrap().unwrap();
+            assert_eq!(
+                after, before,
+                "tasks alive after run returned: {after}, before it started: {before}"
+            );
+        });
+    }
 }

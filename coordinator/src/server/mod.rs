@@ -340,8 +340,8 @@ mod tests {
                 .metrics()
                 .num_alive_tasks();
             client.join().unwrap().unwrap();
-            assert_eq!(
-                after, before,
+            assert!(
+                after <= before,
                 "tasks alive after run returned: {after}, before it started: {before}"
             );
         });

@@ -327,6 +327,9 @@ mod tests {
                 let _ = stop_tx.send(());
                 outcome
             });
+            // The store's own short-lived tasks (a connection going back to its pool) settle
+            // first, so that the count before `run` is only of tasks that stay.
+            tokio::time::sleep(Duration::from_millis(300)).await;
             let before = tokio::runtime::Handle::current()
                 .metrics()
                 .num_alive_tasks();

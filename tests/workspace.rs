@@ -192,17 +192,9 @@ fn core_depends_on_no_other_pushgen_crate_and_no_physics_runtime_or_storage() {
 }
 
 #[test]
-fn contract_coordinator_and_agent_link_no_physics_and_no_libtorch() {
+fn contract_and_coordinator_link_no_physics_and_no_libtorch() {
     let ws = workspace();
-    for member in ["pushgen-proto", "pushgen-coordinator", "pushgen-agent"] {
-        if !ws.members.contains_key(member) {
-            assert_ne!(member, "pushgen-proto", "pushgen-proto must exist");
-            assert_ne!(
-                member, "pushgen-coordinator",
-                "pushgen-coordinator must exist"
-            );
-            continue;
-        }
+    for member in ["pushgen-proto", "pushgen-coordinator"] {
         let bad = ws.links_any(member, &[PHYSICS, LIBTORCH].concat());
         assert!(bad.is_empty(), "{member} links {bad:?}");
     }

@@ -156,7 +156,12 @@ pub async fn run_agent_with<E: JobExecutor>(
             wait_ms: agent.config.lease_wait.as_millis() as u32,
         };
         let leased = tokio::select! {
-            _ = shutdown.changed() => continue,
+            // A dropped sender can never ask for shutdown again: stop rather than spin on
+            // `changed()` returning at once.
+            changed = shutdown.changed() => match changed {
+                Ok(()) => continue,
+                Err(_) => break,
+            },
             r = agent.client.lease(request) => r,
         };
         let jobs = match leased {

@@ -439,13 +439,22 @@ pub async fn watch(a: CampaignArgs) -> anyhow::Result<()> {
     let mut lost_since: Option<Instant> = None;
     let mut backoff = Duration::from_millis(200);
     let (state, c) = loop {
-        let watched = match watch_campaign(&mut client, &a.id, !a.json).await {
+        let mut events = 0;
+        let watched = match watch_campaign_counting(&mut client, &a.id, !a.json, &mut events).await
+        {
             Ok(state) => get_campaign(&mut client, &a.id).await.map(|c| (state, c)),
             Err(e) => Err(e),
         };
         match watched {
             Ok(done) => break done,
             Err(e) if coordinator_gone(&e) => {
+                // A watch that streamed events had reconnected: this is a new outage, with
+                // its own reconnection window.
+                if lost_since.is_some() && events > 0 {
+                    eprintln!("reconnected to the coordinator");
+                    lost_since = None;
+                    backoff = Duration::from_millis(200);
+                }
                 let endpoint = a.connect.resolve()?.0;
                 let since = *lost_since.get_or_insert_with(|| {
                     eprintln!(
@@ -492,6 +501,17 @@ pub async fn watch_campaign(
     id: &str,
     bars: bool,
 ) -> anyhow::Result<v1::CampaignState> {
+    watch_campaign_counting(client, id, bars, &mut 0).await
+}
+
+/// [`watch_campaign`], counting the events received in `events` (so that a caller can tell a
+/// watch that streamed from one that never got through).
+async fn watch_campaign_counting(
+    client: &mut CampaignsClient<AuthChannel>,
+    id: &str,
+    bars: bool,
+    events: &mut u64,
+) -> anyhow::Result<v1::CampaignState> {
     let mut stream = client
         .watch_campaign(v1::WatchCampaignRequest {
             campaign_id: id.to_string(),
@@ -512,6 +532,7 @@ pub async fn watch_campaign(
         .await
         .map_err(|s| status_error(&format!("watching {id}"), s))?
     {
+        *events += 1;
         match event.event {
             Some(v1::campaign_event::Event::Stage(s)) => {
                 let counts = s.counts.unwrap_or_default();

@@ -339,13 +339,23 @@ mod tests {
             })
             .await
             .unwrap();
-            let after = tokio::runtime::Handle::current()
-                .metrics()
-                .num_alive_tasks();
+            // A task `run` leaked stays alive for good; the store's short-lived ones end
+            // within moments, so poll (bounded) instead of reading the count once.
+            let alive = || {
+                tokio::runtime::Handle::current()
+                    .metrics()
+                    .num_alive_tasks()
+            };
+            let deadline = std::time::Instant::now() + Duration::from_secs(10);
+            let mut after = alive();
+            while after > before && std::time::Instant::now() < deadline {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                after = alive();
+            }
             client.join().unwrap().unwrap();
             assert!(
                 after <= before,
-                "tasks alive after run returned: {after}, before it started: {before}"
+                "tasks alive 10 s after run returned: {after}, before it started: {before}"
             );
         });
     }

@@ -211,7 +211,7 @@ pub struct ArtifactRow {
     pub campaign_id: String,
     /// Job that wrote it.
     pub job_id: i64,
-    /// The job's stage (stage).
+    /// The job's stage.
     pub stage: String,
     /// Whether the job has succeeded.
     pub job_succeeded: bool,

@@ -500,16 +500,31 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
     let id = submit(&conn, &["--spec", spec_path]);
     // Kill once the coordinator has registered the first checkpoint (both files): a file on
     // disk alone may not be published yet, and the next trainer would rightly start over.
-    let first = format!("campaigns/{id}/checkpoints/step-00000050");
+    // Campaign checkpoint keys end in their weights' sha256 (`step-00000050-{sha16}`).
+    let first = format!("campaigns/{id}/checkpoints/step-00000050-");
     wait_for("the first registered checkpoint", CAMPAIGN_TIMEOUT, || {
         let keys = registered_keys(&grpc, token, &id);
-        let has = |ext: &str| keys.iter().any(|k| *k == format!("{first}.{ext}"));
+        let has = |ext: &str| {
+            keys.iter()
+                .any(|k| k.starts_with(&first) && k.ends_with(&format!(".{ext}")))
+        };
         (has("json") && has("safetensors")).then_some(())
     });
     victim.signal(nix::sys::signal::Signal::SIGKILL);
     drop(victim);
+    // What a zombie trainer (its lease lost, still running) would leave: a checkpoint it
+    // wrote but could not register. Its key is its own (keys carry the weights' hash), and the
+    // report job sweeps it away.
+    let orphan_key =
+        format!("campaigns/{id}/checkpoints/step-00000100-00000000deadbeef.safetensors");
+    let orphan = artifacts.join(&orphan_key);
+    std::fs::write(&orphan, b"a zombie's weights").unwrap();
     let _survivor = trainer("survivor");
     assert_eq!(watch_json(&conn, &id)["state"], "succeeded");
+    assert!(
+        !orphan.exists(),
+        "the unregistered checkpoint was not swept"
+    );
 
     let jobs = list_jobs(&grpc, token, &id);
     let train = jobs
@@ -533,12 +548,28 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
     let train_spec = spec.train.unwrap();
     let m = verified_manifest(&artifacts, &id);
     let expected: Vec<String> = (1..=train_spec.steps / train_spec.checkpoint_every)
-        .map(|k| format!("step-{:08}.safetensors", k * train_spec.checkpoint_every))
+        .map(|k| format!("step-{:08}", k * train_spec.checkpoint_every))
         .collect();
     let killed = checkpoints(&m);
+    let stored: Vec<String> =
+        std::fs::read_dir(artifacts.join(format!("campaigns/{id}/checkpoints")))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+    assert!(
+        stored.iter().all(|f| m
+            .artifacts
+            .iter()
+            .any(|e| e.key.ends_with(&format!("/checkpoints/{f}")))),
+        "every checkpoint left in the store is registered: {stored:?}"
+    );
     assert_eq!(
-        killed.iter().map(|(f, _)| f.clone()).collect::<Vec<_>>(),
-        expected
+        killed
+            .iter()
+            .map(|(f, _)| f.rsplit_once('-').unwrap().0.to_string())
+            .collect::<Vec<_>>(),
+        expected,
+        "one checkpoint a step, no orphan of the killed attempt in the manifest"
     );
 
     // An undisturbed run of the same spec writes the same checkpoints, bit for bit.

@@ -49,6 +49,10 @@ pub struct Connection {
 
 /// How long [`GrpcCoordinator::connect_with_retry`] keeps trying before it gives up.
 const CONNECT_GIVE_UP: Duration = Duration::from_secs(60);
+/// How long one RPC may take before the agent stops waiting and answers itself
+/// `DEADLINE_EXCEEDED` (a `LeaseJobs` may take its `wait_ms` longer). A coordinator that
+/// accepted the connection and then hangs would otherwise stall the agent for ever.
+pub const RPC_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// The coordinator over gRPC (with the bearer-token interceptor).
 #[derive(Debug, Clone)]
@@ -97,42 +101,71 @@ impl GrpcCoordinator {
     }
 
     /// One call on a clone of the client (tonic clients are cheap handles onto one channel,
-    /// and each call needs `&mut`).
-    fn call<T, F>(&self, call: impl FnOnce(WorkersClient<AuthChannel>) -> F) -> Rpc<'static, T>
+    /// and each call needs `&mut`), given up after `timeout`.
+    fn call<T, F>(
+        &self,
+        timeout: Duration,
+        call: impl FnOnce(WorkersClient<AuthChannel>) -> F,
+    ) -> Rpc<'static, T>
     where
         F: Future<Output = Result<tonic::Response<T>, Status>> + Send + 'static,
     {
         let reply = call(self.client.clone());
-        Box::pin(async move { reply.await.map(tonic::Response::into_inner) })
+        Box::pin(async move {
+            match tokio::time::timeout(timeout, reply).await {
+                Ok(r) => r.map(tonic::Response::into_inner),
+                Err(_) => Err(Status::deadline_exceeded(format!(
+                    "no answer from the coordinator within {:.0} s",
+                    timeout.as_secs_f64()
+                ))),
+            }
+        })
     }
 }
 
 impl CoordinatorClient for GrpcCoordinator {
     fn register(&self, request: v1::RegisterWorkerRequest) -> Rpc<'_, v1::RegisterWorkerResponse> {
-        self.call(|mut c| async move { c.register_worker(request).await })
+        self.call(RPC_TIMEOUT, |mut c| async move {
+            c.register_worker(request).await
+        })
     }
 
     fn lease(&self, request: v1::LeaseJobsRequest) -> Rpc<'_, v1::LeaseJobsResponse> {
-        self.call(|mut c| async move { c.lease_jobs(request).await })
+        let timeout = RPC_TIMEOUT + Duration::from_millis(u64::from(request.wait_ms));
+        self.call(timeout, |mut c| async move { c.lease_jobs(request).await })
     }
 
     fn heartbeat(&self, request: v1::HeartbeatRequest) -> Rpc<'_, v1::HeartbeatResponse> {
-        self.call(|mut c| async move { c.heartbeat(request).await })
+        self.call(
+            RPC_TIMEOUT,
+            |mut c| async move { c.heartbeat(request).await },
+        )
     }
 
     fn complete(&self, request: v1::CompleteJobRequest) -> Rpc<'_, v1::CompleteJobResponse> {
-        self.call(|mut c| async move { c.complete_job(request).await })
+        self.call(
+            RPC_TIMEOUT,
+            |mut c| async move { c.complete_job(request).await },
+        )
     }
 
     fn fail(&self, request: v1::FailJobRequest) -> Rpc<'_, v1::FailJobResponse> {
-        self.call(|mut c| async move { c.fail_job(request).await })
+        self.call(
+            RPC_TIMEOUT,
+            |mut c| async move { c.fail_job(request).await },
+        )
     }
 
     fn release(&self, request: v1::ReleaseJobRequest) -> Rpc<'_, v1::ReleaseJobResponse> {
-        self.call(|mut c| async move { c.release_job(request).await })
+        self.call(
+            RPC_TIMEOUT,
+            |mut c| async move { c.release_job(request).await },
+        )
     }
 
     fn publish(&self, request: v1::PublishArtifactRequest) -> Rpc<'_, v1::PublishArtifactResponse> {
-        self.call(|mut c| async move { c.publish_artifact(request).await })
+        self.call(RPC_TIMEOUT, |mut c| async move {
+            c.publish_artifact(request).await
+        })
     }
 }

@@ -10,6 +10,15 @@
 //! true) stops leasing; the current job may finish within `drain_timeout`, after which it is
 //! released back to the queue.
 //!
+//! A lease is only as good as its last renewal: the agent keeps the lease's deadline (the
+//! lease's time to live after it was granted, then after each heartbeat that got through) and
+//! abandons the job by itself once the deadline passes without a successful heartbeat, as a
+//! worker cut off from the coordinator must: by then the job may be someone else's.
+//!
+//! A completion the coordinator cannot take for a reason that retrying cannot fix (too large,
+//! invalid) is reported with `FailJob` and that reason, not left to expire as a missing
+//! heartbeat; a completion that fails in transit is retried until the lease's deadline.
+//!
 //! The coordinator keeps its worker registry in memory, so after it restarts it answers
 //! `NOT_FOUND` to the worker id the agent registered under. The agent then registers again and
 //! carries on under the new id, its running job included: the store fences a lease by its
@@ -91,6 +100,8 @@ const MIN_HEARTBEAT: Duration = Duration::from_millis(50);
 const LEASE_BACKOFF_FIRST: Duration = Duration::from_millis(100);
 /// The longest wait between failed lease requests.
 const LEASE_BACKOFF_MAX: Duration = Duration::from_secs(5);
+/// The first wait before retrying a completion that failed in transit; it doubles up to 2 s.
+const COMPLETE_RETRY_FIRST: Duration = Duration::from_millis(200);
 
 /// Connects to the coordinator (retrying while it is unreachable) and runs
 /// [`run_agent_with`] on it.
@@ -115,10 +126,33 @@ pub async fn run_agent_with<E: JobExecutor>(
     executor: Arc<E>,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<AgentStats, AgentError> {
-    let reg = client
-        .register(registration(&config))
-        .await
-        .map_err(AgentError::Register)?;
+    let mut backoff = LEASE_BACKOFF_FIRST;
+    let reg = loop {
+        match client.register(registration(&config)).await {
+            Ok(reg) => break reg,
+            Err(s) if s.code() == Code::Unauthenticated || s.code() == Code::PermissionDenied => {
+                return Err(AgentError::TokenRefused(s));
+            }
+            // The coordinator is there (connected) but cannot take it now (its store is
+            // restarting, it is overloaded): that passes.
+            Err(s)
+                if matches!(
+                    s.code(),
+                    Code::Unavailable | Code::DeadlineExceeded | Code::ResourceExhausted
+                ) =>
+            {
+                tracing::warn!(code = ?s.code(), error = %s.message(), "registering failed; retrying");
+                tokio::select! {
+                    changed = shutdown.changed() => if changed.is_err() || *shutdown.borrow() {
+                        return Ok(AgentStats::default());
+                    },
+                    _ = tokio::time::sleep(backoff) => {}
+                }
+                backoff = (backoff * 2).min(LEASE_BACKOFF_MAX);
+            }
+            Err(s) => return Err(AgentError::Register(s)),
+        }
+    };
     let store = ArtifactStore::open(&reg.artifact_root).map_err(AgentError::ArtifactStore)?;
     let heartbeat = Duration::from_millis(u64::from(reg.heartbeat_interval_ms)).max(MIN_HEARTBEAT);
     tracing::info!(worker_id = %reg.worker_id, name = %config.name, artifacts = %reg.artifact_root, "registered");
@@ -131,7 +165,7 @@ pub async fn run_agent_with<E: JobExecutor>(
         heartbeat,
     };
     let mut stats = AgentStats::default();
-    let mut backoff = LEASE_BACKOFF_FIRST;
+    backoff = LEASE_BACKOFF_FIRST;
     loop {
         if *shutdown.borrow() {
             break;
@@ -164,10 +198,10 @@ pub async fn run_agent_with<E: JobExecutor>(
             },
             r = agent.client.lease(request) => r,
         };
-        let jobs = match leased {
+        let (jobs, ttl) = match leased {
             Ok(r) => {
                 backoff = LEASE_BACKOFF_FIRST;
-                r.jobs
+                (r.jobs, Duration::from_millis(u64::from(r.lease_ttl_ms)))
             }
             Err(s) if s.code() == Code::Unauthenticated || s.code() == Code::PermissionDenied => {
                 return Err(AgentError::TokenRefused(s));
@@ -192,7 +226,7 @@ pub async fn run_agent_with<E: JobExecutor>(
             }
         };
         for job in jobs {
-            match agent.run_one(job, &mut shutdown).await {
+            match agent.run_one(job, ttl, &mut shutdown).await {
                 Finished::Completed => stats.completed += 1,
                 Finished::Failed => stats.failed += 1,
                 Finished::Lost => stats.lost += 1,
@@ -230,6 +264,32 @@ struct Agent<E> {
     worker_id: Mutex<String>,
     store: ArtifactStore,
     heartbeat: Duration,
+}
+
+/// Stops a job whose lease is gone: its lost flag for the threads that poll it, its task
+/// aborted. Nothing is reported: the lease's next holder's results are the ones that count.
+fn abandon<T>(why: &str, job: &JobContext, task: &tokio::task::JoinHandle<T>) -> Finished {
+    tracing::warn!("{why}; abandoning the job");
+    job.mark_lost();
+    task.abort();
+    Finished::Lost
+}
+
+/// Sleeps until `deadline`, or forever without one.
+async fn until(deadline: Option<Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Whether a refused report would be refused again however often it is sent: the request
+/// itself is wrong (too large, invalid), not the moment.
+fn cannot_be_fixed_by_retrying(status: &tonic::Status) -> bool {
+    matches!(
+        status.code(),
+        Code::InvalidArgument | Code::OutOfRange | Code::ResourceExhausted | Code::Unimplemented
+    )
 }
 
 /// The typed parameters and spec of a lease.
@@ -271,10 +331,20 @@ impl<E: JobExecutor> Agent<E> {
     }
 
     /// Runs one leased job to its end, heartbeating while it runs, and reports how it ended.
-    async fn run_one(&self, job: v1::LeasedJob, shutdown: &mut watch::Receiver<bool>) -> Finished {
+    /// `ttl` is the lease's time to live (0: unknown, and the agent never stops a job by its
+    /// own clock).
+    async fn run_one(
+        &self,
+        job: v1::LeasedJob,
+        mut ttl: Duration,
+        shutdown: &mut watch::Receiver<bool>,
+    ) -> Finished {
         let (job_id, token) = (job.job_id, job.lease_token.clone());
         let span = tracing::info_span!("job", job_id, key = %job.key, attempt = job.attempt);
         let _enter = span.enter();
+        // The lease was granted before it arrived: counting its time to live from now errs
+        // late by one reply's latency, which fencing covers.
+        let mut lease_deadline = (!ttl.is_zero()).then(|| Instant::now() + ttl);
         let (params, spec) = match prepare(&job) {
             Ok(p) => p,
             Err(e) => return self.fail(job_id, &token, &e).await,
@@ -289,16 +359,16 @@ impl<E: JobExecutor> Agent<E> {
         ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut drain_deadline: Option<Instant> = None;
         let joined = loop {
-            let drain = async {
-                match drain_deadline {
-                    Some(d) => tokio::time::sleep_until(d).await,
-                    None => std::future::pending().await,
-                }
-            };
+            let drain = until(drain_deadline);
+            let expiry = until(lease_deadline);
             tokio::select! {
                 r = &mut task => break r,
+                _ = expiry => {
+                    return abandon("the lease's deadline passed without a successful heartbeat (cut off from the coordinator?)", &watched, &task);
+                }
                 _ = ticker.tick() => {
                     let (progress, samples) = watched.progress();
+                    let sent = Instant::now();
                     let beat = self.client.heartbeat(v1::HeartbeatRequest {
                         worker_id: self.worker_id(),
                         leases: vec![v1::LeaseProgress {
@@ -307,15 +377,28 @@ impl<E: JobExecutor> Agent<E> {
                             progress,
                             samples,
                         }],
-                    }).await;
+                    });
+                    // A heartbeat that hangs must not carry the job past its deadline.
+                    let beat = match lease_deadline {
+                        Some(d) => match tokio::time::timeout_at(d, beat).await {
+                            Ok(b) => b,
+                            Err(_) => return abandon("the lease's deadline passed while a heartbeat was in flight", &watched, &task),
+                        },
+                        None => beat.await,
+                    };
                     match beat {
                         Ok(r) if r.lost.iter().any(|l| l.job_id == job_id) => {
-                            tracing::warn!("lease lost; abandoning the job");
-                            watched.mark_lost();
-                            task.abort();
-                            return Finished::Lost;
+                            return abandon("lease lost", &watched, &task);
                         }
-                        Ok(_) => {}
+                        Ok(r) => {
+                            if r.lease_ttl_ms > 0 {
+                                ttl = Duration::from_millis(u64::from(r.lease_ttl_ms));
+                            }
+                            // Renewed no later than when the beat was sent.
+                            if !ttl.is_zero() {
+                                lease_deadline = Some(sent + ttl);
+                            }
+                        }
                         Err(s) if s.code() == Code::NotFound => {
                             // The lease is still the job's until it expires: the next beat,
                             // under the new id, renews it.
@@ -356,30 +439,43 @@ impl<E: JobExecutor> Agent<E> {
             Err(e) => return self.fail(job_id, &token, &e).await,
         };
         let seconds = started.elapsed().as_secs_f64();
-        let reply = self
-            .client
-            .complete(v1::CompleteJobRequest {
-                job_id,
-                lease_token: token,
-                outputs: out.outputs.iter().map(to_proto_ref).collect(),
-                summary_json: out.summary_json,
-            })
-            .await;
-        match reply {
-            Ok(_) => {
-                tracing::info!(seconds, outputs = out.outputs.len(), "job completed");
-                Finished::Completed
+        let request = v1::CompleteJobRequest {
+            job_id,
+            lease_token: token.clone(),
+            outputs: out.outputs.iter().map(to_proto_ref).collect(),
+            summary_json: out.summary_json,
+        };
+        let mut retry_in = COMPLETE_RETRY_FIRST;
+        loop {
+            let refusal = match self.client.complete(request.clone()).await {
+                Ok(_) => {
+                    tracing::info!(seconds, outputs = out.outputs.len(), "job completed");
+                    return Finished::Completed;
+                }
+                Err(s) => s,
+            };
+            if is_fenced(&refusal) {
+                tracing::warn!(error = %refusal.message(), "completion refused (lease fenced)");
+                return Finished::Lost;
             }
-            Err(s) if is_fenced(&s) => {
-                tracing::warn!(error = %s.message(), "completion refused (lease fenced)");
-                Finished::Lost
+            if cannot_be_fixed_by_retrying(&refusal) {
+                let error = JobError::permanent(format!(
+                    "the coordinator refused the job's completion ({:?}): {}",
+                    refusal.code(),
+                    refusal.message()
+                ));
+                return self.fail(job_id, &token, &error).await;
             }
-            Err(s) => {
-                // The coordinator may not have seen it: the lease expires and the job is
-                // redone, rewriting the same keys with the same bytes.
-                tracing::warn!(error = %s.message(), "completion failed");
-                Finished::Lost
+            // In transit: the coordinator may or may not have seen it. Asking again is safe
+            // (a completion that did land is answered as fenced), until the lease is gone.
+            let next = Instant::now() + retry_in;
+            if lease_deadline.is_some_and(|d| next >= d) {
+                tracing::warn!(error = %refusal.message(), "completion failed until the lease's deadline; the job will be redone");
+                return Finished::Lost;
             }
+            tracing::warn!(code = ?refusal.code(), error = %refusal.message(), retry_in_s = retry_in.as_secs_f64(), "completion failed; retrying");
+            tokio::time::sleep_until(next).await;
+            retry_in = (retry_in * 2).min(Duration::from_secs(2));
         }
     }
 

@@ -1087,3 +1087,138 @@ async fn registering_again_backs_off_while_the_coordinator_refuses_it() {
     );
     assert_eq!(h.coordinator.worker_id(), "w2");
 }
+
+/// An agent cut off from the coordinator (every heartbeat fails) stops its job by itself when
+/// the lease's time to live (30 s here) has passed since the last renewal, and reports
+/// nothing: by then the job may be someone else's.
+#[tokio::test(start_paused = true)]
+async fn a_job_whose_lease_deadline_passes_without_a_heartbeat_stops_by_itself() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(9)])].into(),
+        heartbeats: (0..100)
+            .map(|_| Err(Status::unavailable("partitioned")))
+            .collect(),
+        ..Script::default()
+    });
+    let probe = JobProbe::default();
+    let stats = h
+        .run(config(secs(10.0), None), hour_long(&probe, || {}))
+        .await
+        .unwrap();
+    long_after().await;
+    assert_eq!(stats, only_lost(1));
+    let calls = h.coordinator.calls();
+    let beats: Vec<Duration> = calls
+        .iter()
+        .filter(|(_, c)| matches!(c, Call::Heartbeat { .. }))
+        .map(|(at, _)| *at)
+        .collect();
+    assert_eq!(beats.first(), Some(&secs(0.0)));
+    assert!(
+        beats.iter().all(|at| *at <= secs(30.0)),
+        "beats at {beats:?}"
+    );
+    // Straight back to leasing once the 30 s are up: no complete, fail or release.
+    assert_eq!(calls.last(), Some(&(secs(30.0), Call::Lease)), "{calls:#?}");
+    assert!(probe.saw_lease_lost() && probe.dropped() && !probe.finished());
+}
+
+/// A completion the coordinator refuses for what it is (here: too large) is reported with
+/// FailJob, its reason and no retry, instead of waiting for the lease to expire.
+#[tokio::test(start_paused = true)]
+async fn a_completion_refused_for_its_content_fails_the_job_with_the_reason() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(4)])].into(),
+        complete: Some(Status::invalid_argument(
+            "summary_json: 300000 bytes, at most 262144",
+        )),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, only_failed(1));
+    let calls: Vec<Call> = h.coordinator.calls().into_iter().map(|(_, c)| c).collect();
+    assert_eq!(
+        calls,
+        vec![
+            Call::Register,
+            Call::Lease,
+            beat(4, 0.0, 0),
+            completed(4, &[], ""),
+            failed(
+                4,
+                "the coordinator refused the job's completion (InvalidArgument): \
+                 summary_json: 300000 bytes, at most 262144",
+                false
+            ),
+            Call::Lease,
+        ]
+    );
+}
+
+/// A completion lost in transit is sent again (after 200 ms) and counts once it lands.
+#[tokio::test(start_paused = true)]
+async fn a_completion_that_fails_in_transit_is_retried() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(2)])].into(),
+        complete: Some(Status::unavailable("connection reset")),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, only_completed(1));
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.0), Call::Lease),
+            (secs(0.0), beat(2, 0.0, 0)),
+            (secs(0.0), completed(2, &[], "")),
+            (secs(0.2), completed(2, &[], "")),
+            (secs(0.2), Call::Lease),
+        ]
+    );
+}
+
+/// A coordinator that answers but cannot register yet (its store restarting) is asked again
+/// with backoff; a standalone worker does not give up on its first try.
+#[tokio::test(start_paused = true)]
+async fn the_first_registration_is_retried_while_the_coordinator_is_unavailable() {
+    let h = Harness::new(Script {
+        registers: [
+            Err(Status::unavailable("store not ready")),
+            Err(Status::unavailable("store not ready")),
+            Ok(()),
+        ]
+        .into(),
+        ..Script::default()
+    });
+    let stats = h
+        .run(
+            config(secs(10.0), None),
+            Jobs(|_ctx: JobContext| async { Ok(JobOutcome::default()) }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, AgentStats::default());
+    assert_eq!(
+        h.coordinator.calls(),
+        vec![
+            (secs(0.0), Call::Register),
+            (secs(0.1), Call::Register),
+            (secs(0.3), Call::Register),
+            (secs(0.3), Call::Lease),
+        ]
+    );
+    assert_eq!(h.coordinator.worker_id(), "w1");
+}

@@ -75,6 +75,18 @@ impl EvalRecord {
         out
     }
 
+    /// The record without its per-trial results and example frames, as compact JSON: what an
+    /// `evaluate` job completes with (`CompleteJob.summary_json`, the coordinator's
+    /// `GetReport`). Its size does not grow with the number of trials, so a completion stays
+    /// far below the coordinator's summary limit whatever the spec's trial count; the whole
+    /// record is the job's artifact.
+    pub fn completion_summary_json(&self) -> String {
+        let mut compact = self.clone();
+        compact.summary.results = Vec::new();
+        compact.summary.example = None;
+        serde_json::to_string(&compact).expect("an eval record serialises")
+    }
+
     /// Parses and checks record JSON read from `key`.
     pub fn from_json(key: &str, bytes: &[u8]) -> Result<Self> {
         let bad = |reason: String| Error::InvalidJson {
@@ -124,5 +136,53 @@ impl EvalRecord {
     pub async fn read(store: &ArtifactStore, reference: &ArtifactRef) -> Result<Self> {
         let bytes = store.get_verified(reference).await?;
         Self::from_json(&reference.key, &bytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pushgen_sim::evaluation::TrialResult;
+
+    /// The spec allows 100,000 trials a size; the whole record of that many is megabytes, far
+    /// over the coordinator's 256 KiB summary limit, while the completion summary stays the
+    /// same small size and still parses as a record.
+    #[test]
+    fn the_completion_summary_does_not_grow_with_the_trials() {
+        let trials = 100_000;
+        let results: Vec<TrialResult> = (0..trials)
+            .map(|index| TrialResult {
+                index,
+                success: index % 10 != 0,
+                pushes: 7,
+                travel_m: 0.3,
+                final_ori_deg: 1.5,
+                error: None,
+            })
+            .collect();
+        let successes = results.iter().filter(|r| r.success).count();
+        let record = EvalRecord::new(
+            Split::Novel,
+            EvalSummary {
+                policy: "learned".into(),
+                size_cm: (8.0, 18.0),
+                trials,
+                successes,
+                success_rate: successes as f64 / trials as f64,
+                success_ci95: (0.89, 0.91),
+                mean_travel_m: Some(0.3),
+                mean_pushes: Some(7.0),
+                results,
+                example: None,
+            },
+        );
+        assert!(record.to_json_bytes().len() > 256 * 1024);
+        let summary = record.completion_summary_json();
+        assert!(summary.len() < 1024, "{} bytes: {summary}", summary.len());
+        let back = EvalRecord::from_json("eval/learned/8x18.json", summary.as_bytes()).unwrap();
+        assert_eq!(back.summary.trials, trials);
+        assert_eq!(back.summary.successes, successes);
+        assert_eq!(back.split, Split::Novel);
+        assert!(back.summary.results.is_empty());
     }
 }

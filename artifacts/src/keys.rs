@@ -62,7 +62,8 @@ pub fn eval_key(campaign_id: &str, policy: &str, size: CuboidSize) -> String {
 }
 
 /// `step-{step:08}`: the file stem of a checkpoint's weights (`.safetensors`) and metadata
-/// (`.json`), under a campaign's `checkpoints/` and in a local checkpoint directory alike.
+/// (`.json`) in a local checkpoint directory, and the start of a campaign checkpoint's stem
+/// (see [`checkpoint_weights_key`]).
 pub fn checkpoint_stem(step: u64) -> String {
     format!("step-{step:08}")
 }
@@ -76,22 +77,75 @@ pub fn parse_checkpoint_meta_file(name: &str) -> Option<u64> {
     digits.parse().ok()
 }
 
-/// `campaigns/{id}/checkpoints/step-{step:08}.safetensors`: checkpoint weights.
-pub fn checkpoint_weights_key(campaign_id: &str, step: u64) -> String {
+/// Hex digits of the weights' sha256 in a campaign checkpoint's key.
+const CHECKPOINT_KEY_SHA_DIGITS: usize = 16;
+
+/// `step-{step:08}-{sha16}`: the stem of a checkpoint in a campaign, named by its step and
+/// the first 16 hex digits of its weights' sha256.
+///
+/// Training is not bit-reproducible across thread counts, so two attempts of one train job
+/// (a zombie whose lease expired, and the job's new holder) can write different weights for
+/// the same step. Naming the files by their content keeps every published key immutable
+/// (puts are create-only): the attempts write side by side, the coordinator's record says
+/// which one counts, and the report job sweeps the others away.
+fn campaign_checkpoint_stem(step: u64, weights_sha256: &str) -> String {
+    let digits = weights_sha256
+        .get(..CHECKPOINT_KEY_SHA_DIGITS)
+        .unwrap_or(weights_sha256);
+    format!("{}-{digits}", checkpoint_stem(step))
+}
+
+/// `campaigns/{id}/checkpoints/`: where a campaign's checkpoints lie.
+pub fn checkpoints_prefix(campaign_id: &str) -> String {
+    format!("{}checkpoints/", campaign_prefix(campaign_id))
+}
+
+/// `campaigns/{id}/checkpoints/step-{step:08}-{sha16}.safetensors`: checkpoint weights.
+pub fn checkpoint_weights_key(campaign_id: &str, step: u64, weights_sha256: &str) -> String {
     format!(
-        "{}checkpoints/{}.safetensors",
-        campaign_prefix(campaign_id),
-        checkpoint_stem(step)
+        "{}{}.safetensors",
+        checkpoints_prefix(campaign_id),
+        campaign_checkpoint_stem(step, weights_sha256)
     )
 }
 
-/// `campaigns/{id}/checkpoints/step-{step:08}.json`: checkpoint metadata.
-pub fn checkpoint_meta_key(campaign_id: &str, step: u64) -> String {
+/// `campaigns/{id}/checkpoints/step-{step:08}-{sha16}.json`: the metadata of the weights
+/// with that sha256.
+pub fn checkpoint_meta_key(campaign_id: &str, step: u64, weights_sha256: &str) -> String {
     format!(
-        "{}checkpoints/{}.json",
-        campaign_prefix(campaign_id),
-        checkpoint_stem(step)
+        "{}{}.json",
+        checkpoints_prefix(campaign_id),
+        campaign_checkpoint_stem(step, weights_sha256)
     )
+}
+
+/// The weights key that belongs with a campaign checkpoint's metadata key (`.json` ->
+/// `.safetensors`), or None for a key that is not checkpoint metadata.
+pub fn checkpoint_weights_key_of_meta(meta_key: &str) -> Option<String> {
+    parse_checkpoint_key(meta_key)?;
+    Some(format!("{}.safetensors", meta_key.strip_suffix(".json")?))
+}
+
+/// The step of a campaign checkpoint key (weights or metadata,
+/// `.../checkpoints/step-00000500-0123456789abcdef.json` -> 500), or None for another key.
+pub fn parse_checkpoint_key(key: &str) -> Option<u64> {
+    let (dir, file) = key.rsplit_once('/')?;
+    if !dir.ends_with("/checkpoints") {
+        return None;
+    }
+    let stem = file
+        .strip_suffix(".json")
+        .or_else(|| file.strip_suffix(".safetensors"))?;
+    let (digits, sha) = stem.strip_prefix("step-")?.split_once('-')?;
+    let hex = |s: &str| s.bytes().all(|b| b.is_ascii_hexdigit());
+    if digits.len() < 8
+        || !digits.bytes().all(|b| b.is_ascii_digit())
+        || sha.is_empty()
+        || !hex(sha)
+    {
+        return None;
+    }
+    digits.parse().ok()
 }
 
 /// `campaigns/{id}/report/{file}`: a report file (`table1.md`, `table1.json`, `*.png`).
@@ -164,13 +218,39 @@ mod tests {
             eval_key(c, "baseline", s("6.5x14")),
             "campaigns/c42/eval/baseline/6.5x14.json"
         );
+        let sha = "0123456789abcdef".repeat(4);
         assert_eq!(
-            checkpoint_weights_key(c, 1200),
-            "campaigns/c42/checkpoints/step-00001200.safetensors"
+            checkpoint_weights_key(c, 1200, &sha),
+            "campaigns/c42/checkpoints/step-00001200-0123456789abcdef.safetensors"
         );
         assert_eq!(
-            checkpoint_meta_key(c, 1200),
-            "campaigns/c42/checkpoints/step-00001200.json"
+            checkpoint_meta_key(c, 1200, &sha),
+            "campaigns/c42/checkpoints/step-00001200-0123456789abcdef.json"
+        );
+        assert_eq!(
+            checkpoint_weights_key_of_meta(&checkpoint_meta_key(c, 1200, &sha)),
+            Some(checkpoint_weights_key(c, 1200, &sha))
+        );
+        assert_eq!(
+            parse_checkpoint_key(&checkpoint_meta_key(c, 1200, &sha)),
+            Some(1200)
+        );
+        assert_eq!(
+            parse_checkpoint_key(&checkpoint_weights_key(c, 7, &sha)),
+            Some(7)
+        );
+        for not_one in [
+            "campaigns/c42/checkpoints/step-00001200.json",
+            "campaigns/c42/checkpoints/step-00001200-xyz.json",
+            "campaigns/c42/report/step-00001200-0123.json",
+            "campaigns/c42/checkpoints/step-12-0123.json",
+        ] {
+            assert_eq!(parse_checkpoint_key(not_one), None, "{not_one}");
+            assert_eq!(checkpoint_weights_key_of_meta(not_one), None, "{not_one}");
+        }
+        assert_eq!(
+            checkpoint_weights_key_of_meta(&checkpoint_weights_key(c, 1200, &sha)),
+            None
         );
         assert_eq!(parse_checkpoint_meta_file("step-00001200.json"), Some(1200));
         assert_eq!(

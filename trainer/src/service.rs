@@ -10,7 +10,10 @@ use crate::data::{DataError, ShardInfo, ShardSource};
 use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
 use crate::train::Control;
 use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
-use pushgen_artifacts::keys::{checkpoint_meta_key, checkpoint_weights_key};
+use pushgen_artifacts::keys::{
+    checkpoint_meta_key, checkpoint_weights_key, checkpoint_weights_key_of_meta,
+    parse_checkpoint_key,
+};
 use pushgen_artifacts::{ArtifactKind, ArtifactRef, ArtifactStore, EvalRecord};
 use pushgen_proto::{JobParams, derive_seed, v1};
 use serde_json::json;
@@ -108,31 +111,27 @@ fn store_error(what: &str, e: impl std::fmt::Display) -> CheckpointError {
 }
 
 impl StoreCheckpoints {
-    fn pair(&self, step: u64) -> Option<(ArtifactRef, ArtifactRef)> {
-        let (wk, mk) = (
-            checkpoint_weights_key(self.ctx.campaign_id(), step),
-            checkpoint_meta_key(self.ctx.campaign_id(), step),
-        );
-        let find = |k: &str| {
-            self.published
-                .iter()
-                .chain(&self.written)
-                .find(|r| r.key == k)
-                .cloned()
-        };
-        Some((find(&wk)?, find(&mk)?))
+    /// Every checkpoint this job has (published under earlier leases, or written by this
+    /// one), as `(weights, meta)` pairs.
+    fn pairs(&self) -> Vec<(ArtifactRef, ArtifactRef)> {
+        let known: Vec<&ArtifactRef> = self.published.iter().chain(&self.written).collect();
+        known
+            .iter()
+            .filter(|r| r.kind == ArtifactKind::CheckpointMeta)
+            .filter_map(|m| {
+                let wk = checkpoint_weights_key_of_meta(&m.key)?;
+                let w = known.iter().find(|r| r.key == wk)?;
+                Some(((*w).clone(), (*m).clone()))
+            })
+            .collect()
     }
-}
 
-/// The step in a checkpoint key (`.../checkpoints/step-00000500.json`).
-fn step_of(key: &str) -> Option<u64> {
-    key.rsplit('/')
-        .next()?
-        .strip_prefix("step-")?
-        .split('.')
-        .next()?
-        .parse()
-        .ok()
+    /// The stored `(weights, meta)` of checkpoint `c`, if this job has stored it.
+    fn pair_of(&self, c: &Checkpoint) -> Option<(ArtifactRef, ArtifactRef)> {
+        let meta_key =
+            checkpoint_meta_key(self.ctx.campaign_id(), c.meta.step, &c.meta.weights_sha256);
+        self.pairs().into_iter().find(|(_, m)| m.key == meta_key)
+    }
 }
 
 /// Reads the checkpoint `(weights, meta)` back, verified.
@@ -153,20 +152,14 @@ fn read_checkpoint(
 
 impl CheckpointStore for StoreCheckpoints {
     fn latest(&self) -> Result<Option<Checkpoint>, CheckpointError> {
-        let mut steps: Vec<u64> = self
-            .published
-            .iter()
-            .chain(&self.written)
-            .filter(|r| r.kind == ArtifactKind::CheckpointMeta)
-            .filter_map(|r| step_of(&r.key))
-            .collect();
-        steps.sort_unstable();
-        for step in steps.into_iter().rev() {
-            if let Some((w, m)) = self.pair(step) {
-                return read_checkpoint(&self.handle, &self.ctx.store, &w, &m).map(Some);
-            }
+        let latest = self
+            .pairs()
+            .into_iter()
+            .max_by_key(|(_, m)| parse_checkpoint_key(&m.key));
+        match latest {
+            Some((w, m)) => read_checkpoint(&self.handle, &self.ctx.store, &w, &m).map(Some),
+            None => Ok(None),
         }
-        Ok(None)
     }
 
     fn save(&mut self, c: &Checkpoint) -> Result<(), CheckpointError> {
@@ -178,7 +171,7 @@ impl CheckpointStore for StoreCheckpoints {
             .block_on(async {
                 let w = store
                     .put(
-                        &checkpoint_weights_key(&cid, step),
+                        &checkpoint_weights_key(&cid, step, &c.meta.weights_sha256),
                         c.weights.clone(),
                         ArtifactKind::Checkpoint,
                         step,
@@ -186,7 +179,7 @@ impl CheckpointStore for StoreCheckpoints {
                     .await?;
                 let m = store
                     .put(
-                        &checkpoint_meta_key(&cid, step),
+                        &checkpoint_meta_key(&cid, step, &c.meta.weights_sha256),
                         c.meta_json(),
                         ArtifactKind::CheckpointMeta,
                         step,
@@ -261,7 +254,7 @@ async fn train_job(ctx: &JobContext, device: Device) -> Result<JobOutcome, JobEr
         .checkpoint
         .as_ref()
         .ok_or_else(|| JobError::permanent("training ended without a checkpoint"))?;
-    let (w, m) = checkpoints.pair(last.meta.step).ok_or_else(|| {
+    let (w, m) = checkpoints.pair_of(last).ok_or_else(|| {
         JobError::permanent("the final checkpoint was not written to the artifact store")
     })?;
     Ok(JobOutcome {
@@ -286,13 +279,11 @@ async fn learned_eval_job(
     let weights = ctx.inputs(ArtifactKind::Checkpoint)?;
     let meta = metas
         .iter()
-        .max_by_key(|r| step_of(&r.key))
+        .max_by_key(|r| parse_checkpoint_key(&r.key))
         .ok_or_else(|| JobError::permanent("evaluate(learned) got no checkpoint"))?
         .clone();
-    let step = step_of(&meta.key);
-    let w = weights
-        .iter()
-        .find(|r| step_of(&r.key) == step)
+    let w = checkpoint_weights_key_of_meta(&meta.key)
+        .and_then(|wk| weights.iter().find(|r| r.key == wk))
         .ok_or_else(|| JobError::permanent(format!("no weights for {}", meta.key)))?
         .clone();
     let store = ctx.store.clone();
@@ -310,27 +301,13 @@ async fn learned_eval_job(
     let out = record.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         outputs: vec![out],
-        summary_json: String::from_utf8(record.to_json_bytes())
-            .map_err(|e| JobError::permanent(format!("eval JSON: {e}")))?,
+        summary_json: record.completion_summary_json(),
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn checkpoint_keys_give_their_step() {
-        assert_eq!(
-            step_of("campaigns/c/checkpoints/step-00000500.json"),
-            Some(500)
-        );
-        assert_eq!(
-            step_of("campaigns/c/checkpoints/step-00001000.safetensors"),
-            Some(1000)
-        );
-        assert_eq!(step_of("campaigns/c/report/table1.json"), None);
-    }
 
     #[test]
     fn the_train_settings_come_from_the_spec() {

@@ -8,7 +8,7 @@
 use crate::seeds;
 use anyhow::Context;
 use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
-use pushgen_artifacts::keys::{expert_key, transitions_key};
+use pushgen_artifacts::keys::{checkpoints_prefix, expert_key, transitions_key};
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardWriter,
     Table1, example_strips,
@@ -312,13 +312,13 @@ async fn evaluate_job(
     let out = record.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         outputs: vec![out],
-        summary_json: String::from_utf8(record.to_json_bytes())
-            .map_err(|e| JobError::permanent(format!("eval JSON: {e}")))?,
+        summary_json: record.completion_summary_json(),
     })
 }
 
 async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
     let inputs: Vec<ArtifactRef> = ctx.all_inputs()?;
+    let swept = sweep_unregistered_checkpoints(ctx, &inputs).await?;
     let mut records = Vec::new();
     for r in inputs.iter().filter(|r| r.kind == ArtifactKind::Eval) {
         records.push(EvalRecord::read(&ctx.store, r).await?);
@@ -350,8 +350,37 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
     outputs.push(manifest_ref);
     Ok(JobOutcome {
         outputs,
-        summary_json: json!({ "markdown": markdown, "json": table_json }).to_string(),
+        summary_json: json!({ "markdown": markdown, "json": table_json, "swept": swept })
+            .to_string(),
     })
+}
+
+/// Deletes every object under the campaign's `checkpoints/` that no registered artifact
+/// names, and returns their keys. Those are the checkpoints of train attempts whose lease was
+/// lost (a zombie trainer, or one killed between writing a checkpoint and registering it):
+/// checkpoint keys carry their content's hash (training depends on the thread count), so
+/// such attempts write beside the registered ones instead of over them. The report job runs
+/// last, once the train job and everything reading its checkpoints have succeeded, and its
+/// inputs are every registered artifact of the campaign.
+async fn sweep_unregistered_checkpoints(
+    ctx: &JobContext,
+    registered: &[ArtifactRef],
+) -> Result<Vec<String>, JobError> {
+    let registered: std::collections::BTreeSet<&str> =
+        registered.iter().map(|r| r.key.as_str()).collect();
+    let mut swept = Vec::new();
+    for object in ctx
+        .store
+        .list(&checkpoints_prefix(ctx.campaign_id()))
+        .await?
+    {
+        if !registered.contains(object.key.as_str()) {
+            ctx.store.delete(&object.key).await?;
+            tracing::info!(key = %object.key, "deleted an unregistered checkpoint");
+            swept.push(object.key);
+        }
+    }
+    Ok(swept)
 }
 
 /// The stage that wrote `key` (its first path component under the campaign prefix).

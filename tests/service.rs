@@ -131,9 +131,9 @@ fn smoke_campaign_end_to_end_with_two_workers() {
     for kind in ["transitions", "solve", "rollouts", "evaluate", "report"] {
         assert!(metrics.contains(kind), "/metrics lacks {kind}:\n{metrics}");
     }
-    let st: serde_json::Value =
-        serde_json::from_str(&http_get(&metrics_addr, "/status").unwrap()).unwrap();
-    assert!(st.is_object(), "{st}");
+    // `/status` shows campaigns and workers by name: without the token it is refused.
+    let refused = http_get(&metrics_addr, "/status").unwrap_err().to_string();
+    assert!(refused.contains(" 401 "), "{refused}");
 
     // The report: Table I as Markdown and JSON.
     let md = pushgen(&["report", &id, "--data", &data_s]);

@@ -11,6 +11,7 @@
 //!   `pushgen bench coordinator`).
 
 pub mod bench;
+mod bounded;
 pub mod dag;
 pub mod metrics;
 pub mod server;

@@ -1,16 +1,22 @@
 //! Metrics on their own HTTP port: Prometheus text at `/metrics`, JSON at `/status`.
 //!
+//! `/metrics` needs no token (scrapers rarely carry one): it holds only counts, by job kind,
+//! stage and state, and no campaign id, name, error or worker name. `/status` lists campaigns
+//! with their errors and the registered workers by name, so it needs the coordinator's bearer
+//! token like every RPC (`authorization: Bearer <token>`); without it the answer is
+//! `401 Unauthorized` and nothing else.
+//!
 //! Counters and histograms are kept in memory as events happen (leases granted and expired,
 //! retries, failures, completions, samples and bytes written, job durations, store batch
 //! sizes); the gauges of jobs by kind and state and of live workers are read from the store
 //! and the worker registry at scrape time, so they are exact after a restart.
 
-use crate::server::{Core, campaign_message};
+use crate::server::{Core, campaign_messages};
 use crate::store::Completed;
 use axum::Router;
 use axum::extract::State;
-use axum::http::{StatusCode, header};
-use axum::response::IntoResponse;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
@@ -273,21 +279,45 @@ async fn metrics_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
     )
 }
 
-async fn status_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
-    let mut campaigns = Vec::new();
-    let rows = match core.store.list_campaigns(20).await {
-        Ok(r) => r,
-        Err(e) => {
-            return (
-                StatusCode::SERVICE_UNAVAILABLE,
-                axum::Json(serde_json::json!({ "error": e.to_string() })),
-            );
-        }
+/// Campaigns `/status` lists, newest first.
+const STATUS_CAMPAIGNS: u32 = 20;
+
+async fn status_handler(State(core): State<Arc<Core>>, headers: HeaderMap) -> Response {
+    let authorized = headers
+        .get(header::AUTHORIZATION)
+        .is_some_and(|v| core.auth.accepts(v.as_bytes()));
+    if !authorized {
+        return (
+            StatusCode::UNAUTHORIZED,
+            [(header::WWW_AUTHENTICATE, "Bearer")],
+            axum::Json(serde_json::json!({
+                "error": "/status needs the coordinator's token: send \
+                          `Authorization: Bearer <token>` (/metrics needs none)"
+            })),
+        )
+            .into_response();
+    }
+    let unavailable = |e: String| {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            axum::Json(serde_json::json!({ "error": e })),
+        )
+            .into_response()
     };
-    for row in rows {
-        if let Ok(c) = campaign_message(core.store.as_ref(), row, false).await {
+    let store = core.store.as_ref();
+    let rows = match store.list_campaigns(STATUS_CAMPAIGNS).await {
+        Ok(r) => r,
+        Err(e) => return unavailable(e.to_string()),
+    };
+    let messages = match campaign_messages(store, rows, false).await {
+        Ok(m) => m,
+        Err(e) => return unavailable(e.message().to_string()),
+    };
+    let campaigns: Vec<serde_json::Value> = messages
+        .into_iter()
+        .map(|c| {
             let t = c.totals.unwrap_or_default();
-            campaigns.push(serde_json::json!({
+            serde_json::json!({
                 "id": c.id,
                 "name": c.name,
                 "state": v1::CampaignState::try_from(c.state).unwrap_or_default().name(),
@@ -297,9 +327,9 @@ async fn status_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
                     "succeeded": t.succeeded, "failed": t.failed, "cancelled": t.cancelled,
                     "total": t.total,
                 },
-            }));
-        }
-    }
+            })
+        })
+        .collect();
     let workers: Vec<serde_json::Value> = core
         .workers
         .snapshot()
@@ -323,4 +353,5 @@ async fn status_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
             "campaigns": campaigns,
         })),
     )
+        .into_response()
 }

@@ -51,6 +51,7 @@ conformance_suite!(
     no_double_grants,
     reopening_keeps_the_data,
     claim_query_uses_the_ready_index,
+    stage_counts_of_many_campaigns,
 );
 
 /// The longest a case may take.
@@ -792,5 +793,42 @@ async fn claim_query_uses_the_ready_index(s: &TestStore) {
             );
         }
         other => panic!("no plan check for backend {other}"),
+    }
+}
+
+/// `stage_counts_of` (ListCampaigns' one query for every listed campaign) gives each campaign
+/// exactly what `stage_counts` gives it alone, across more campaigns than one query reads.
+async fn stage_counts_of_many_campaigns(s: &TestStore) {
+    assert!(s.stage_counts_of(&[]).await.unwrap().is_empty());
+    let mut ids = Vec::new();
+    for i in 0..3 {
+        ids.push(submit(s, &small(), 1_000 + i).await);
+    }
+    // Different counts in each: leases in the first, a completion in the second.
+    let first = lease(s, &["transitions"], 2, 2_000).await;
+    assert_eq!(first.len(), 2);
+    complete(
+        s,
+        &first[0],
+        vec![output(&first[0].job.campaign_id, &first[0], 0)],
+        2_001,
+    )
+    .await
+    .unwrap();
+    let sorted = |mut rows: Vec<store::StageRow>| {
+        rows.sort_by(|a, b| (&a.stage, a.state as i32).cmp(&(&b.stage, b.state as i32)));
+        rows
+    };
+    // Unknown ids have no entry; more ids than one query takes are read in several.
+    let mut asked: Vec<String> = (0..store::STAGE_COUNTS_PER_QUERY + 5)
+        .map(|i| format!("unknown-{i}"))
+        .collect();
+    asked.extend(ids.iter().cloned());
+    let all = s.stage_counts_of(&asked).await.unwrap();
+    assert_eq!(all.len(), ids.len(), "{:?}", all.keys());
+    for id in &ids {
+        let alone = sorted(s.stage_counts(id).await.unwrap());
+        assert!(!alone.is_empty());
+        assert_eq!(sorted(all[id].clone()), alone, "{id}");
     }
 }

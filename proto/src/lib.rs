@@ -8,6 +8,7 @@
 //! - [`job`]: typed job parameters ([`JobParams`]), their artifact-key stems and output keys
 //!   (the service contract's table), and [`derive_seed`].
 //! - [`client`]: connecting to the coordinator with a bearer token (and optional TLS).
+//! - [`FILE_DESCRIPTOR_SET`]: the compiled protocol as an encoded `FileDescriptorSet`.
 
 pub mod client;
 pub mod job;
@@ -19,6 +20,12 @@ pub mod spec;
 pub mod v1 {
     tonic::include_proto!("pushgen.v1");
 }
+
+/// The encoded `google.protobuf.FileDescriptorSet` of `pushgen.proto` (decode it with
+/// `prost_types::FileDescriptorSet`): every service and RPC, for tools and for the tests that
+/// must cover each RPC (auth, bad requests) without a hand-kept list that could miss one.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/pushgen_descriptor.bin"));
 
 pub use client::{
     AuthChannel, BearerToken, ClientError, ClientTls, campaigns_client, connect, connect_campaigns,

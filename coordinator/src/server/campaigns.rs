@@ -1,10 +1,14 @@
 //! The client-facing `Campaigns` service (submit, get, list, watch, cancel, jobs, artifacts,
-//! report), and how a submitted spec becomes its stored campaign.
+//! report), and how a submitted spec becomes its stored campaign. Every handler first checks
+//! its request against the limits of `validation`.
 
 use super::errors::store_status;
-use super::messages::{artifact_record, campaign_message, campaign_or_404, job_info};
+use super::messages::{
+    artifact_record, campaign_message, campaign_messages, campaign_or_404, job_info,
+};
 use super::report::report_response;
 use super::shared::Core;
+use super::validation::{DEFAULT_LIST_CAMPAIGNS, Validate, invalid_argument};
 use super::watch::stream_events;
 use crate::dag;
 use crate::now_ms;
@@ -62,11 +66,14 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::SubmitCampaignRequest>,
     ) -> Result<Response<v1::SubmitCampaignResponse>, Status> {
-        let p = req.into_inner().spec.ok_or_else(|| {
-            Status::invalid_argument("spec: missing: send the campaign spec to submit")
-        })?;
+        let r = req.into_inner();
+        r.validate()?;
+        // `validate` has refused a request without one.
+        let p = r
+            .spec
+            .ok_or_else(|| Status::internal("spec: missing after validation"))?;
         let spec = CampaignSpec::from_proto(&p)
-            .map_err(|e| Status::invalid_argument(format!("invalid campaign spec: {e}")))?;
+            .map_err(|e| invalid_argument(&format!("invalid campaign spec: {e}")))?;
         let id = new_campaign_id();
         let campaign = new_campaign(&id, &spec);
         let jobs = campaign.jobs.len() as u32;
@@ -89,8 +96,10 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::GetCampaignRequest>,
     ) -> Result<Response<v1::Campaign>, Status> {
+        let r = req.into_inner();
+        r.validate()?;
         let store = self.0.store.as_ref();
-        let row = campaign_or_404(store, &req.into_inner().campaign_id).await?;
+        let row = campaign_or_404(store, &r.campaign_id).await?;
         Ok(Response::new(campaign_message(store, row, true).await?))
     }
 
@@ -98,16 +107,15 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::ListCampaignsRequest>,
     ) -> Result<Response<v1::ListCampaignsResponse>, Status> {
-        let limit = match req.into_inner().limit {
-            0 => 100,
-            n => n.min(10_000),
+        let r = req.into_inner();
+        r.validate()?;
+        let limit = match r.limit {
+            0 => DEFAULT_LIST_CAMPAIGNS,
+            n => n,
         };
         let store = self.0.store.as_ref();
         let rows = store.list_campaigns(limit).await.map_err(store_status)?;
-        let mut campaigns = Vec::with_capacity(rows.len());
-        for r in rows {
-            campaigns.push(campaign_message(store, r, true).await?);
-        }
+        let campaigns = campaign_messages(store, rows, true).await?;
         Ok(Response::new(v1::ListCampaignsResponse { campaigns }))
     }
 
@@ -117,7 +125,9 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::WatchCampaignRequest>,
     ) -> Result<Response<Self::WatchCampaignStream>, Status> {
-        let id = req.into_inner().campaign_id;
+        let r = req.into_inner();
+        r.validate()?;
+        let id = r.campaign_id;
         campaign_or_404(self.0.store.as_ref(), &id).await?;
         let (tx, rx) = mpsc::channel(256);
         tokio::spawn(stream_events(self.0.clone(), id, tx));
@@ -128,7 +138,9 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::CancelCampaignRequest>,
     ) -> Result<Response<v1::CancelCampaignResponse>, Status> {
-        let id = req.into_inner().campaign_id;
+        let r = req.into_inner();
+        r.validate()?;
+        let id = r.campaign_id;
         let c = self
             .0
             .store
@@ -148,17 +160,13 @@ impl Campaigns for CampaignsService {
         req: Request<v1::ListJobsRequest>,
     ) -> Result<Response<v1::ListJobsResponse>, Status> {
         let r = req.into_inner();
+        r.validate()?;
         let store = self.0.store.as_ref();
         campaign_or_404(store, &r.campaign_id).await?;
+        // `validate` has refused a value that is no job state.
         let state = match v1::JobState::try_from(r.state) {
-            Ok(v1::JobState::Unspecified) => None,
+            Ok(v1::JobState::Unspecified) | Err(_) => None,
             Ok(s) => Some(s),
-            Err(_) => {
-                return Err(Status::invalid_argument(format!(
-                    "state: {} is not a job state",
-                    r.state
-                )));
-            }
         };
         let jobs = store
             .list_jobs(&r.campaign_id, state)
@@ -173,7 +181,9 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::ListArtifactsRequest>,
     ) -> Result<Response<v1::ListArtifactsResponse>, Status> {
-        let id = req.into_inner().campaign_id;
+        let r = req.into_inner();
+        r.validate()?;
+        let id = r.campaign_id;
         let store = self.0.store.as_ref();
         campaign_or_404(store, &id).await?;
         let mut rows = store.list_artifacts(&id, 0).await.map_err(store_status)?;
@@ -187,7 +197,9 @@ impl Campaigns for CampaignsService {
         &self,
         req: Request<v1::GetReportRequest>,
     ) -> Result<Response<v1::GetReportResponse>, Status> {
-        let id = req.into_inner().campaign_id;
+        let r = req.into_inner();
+        r.validate()?;
+        let id = r.campaign_id;
         let store = self.0.store.as_ref();
         let row = campaign_or_404(store, &id).await?;
         let jobs = store

@@ -3,7 +3,7 @@
 
 use super::errors::store_status;
 use crate::dag;
-use crate::store::{ArtifactRow, CampaignRow, JobRow, JobStore};
+use crate::store::{ArtifactRow, CampaignRow, JobRow, JobStore, StageRow};
 use prost::Message;
 use pushgen_proto::v1;
 use tonic::Status;
@@ -16,10 +16,36 @@ pub(crate) async fn campaign_message(
     with_spec: bool,
 ) -> Result<v1::Campaign, Status> {
     let stages_rows = store.stage_counts(&row.id).await.map_err(store_status)?;
+    campaign_from_rows(row, &stages_rows, with_spec)
+}
+
+/// [`campaign_message`] of each of `rows`, in their order, with the stage counts of all of
+/// them read in one query (`ListCampaigns`, `/status`).
+pub(crate) async fn campaign_messages(
+    store: &dyn JobStore,
+    rows: Vec<CampaignRow>,
+    with_spec: bool,
+) -> Result<Vec<v1::Campaign>, Status> {
+    let ids: Vec<String> = rows.iter().map(|r| r.id.clone()).collect();
+    let mut counts = store.stage_counts_of(&ids).await.map_err(store_status)?;
+    rows.into_iter()
+        .map(|row| {
+            let stages = counts.remove(&row.id).unwrap_or_default();
+            campaign_from_rows(row, &stages, with_spec)
+        })
+        .collect()
+}
+
+/// The campaign message of `row` with its stage counts `stages_rows`.
+fn campaign_from_rows(
+    row: CampaignRow,
+    stages_rows: &[StageRow],
+    with_spec: bool,
+) -> Result<v1::Campaign, Status> {
     let mut stages: Vec<v1::StageStatus> = Vec::new();
     let mut totals = v1::JobCounts::default();
     let mut order: Vec<&str> = dag::STAGES.to_vec();
-    for s in &stages_rows {
+    for s in stages_rows {
         if !order.contains(&s.stage.as_str()) {
             order.push(&s.stage);
         }

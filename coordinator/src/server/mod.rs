@@ -11,7 +11,8 @@
 //! - `reaper`: takes back expired leases;
 //! - [`campaigns`] and [`workers`]: the two services; `watch`: `WatchCampaign`'s events;
 //!   `messages`: protocol messages from store rows; `report`: `GetReport`'s answer;
-//!   `validation`: checks of what workers send; `errors`: store errors as gRPC statuses.
+//!   [`validation`]: the limit of every request field and the checks every RPC runs first;
+//!   `errors`: store errors as gRPC statuses.
 //!
 //! `LeaseJobs` with `wait_ms` long-polls: it waits on a notification that jobs may have become
 //! ready (a submission, a completion that unblocked dependants, a requeue, a release), and
@@ -29,13 +30,13 @@ mod registry;
 mod report;
 mod shared;
 mod spec_cache;
-mod validation;
+pub mod validation;
 mod watch;
 pub mod workers;
 
 pub use auth::Auth;
 pub use campaigns::{CampaignsService, decode_params, new_campaign, new_campaign_id};
-pub(crate) use messages::campaign_message;
+pub(crate) use messages::campaign_messages;
 pub(crate) use shared::Core;
 pub use workers::WorkersService;
 
@@ -48,14 +49,10 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
+pub use validation::{MAX_LEASE_JOBS, MAX_REQUEST_BYTES, MAX_SUMMARY_BYTES, MAX_WAIT_MS};
+
 /// Most calls one batch transaction serves.
 pub const MAX_BATCH: usize = 128;
-/// Largest `summary_json` accepted.
-pub const MAX_SUMMARY_BYTES: usize = 256 * 1024;
-/// Longest `wait_ms` honoured.
-pub const MAX_WAIT_MS: u32 = 60_000;
-/// Most jobs one `LeaseJobs` call grants.
-pub const MAX_LEASE_JOBS: u32 = 256;
 
 /// PEM files of the server's TLS identity.
 #[derive(Debug, Clone)]
@@ -198,14 +195,16 @@ where
         .set_service_status("", tonic_health::ServingStatus::Serving)
         .await;
 
-    let auth = Auth::new(&config.token);
-    let limit = pushgen_proto::client::MAX_MESSAGE_BYTES;
+    let auth = core.auth.clone();
+    // Requests are small (`MAX_REQUEST_BYTES` bounds what one can make the server decode);
+    // answers (a campaign's jobs) can be large.
+    let answer_limit = pushgen_proto::client::MAX_MESSAGE_BYTES;
     let campaigns = CampaignsServer::new(CampaignsService(core.clone()))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+        .max_decoding_message_size(MAX_REQUEST_BYTES)
+        .max_encoding_message_size(answer_limit);
     let workers = WorkersServer::new(WorkersService(core.clone()))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+        .max_decoding_message_size(MAX_REQUEST_BYTES)
+        .max_encoding_message_size(answer_limit);
     let mut builder = Server::builder().tcp_nodelay(true);
     if let Some(tls) = &config.tls {
         pushgen_proto::client::install_crypto_provider();

@@ -1,8 +1,9 @@
 //! The state that the services, the batchers, the reaper and the metrics server share.
 
 use super::Config;
+use super::auth::Auth;
 use super::batching::BatchQueues;
-use super::registry::WorkerRegistry;
+use super::registry::{MAX_WORKERS, WorkerRegistry, eviction_horizon};
 use super::spec_cache::SpecCache;
 use crate::metrics::Metrics;
 use crate::store::SharedStore;
@@ -13,6 +14,8 @@ use tokio::sync::{Notify, watch};
 pub(crate) struct Core {
     pub(crate) store: SharedStore,
     pub(crate) config: Config,
+    /// The bearer-token check of every RPC and of `/status`.
+    pub(crate) auth: Auth,
     pub(crate) metrics: Metrics,
     pub(crate) workers: WorkerRegistry,
     pub(crate) specs: SpecCache,
@@ -31,7 +34,8 @@ impl Core {
         Self {
             store: config.store.clone(),
             metrics: Metrics::new(),
-            workers: WorkerRegistry::default(),
+            auth: Auth::new(&config.token),
+            workers: WorkerRegistry::new(eviction_horizon(config.heartbeat_interval), MAX_WORKERS),
             specs: SpecCache::default(),
             batches,
             ready: Notify::new(),

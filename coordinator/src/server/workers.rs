@@ -1,13 +1,11 @@
 //! The worker-facing `Workers` service: register, lease (long-polling), heartbeat, complete,
-//! fail, release, publish. Leases and completions go through the batchers.
+//! fail, release, publish. Leases and completions go through the batchers. Every handler
+//! first checks its request against the limits of `validation`.
 
 use super::errors::store_status;
 use super::registry::WorkerInfo;
 use super::shared::Core;
-use super::validation::{
-    check_artifact, check_capabilities, check_summary, parse_kinds, parse_policies,
-};
-use super::{MAX_LEASE_JOBS, MAX_WAIT_MS};
+use super::validation::{Validate, check_capabilities, kept_error, parse_kinds, parse_policies};
 use crate::dag;
 use crate::now_ms;
 use crate::store::{Beat, Completion, Lease, LeaseRequest};
@@ -17,9 +15,6 @@ use pushgen_proto::{campaign_prefix, derive_seed, v1};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::{Request, Response, Status};
-
-/// The longest error message of a failure report that is kept, in characters.
-const MAX_ERROR_CHARS: usize = 16 * 1024;
 
 /// The worker-facing service.
 pub struct WorkersService(pub(crate) Arc<Core>);
@@ -59,6 +54,7 @@ impl Workers for WorkersService {
         req: Request<v1::RegisterWorkerRequest>,
     ) -> Result<Response<v1::RegisterWorkerResponse>, Status> {
         let r = req.into_inner();
+        r.validate()?;
         let kinds = parse_kinds(&r.kinds)?;
         let policies = parse_policies(&r.eval_policies)?;
         check_capabilities(&kinds, &policies)?;
@@ -84,12 +80,13 @@ impl Workers for WorkersService {
         req: Request<v1::LeaseJobsRequest>,
     ) -> Result<Response<v1::LeaseJobsResponse>, Status> {
         let r = req.into_inner();
-        let info = self.0.workers.touch(&r.worker_id)?;
+        r.validate()?;
         let mut kinds = parse_kinds(&r.kinds)?;
+        let mut policies = parse_policies(&r.eval_policies)?;
+        let info = self.0.workers.touch(&r.worker_id)?;
         if kinds.is_empty() {
             kinds = info.kinds.clone();
         }
-        let mut policies = parse_policies(&r.eval_policies)?;
         if policies.is_empty() {
             policies = info.policies.clone();
         }
@@ -98,10 +95,10 @@ impl Workers for WorkersService {
         let request = LeaseRequest {
             worker_id: r.worker_id,
             stages: dag::lease_stages(&kinds, &policies),
-            max: r.max_jobs.clamp(1, MAX_LEASE_JOBS),
+            max: r.max_jobs.max(1),
             ttl_ms: ttl.as_millis() as i64,
         };
-        let deadline = Instant::now() + Duration::from_millis(r.wait_ms.min(MAX_WAIT_MS) as u64);
+        let deadline = Instant::now() + Duration::from_millis(u64::from(r.wait_ms));
         let leases = loop {
             // Listen before asking, so that a wake-up between the answer and the wait is
             // not lost.
@@ -135,6 +132,7 @@ impl Workers for WorkersService {
         req: Request<v1::HeartbeatRequest>,
     ) -> Result<Response<v1::HeartbeatResponse>, Status> {
         let r = req.into_inner();
+        r.validate()?;
         self.0.workers.touch(&r.worker_id)?;
         let beats: Vec<Beat> = r
             .leases
@@ -142,11 +140,7 @@ impl Workers for WorkersService {
             .map(|l| Beat {
                 job_id: l.job_id as i64,
                 token: l.lease_token.clone(),
-                progress: if l.progress.is_finite() {
-                    l.progress
-                } else {
-                    0.0
-                },
+                progress: l.progress,
                 samples: l.samples as i64,
             })
             .collect();
@@ -181,10 +175,7 @@ impl Workers for WorkersService {
         req: Request<v1::CompleteJobRequest>,
     ) -> Result<Response<v1::CompleteJobResponse>, Status> {
         let r = req.into_inner();
-        for (i, a) in r.outputs.iter().enumerate() {
-            check_artifact(a, &format!("outputs[{i}]"))?;
-        }
-        check_summary(&r.summary_json)?;
+        r.validate()?;
         let done = self
             .0
             .batches
@@ -205,7 +196,8 @@ impl Workers for WorkersService {
         req: Request<v1::FailJobRequest>,
     ) -> Result<Response<v1::FailJobResponse>, Status> {
         let r = req.into_inner();
-        let error: String = r.error.chars().take(MAX_ERROR_CHARS).collect();
+        r.validate()?;
+        let error = kept_error(&r.error);
         let f = self
             .0
             .store
@@ -243,6 +235,7 @@ impl Workers for WorkersService {
         req: Request<v1::ReleaseJobRequest>,
     ) -> Result<Response<v1::ReleaseJobResponse>, Status> {
         let r = req.into_inner();
+        r.validate()?;
         self.0
             .store
             .release(r.job_id as i64, &r.lease_token, now_ms())
@@ -258,10 +251,11 @@ impl Workers for WorkersService {
         req: Request<v1::PublishArtifactRequest>,
     ) -> Result<Response<v1::PublishArtifactResponse>, Status> {
         let r = req.into_inner();
+        r.validate()?;
+        // `validate` has refused a request without one.
         let a = r
             .artifact
-            .ok_or_else(|| Status::invalid_argument("artifact: missing"))?;
-        check_artifact(&a, "artifact")?;
+            .ok_or_else(|| Status::internal("artifact: missing after validation"))?;
         self.0
             .store
             .publish(r.job_id as i64, &r.lease_token, &a, now_ms())

@@ -24,6 +24,7 @@ pub mod sqlite;
 
 use async_trait::async_trait;
 use pushgen_proto::v1;
+use std::collections::HashMap;
 use std::sync::Arc;
 
 pub use postgres::PostgresStore;
@@ -61,6 +62,10 @@ pub enum StoreError {
 
 /// Result of the store.
 pub type StoreResult<T> = Result<T, StoreError>;
+
+/// Most campaigns whose counts one query of [`JobStore::stage_counts_of`] reads (well under
+/// the bind-parameter limits of SQLite and PostgreSQL).
+pub const STAGE_COUNTS_PER_QUERY: usize = 1_000;
 
 /// How failed attempts are retried.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -375,6 +380,14 @@ pub trait JobStore: Send + Sync + 'static {
 
     /// Job counts of a campaign by (stage, state).
     async fn stage_counts(&self, campaign_id: &str) -> StoreResult<Vec<StageRow>>;
+
+    /// [`JobStore::stage_counts`] of several campaigns by campaign id, in one query per
+    /// [`STAGE_COUNTS_PER_QUERY`] campaigns (a list of campaigns costs a fixed number of
+    /// queries, not one per campaign). An unknown id has no entry.
+    async fn stage_counts_of(
+        &self,
+        campaign_ids: &[String],
+    ) -> StoreResult<HashMap<String, Vec<StageRow>>>;
 
     /// A campaign's jobs by id, optionally in one state, with their dependencies.
     async fn list_jobs(

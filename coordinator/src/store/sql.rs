@@ -40,11 +40,35 @@ pub(crate) const SELECT_CAMPAIGN: &str = "SELECT * FROM campaigns WHERE id = $1"
 pub(crate) const LIST_CAMPAIGNS: &str =
     "SELECT * FROM campaigns ORDER BY created_ms DESC, id DESC LIMIT $1";
 
+/// The per-(stage, state) aggregates of jobs that [`STAGE_COUNTS`] and
+/// [`STAGE_COUNTS_OF_CAMPAIGNS`] select: `n` jobs, `p` their summed progress, `s` their
+/// summed samples (a macro so that statements can `concat!` it).
+macro_rules! stage_aggregates {
+    () => {
+        "stage, state, COUNT(*) AS n, \
+         CAST(COALESCE(SUM(progress), 0.0) AS DOUBLE PRECISION) AS p, \
+         CAST(COALESCE(SUM(samples), 0) AS BIGINT) AS s"
+    };
+}
+
 /// A campaign's job counts, progress and samples by (stage, state): `$1` campaign.
-pub(crate) const STAGE_COUNTS: &str = "SELECT stage, state, COUNT(*) AS n, \
-     CAST(COALESCE(SUM(progress), 0.0) AS DOUBLE PRECISION) AS p, \
-     CAST(COALESCE(SUM(samples), 0) AS BIGINT) AS s \
-     FROM jobs WHERE campaign_id = $1 GROUP BY stage, state";
+pub(crate) const STAGE_COUNTS: &str = concat!(
+    "SELECT ",
+    stage_aggregates!(),
+    " FROM jobs WHERE campaign_id = $1 GROUP BY stage, state"
+);
+
+/// The head of [`STAGE_COUNTS`] for several campaigns at once, by (campaign, stage, state):
+/// the campaign ids are pushed as binds separated by commas, then
+/// [`STAGE_COUNTS_OF_CAMPAIGNS_TAIL`].
+pub(crate) const STAGE_COUNTS_OF_CAMPAIGNS: &str = concat!(
+    "SELECT campaign_id, ",
+    stage_aggregates!(),
+    " FROM jobs WHERE campaign_id IN ("
+);
+
+/// The tail of [`STAGE_COUNTS_OF_CAMPAIGNS`].
+pub(crate) const STAGE_COUNTS_OF_CAMPAIGNS_TAIL: &str = ") GROUP BY campaign_id, stage, state";
 
 /// A campaign's jobs by id: `$1` campaign.
 pub(crate) const LIST_JOBS: &str = concat!(

@@ -12,13 +12,17 @@ mod steps;
 
 use super::sql;
 use super::*;
+use crate::bounded::FifoMap;
 use pushgen_proto::v1;
 use sqlx::{
     ColumnIndex, Database, Decode, Encode, Executor, IntoArguments, Pool, QueryBuilder, Row, Type,
 };
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use steps::round_robin;
+
+/// Most campaigns a store remembers as running.
+pub const MAX_KNOWN_RUNNING: usize = 4_096;
 
 /// What differs between the databases the job store runs on.
 pub trait Dialect: Database {
@@ -64,8 +68,9 @@ impl<DB: Database, T> ColumnValue<DB> for T where
 pub struct SqlStore<DB: Database> {
     write: Pool<DB>,
     read: Pool<DB>,
-    /// Campaigns known to be past `queued` (their lease needs no campaign update).
-    running: Arc<Mutex<HashSet<String>>>,
+    /// Campaigns known to be past `queued` (their lease needs no campaign update), at most
+    /// [`MAX_KNOWN_RUNNING`]: one forgotten costs one more (idempotent) update.
+    running: Arc<Mutex<FifoMap<String, ()>>>,
     /// Write transactions to run at once.
     parallel: usize,
 }
@@ -99,7 +104,7 @@ impl<DB: Database> SqlStore<DB> {
         Self {
             write,
             read,
-            running: Default::default(),
+            running: Arc::new(Mutex::new(FifoMap::new(MAX_KNOWN_RUNNING))),
             parallel,
         }
     }
@@ -217,17 +222,28 @@ where
             .bind(campaign_id)
             .fetch_all(&self.read)
             .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(StageRow {
-                    stage: r.try_get("stage")?,
-                    state: parse_job_state(&r.try_get::<String, _>("state")?)?,
-                    count: r.try_get("n")?,
-                    progress: r.try_get("p")?,
-                    samples: r.try_get("s")?,
-                })
-            })
-            .collect()
+        rows.iter().map(Self::stage_row).collect()
+    }
+
+    async fn stage_counts_of(
+        &self,
+        campaign_ids: &[String],
+    ) -> StoreResult<HashMap<String, Vec<StageRow>>> {
+        let mut out: HashMap<String, Vec<StageRow>> = HashMap::new();
+        for chunk in campaign_ids.chunks(STAGE_COUNTS_PER_QUERY) {
+            let mut qb = QueryBuilder::<DB>::new(sql::STAGE_COUNTS_OF_CAMPAIGNS);
+            let mut ids = qb.separated(", ");
+            for id in chunk {
+                ids.push_bind(id.clone());
+            }
+            qb.push(sql::STAGE_COUNTS_OF_CAMPAIGNS_TAIL);
+            for r in qb.build().fetch_all(&self.read).await? {
+                out.entry(r.try_get("campaign_id")?)
+                    .or_default()
+                    .push(Self::stage_row(&r)?);
+            }
+        }
+        Ok(out)
     }
 
     async fn list_jobs(
@@ -314,7 +330,7 @@ where
                 out[owner].push(lease);
             }
         }
-        campaigns.retain(|c| !self.running().contains(c));
+        campaigns.retain(|c| !self.running().contains_key(c));
         for c in &campaigns {
             sqlx::query(sql::MARK_CAMPAIGN_RUNNING)
                 .bind(now)
@@ -323,7 +339,10 @@ where
                 .await?;
         }
         tx.commit().await?;
-        self.running().extend(campaigns);
+        let mut running = self.running();
+        for c in campaigns {
+            running.insert(c, ());
+        }
         Ok(out)
     }
 

@@ -5,9 +5,10 @@
 use super::super::sql;
 use super::super::*;
 use super::{ColumnValue, Dialect, SqlStore};
+use crate::bounded::FifoMap;
 use pushgen_proto::v1;
 use sqlx::{ColumnIndex, Encode, Executor, IntoArguments, Row, Type};
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 
 // The same where clause as the `JobStore` impl's: what the code needs of a database.
 impl<DB> SqlStore<DB>
@@ -58,6 +59,17 @@ where
             jobs_left: r.try_get("jobs_left")?,
             created_ms: r.try_get("created_ms")?,
             updated_ms: r.try_get("updated_ms")?,
+        })
+    }
+
+    /// A row of `sql::STAGE_COUNTS` (or `sql::STAGE_COUNTS_OF_CAMPAIGNS`).
+    pub(super) fn stage_row(r: &DB::Row) -> StoreResult<StageRow> {
+        Ok(StageRow {
+            stage: r.try_get("stage")?,
+            state: parse_job_state(&r.try_get::<String, _>("state")?)?,
+            count: r.try_get("n")?,
+            progress: r.try_get("p")?,
+            samples: r.try_get("s")?,
         })
     }
 
@@ -398,7 +410,7 @@ where
         Ok(out)
     }
 
-    pub(super) fn running(&self) -> std::sync::MutexGuard<'_, HashSet<String>> {
+    pub(super) fn running(&self) -> std::sync::MutexGuard<'_, FifoMap<String, ()>> {
         self.running.lock().unwrap_or_else(|e| e.into_inner())
     }
 }

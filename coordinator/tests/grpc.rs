@@ -3,88 +3,39 @@
 //! events, a zombie's CompleteJob refused after its lease expired and was re-granted, the
 //! report, the metrics endpoints, the health service, and TLS.
 
-use pushgen_coordinator::{Config, RetryPolicy, TlsFiles, store};
+use pushgen_coordinator::{RetryPolicy, TlsFiles};
 use pushgen_proto::v1::campaigns_client::CampaignsClient;
 use pushgen_proto::v1::{self, campaign_event::Event};
 use pushgen_proto::{AuthChannel, CampaignSpec, ClientTls};
 use std::collections::{HashMap, HashSet};
 use std::net::SocketAddr;
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::sync::oneshot;
 use tonic::Code;
 
 const TOKEN: &str = "s3cret-token";
 
-struct Running {
-    grpc: SocketAddr,
-    metrics: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<Result<(), pushgen_coordinator::ServerError>>,
-    _dir: tempfile::TempDir,
-}
-
-impl Running {
-    async fn shutdown(mut self) {
-        let _ = self.stop.take().unwrap().send(());
-        tokio::time::timeout(Duration::from_secs(10), self.task)
-            .await
-            .expect("server stops within 10 s")
-            .unwrap()
-            .unwrap();
-    }
-}
+mod support;
+use support::Running;
 
 async fn start(tls: Option<TlsFiles>) -> Running {
-    let dir = tempfile::tempdir().unwrap();
-    let url = format!("sqlite://{}", dir.path().join("c.db").display());
-    let store = store::open(&url).await.unwrap();
-    let mut config = Config::new(store, TOKEN, "file:///tmp/pushgen-artifacts");
-    config.lease_ttl = Duration::from_millis(400);
-    config.heartbeat_interval = Duration::from_millis(100);
-    config.retry = RetryPolicy {
-        max_attempts: 3,
-        backoff_base_ms: 10,
-        backoff_max_ms: 100,
-    };
-    config.tls = tls;
-    let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let (g, m) = (grpc.local_addr().unwrap(), metrics.local_addr().unwrap());
-    let (tx, rx) = oneshot::channel::<()>();
-    let task = tokio::spawn(pushgen_coordinator::run(
-        grpc,
-        Some(metrics),
-        config,
-        async {
-            let _ = rx.await;
-        },
-    ));
-    Running {
-        grpc: g,
-        metrics: m,
-        stop: Some(tx),
-        task,
-        _dir: dir,
-    }
+    Running::start(TOKEN, "file:///tmp/pushgen-artifacts", |config| {
+        config.lease_ttl = Duration::from_millis(400);
+        config.heartbeat_interval = Duration::from_millis(100);
+        config.retry = RetryPolicy {
+            max_attempts: 3,
+            backoff_base_ms: 10,
+            backoff_max_ms: 100,
+        };
+        config.tls = tls;
+    })
+    .await
 }
 
 /// `GET path` with the token (which `/status` needs), asserting `200 OK`.
 async fn http_get(addr: SocketAddr, path: &str) -> String {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    s.write_all(
-        format!(
-            "GET {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n\
-             Connection: close\r\n\r\n"
-        )
-        .as_bytes(),
-    )
-    .await
-    .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
-    out.split_once("\r\n\r\n").unwrap().1.to_string()
+    let (code, body) = support::http_get(addr, path, Some(&format!("Bearer {TOKEN}"))).await;
+    assert_eq!(code, 200, "{body}");
+    body
 }
 
 fn all_kinds() -> Vec<i32> {

@@ -20,14 +20,9 @@ use pushgen_coordinator::server::validation::{
     MAX_LEASE_TOKEN_BYTES, MAX_LIST_CAMPAIGNS, MAX_OUTPUTS, MAX_REQUEST_BYTES, MAX_SUMMARY_BYTES,
     MAX_WAIT_MS, MAX_WORKER_NAME_CHARS,
 };
-use pushgen_coordinator::{Config, store};
 use pushgen_proto::{CampaignSpec, v1};
 use std::collections::{BTreeMap, BTreeSet};
-use std::net::SocketAddr;
 use std::str::FromStr;
-use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::sync::oneshot;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::codegen::http::uri::PathAndQuery;
 use tonic::transport::Channel;
@@ -35,58 +30,19 @@ use tonic::{Code, Status};
 
 const TOKEN: &str = "guard-token-0123456789";
 
-/// A coordinator on loopback, stopped by [`Server::shutdown`] (and with its runtime if a
-/// test panics first).
-struct Server {
-    grpc: SocketAddr,
-    metrics: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<Result<(), pushgen_coordinator::ServerError>>,
-    _dir: tempfile::TempDir,
+mod support;
+use support::{Running, http_get};
+
+async fn start() -> Running {
+    Running::start(TOKEN, "bench://none", |_| {}).await
 }
 
-impl Server {
-    async fn start() -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let url = format!("sqlite://{}", dir.path().join("guards.db").display());
-        let config = Config::new(store::open(&url).await.unwrap(), TOKEN, "bench://none");
-        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let (g, m) = (grpc.local_addr().unwrap(), metrics.local_addr().unwrap());
-        let (stop, stopped) = oneshot::channel::<()>();
-        let task = tokio::spawn(pushgen_coordinator::run(
-            grpc,
-            Some(metrics),
-            config,
-            async {
-                let _ = stopped.await;
-            },
-        ));
-        Self {
-            grpc: g,
-            metrics: m,
-            stop: Some(stop),
-            task,
-            _dir: dir,
-        }
-    }
-
-    async fn channel(&self) -> Channel {
-        Channel::from_shared(format!("http://{}", self.grpc))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap()
-    }
-
-    async fn shutdown(mut self) {
-        let _ = self.stop.take().unwrap().send(());
-        tokio::time::timeout(Duration::from_secs(10), self.task)
-            .await
-            .expect("server stops within 10 s")
-            .unwrap()
-            .unwrap();
-    }
+async fn channel(server: &Running) -> Channel {
+    Channel::from_shared(format!("http://{}", server.grpc))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap()
 }
 
 /// One RPC as the descriptor declares it.
@@ -792,8 +748,8 @@ fn refused_by_every_rpc() -> Vec<Case> {
 }
 
 /// The server still serves: the health service says so and a valid call succeeds.
-async fn still_serving(server: &Server) {
-    let channel = server.channel().await;
+async fn still_serving(server: &Running) {
+    let channel = channel(server).await;
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     let h = health
         .check(tonic_health::pb::HealthCheckRequest {
@@ -814,8 +770,8 @@ async fn still_serving(server: &Server) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_rpc_refuses_bad_requests_and_the_server_stays_up() {
-    let server = Server::start().await;
-    let channel = server.channel().await;
+    let server = start().await;
+    let channel = channel(&server).await;
     let rpcs = rpcs();
     let mut cases = bad_requests();
     let declared: BTreeSet<&str> = rpcs.iter().map(|r| r.path.as_str()).collect();
@@ -864,8 +820,8 @@ async fn every_rpc_refuses_bad_requests_and_the_server_stays_up() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_rpc_refuses_a_missing_or_wrong_token() {
-    let server = Server::start().await;
-    let channel = server.channel().await;
+    let server = start().await;
+    let channel = channel(&server).await;
     let mut one_byte_changed = TOKEN.as_bytes().to_vec();
     let last = one_byte_changed.len() - 1;
     one_byte_changed[last] ^= 1;
@@ -910,28 +866,10 @@ async fn every_rpc_refuses_a_missing_or_wrong_token() {
     server.shutdown().await;
 }
 
-/// `GET path` with an optional `Authorization` value: (status code, body).
-async fn http_get(addr: SocketAddr, path: &str, authorization: Option<&str>) -> (u16, String) {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let auth = authorization
-        .map(|a| format!("Authorization: {a}\r\n"))
-        .unwrap_or_default();
-    s.write_all(
-        format!("GET {path} HTTP/1.1\r\nHost: x\r\n{auth}Connection: close\r\n\r\n").as_bytes(),
-    )
-    .await
-    .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    let (head, body) = out.split_once("\r\n\r\n").unwrap();
-    let code = head.split(' ').nth(1).unwrap().parse().unwrap();
-    (code, body.to_string())
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn status_needs_the_token_and_metrics_shows_no_names() {
-    let server = Server::start().await;
-    let channel = server.channel().await;
+    let server = start().await;
+    let channel = channel(&server).await;
     let mut w = pushgen_proto::workers_client(channel.clone(), TOKEN).unwrap();
     w.register_worker(v1::RegisterWorkerRequest {
         name: "secret-worker-name".into(),

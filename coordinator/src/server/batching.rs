@@ -1,13 +1,18 @@
-//! Group commit: `LeaseJobs` and `CompleteJob` calls are queued to batcher tasks that each
-//! drain whatever is waiting (up to [`MAX_BATCH`]) into one store transaction, so under load
-//! many workers share a commit and at low load a call goes straight through. The batchers run
-//! in the caller's [`JoinSet`] until told to stop, so `run` can wait for them to end.
+//! Group commit: `LeaseJobs`, `Heartbeat` and `CompleteJob` calls are queued to batcher tasks
+//! that each drain whatever is waiting (up to [`MAX_BATCH`]) into one store transaction, so
+//! under load many workers share a commit and at low load a call goes straight through. The
+//! batchers run in the caller's [`JoinSet`] until told to stop, so `run` can wait for them to
+//! end.
+//!
+//! Heartbeats are most of the calls (a fleet of 1,000 workers heartbeating every 0.5 s sends
+//! 2,000 a second): one transaction each kept SQLite's single writer and PostgreSQL's commits
+//! busy and made every other call wait behind them.
 
 use super::MAX_BATCH;
 use super::errors::{shutting_down, store_status};
 use super::shared::Core;
 use crate::now_ms;
-use crate::store::{Completed, Completion, Lease, LeaseRequest, StoreError};
+use crate::store::{Beat, Completed, Completion, Lease, LeaseRequest, LostLease, StoreError};
 use std::sync::Arc;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinSet;
@@ -21,31 +26,37 @@ const QUEUE_DEPTH: usize = 4096;
 
 type LeaseCall = (LeaseRequest, oneshot::Sender<Result<Vec<Lease>, Status>>);
 type CompleteCall = (Completion, oneshot::Sender<Result<Completed, Status>>);
+type HeartbeatCall = (Vec<Beat>, oneshot::Sender<Result<Vec<LostLease>, Status>>);
 type Queue<T> = Arc<tokio::sync::Mutex<mpsc::Receiver<T>>>;
 
-/// The sending side of the two batch queues: what the services call.
+/// The sending side of the batch queues: what the services call.
 pub(crate) struct BatchQueues {
     lease: mpsc::Sender<LeaseCall>,
+    heartbeat: mpsc::Sender<HeartbeatCall>,
     complete: mpsc::Sender<CompleteCall>,
 }
 
-/// The receiving side of the two batch queues, for [`spawn`].
+/// The receiving side of the batch queues, for [`spawn`].
 pub(crate) struct BatchReceivers {
     lease: mpsc::Receiver<LeaseCall>,
+    heartbeat: mpsc::Receiver<HeartbeatCall>,
     complete: mpsc::Receiver<CompleteCall>,
 }
 
-/// A pair of empty queues.
+/// Empty queues.
 pub(crate) fn queues() -> (BatchQueues, BatchReceivers) {
     let (lease_tx, lease_rx) = mpsc::channel(QUEUE_DEPTH);
+    let (heartbeat_tx, heartbeat_rx) = mpsc::channel(QUEUE_DEPTH);
     let (complete_tx, complete_rx) = mpsc::channel(QUEUE_DEPTH);
     (
         BatchQueues {
             lease: lease_tx,
+            heartbeat: heartbeat_tx,
             complete: complete_tx,
         },
         BatchReceivers {
             lease: lease_rx,
+            heartbeat: heartbeat_rx,
             complete: complete_rx,
         },
     )
@@ -57,6 +68,17 @@ impl BatchQueues {
         let (tx, rx) = oneshot::channel();
         self.lease
             .send((request, tx))
+            .await
+            .map_err(|_| shutting_down())?;
+        rx.await.map_err(|_| shutting_down())?
+    }
+
+    /// Renews one worker's leases (`beats`, not empty) in the next heartbeat batch: those of
+    /// its leases that are gone.
+    pub(crate) async fn heartbeat(&self, beats: Vec<Beat>) -> Result<Vec<LostLease>, Status> {
+        let (tx, rx) = oneshot::channel();
+        self.heartbeat
+            .send((beats, tx))
             .await
             .map_err(|_| shutting_down())?;
         rx.await.map_err(|_| shutting_down())?
@@ -87,9 +109,15 @@ pub(crate) fn spawn(
     stop: watch::Receiver<bool>,
 ) {
     let lease_rx = Arc::new(tokio::sync::Mutex::new(receivers.lease));
+    let heartbeat_rx = Arc::new(tokio::sync::Mutex::new(receivers.heartbeat));
     let complete_rx = Arc::new(tokio::sync::Mutex::new(receivers.complete));
     for _ in 0..per_queue.max(1) {
         tasks.spawn(lease_batcher(core.clone(), lease_rx.clone(), stop.clone()));
+        tasks.spawn(heartbeat_batcher(
+            core.clone(),
+            heartbeat_rx.clone(),
+            stop.clone(),
+        ));
         tasks.spawn(complete_batcher(
             core.clone(),
             complete_rx.clone(),
@@ -160,6 +188,36 @@ async fn lease_batcher(core: Arc<Core>, rx: Queue<LeaseCall>, mut stop: watch::R
                 if any {
                     core.bump();
                 }
+            }
+            Err(e) => fail_batch(calls, e),
+        }
+    }
+}
+
+async fn heartbeat_batcher(
+    core: Arc<Core>,
+    rx: Queue<HeartbeatCall>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let ttl_ms = core.config.lease_ttl.as_millis() as i64;
+    while let Some(calls) = next_batch_or_stop(&rx, &mut stop).await {
+        core.metrics.observe_batch("heartbeat", calls.len());
+        let beats: Vec<Beat> = calls.iter().flat_map(|(b, _)| b.iter().cloned()).collect();
+        match core.store.heartbeat(&beats, ttl_ms, now_ms()).await {
+            Ok(lost) => {
+                for (mine, reply) in calls {
+                    // Lost leases are rare: a scan of them per call costs nothing.
+                    let gone = lost
+                        .iter()
+                        .filter(|l| {
+                            mine.iter()
+                                .any(|b| b.job_id == l.job_id && b.token == l.token)
+                        })
+                        .cloned()
+                        .collect();
+                    let _ = reply.send(Ok(gone));
+                }
+                core.bump();
             }
             Err(e) => fail_batch(calls, e),
         }

@@ -4,6 +4,7 @@ use super::Config;
 use super::batching::BatchQueues;
 use super::registry::WorkerRegistry;
 use super::spec_cache::SpecCache;
+use super::watch::Watched;
 use crate::metrics::Metrics;
 use crate::store::SharedStore;
 use std::time::Instant;
@@ -22,6 +23,8 @@ pub(crate) struct Core {
     pub(crate) ready: Notify,
     /// Bumped on every change of any campaign (watchers re-read theirs).
     pub(crate) changed: watch::Sender<u64>,
+    /// The readers of the campaigns being watched (`WatchCampaign`).
+    pub(crate) watched: Watched,
     pub(crate) started: Instant,
 }
 
@@ -36,6 +39,7 @@ impl Core {
             batches,
             ready: Notify::new(),
             changed: watch::channel(0).0,
+            watched: Watched::default(),
             started: Instant::now(),
             config,
         }

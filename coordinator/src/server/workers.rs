@@ -154,15 +154,8 @@ impl Workers for WorkersService {
         let lost = if beats.is_empty() {
             Vec::new()
         } else {
-            self.0
-                .store
-                .heartbeat(&beats, ttl.as_millis() as i64, now_ms())
-                .await
-                .map_err(store_status)?
+            self.0.batches.heartbeat(beats).await?
         };
-        if !beats.is_empty() {
-            self.0.bump();
-        }
         Ok(Response::new(v1::HeartbeatResponse {
             lost: lost
                 .into_iter()

@@ -10,6 +10,12 @@ use sqlx::Postgres;
 use sqlx::postgres::{PgPoolOptions, PgQueryResult};
 use std::time::Duration;
 
+/// Longest a store call waits for a connection. It bounds what a call meets while the
+/// database is down or restarting (sqlx keeps trying to connect until then, so a short outage
+/// costs only a delay): then the call fails, and the RPC is answered `UNAVAILABLE`. Under load
+/// the wait for a free connection of the pool is far shorter (BENCHMARKS.md, "Load").
+pub const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// The PostgreSQL job store.
 pub type PostgresStore = SqlStore<Postgres>;
 
@@ -35,10 +41,18 @@ const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = 
      WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
      RETURNING id, campaign_id, stage, started_ms, n_dependants";
 
+/// Renews the leases of a JSON array of `{jid, tok, p, s}` (PostgreSQL:
+/// `json_to_recordset`).
+const RENEW_MANY: &str = "UPDATE jobs SET lease_expires_ms = $1, progress = v.p, samples = v.s \
+     FROM json_to_recordset($2::json) AS v(jid BIGINT, tok TEXT, p DOUBLE PRECISION, s BIGINT) \
+     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING jobs.id AS id, jobs.lease_token AS tok";
+
 impl Dialect for Postgres {
     const BACKEND: &'static str = "postgres";
     const CLAIM: &'static str = CLAIM;
     const COMPLETE_MANY: &'static str = COMPLETE_MANY;
+    const RENEW_MANY: &'static str = RENEW_MANY;
     const LOCK_JOB: &'static str = "SELECT state, lease_token, attempt, campaign_id, stage, \
          key FROM jobs WHERE id = $1 FOR UPDATE";
     const LOCK_LEASED_JOB: &'static str = "SELECT campaign_id FROM jobs WHERE id = $1 \
@@ -59,7 +73,7 @@ impl SqlStore<Postgres> {
     pub async fn open(url: &str) -> Result<Self, StoreError> {
         let write = PgPoolOptions::new()
             .max_connections(16)
-            .acquire_timeout(Duration::from_secs(30))
+            .acquire_timeout(ACQUIRE_TIMEOUT)
             .connect(url)
             .await?;
         sqlx::migrate!("./migrations/postgres").run(&write).await?;

@@ -1,7 +1,8 @@
 //! The SQL that both backends run, one named constant per statement. Placeholders are `$N`,
 //! which PostgreSQL and SQLite (as the named parameter `$N`) both read, so the text is the
-//! same for both. The statements whose dialects differ (the claim, the batch completion, the
-//! row-locking `SELECT`s) are the `Dialect` constants in `sqlite.rs` and `postgres.rs`.
+//! same for both. The statements whose dialects differ (the claim, the batch completion and
+//! renewal, the row-locking `SELECT`s) are the `Dialect` constants in `sqlite.rs` and
+//! `postgres.rs`.
 
 /// The job columns every job query selects, in the order `SqlStore::job_from_row` reads
 /// them (a macro so that statements can `concat!` it).
@@ -111,11 +112,6 @@ pub(crate) const PUBLISHED_BY_JOB: &str = "SELECT key, kind, size_bytes, records
 /// A queued campaign whose first job was leased starts running: `$1` now, `$2` campaign.
 pub(crate) const MARK_CAMPAIGN_RUNNING: &str = "UPDATE campaigns SET state = 'running', \
      updated_ms = $1 WHERE id = $2 AND state = 'queued'";
-
-/// Renews a current lease and records its progress: `$1` new expiry, `$2` progress,
-/// `$3` samples, `$4` job, `$5` token.
-pub(crate) const RENEW_LEASE: &str = "UPDATE jobs SET lease_expires_ms = $1, progress = $2, \
-     samples = $3 WHERE id = $4 AND state = 'leased' AND lease_token = $5";
 
 // ---- Completion -----------------------------------------------------------------------------
 

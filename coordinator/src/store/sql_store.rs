@@ -2,10 +2,11 @@
 //! statements are the named constants of [`super::sql`] and, where the dialects differ, the
 //! [`Dialect`] constants of `sqlite.rs` and `postgres.rs`.
 //!
-//! Transactions: campaign creation, a lease batch, a completion batch, a failure, the reaper
-//! pass, and a cancel are each one transaction. A completion with outputs runs in a savepoint
-//! so that an artifact-key conflict undoes only that completion. Lease and completion
-//! batches cost one statement per stage and one per batch of completions without outputs
+//! Transactions: campaign creation, a lease batch, a heartbeat batch, a completion batch, a
+//! failure, the reaper pass, and a cancel are each one transaction. A completion with outputs
+//! runs in a savepoint so that an artifact-key conflict undoes only that completion. Lease,
+//! heartbeat and completion batches cost one statement per stage, one per heartbeat batch
+//! (and one per lease it did not renew) and one per batch of completions without outputs
 //! (each statement is a round trip to the database).
 
 mod steps;
@@ -33,6 +34,10 @@ pub trait Dialect: Database {
     /// only under its current token; returns `id, campaign_id, stage, started_ms,
     /// n_dependants` of those it completed.
     const COMPLETE_MANY: &'static str;
+    /// Renews the leases of the JSON array `$2` of `{jid, tok, p, s}` (job, token, progress,
+    /// samples) until `$1`, each only under its current token; returns `id, tok` of those
+    /// it renewed.
+    const RENEW_MANY: &'static str;
     /// `state, lease_token, attempt, campaign_id, stage, key` of job `$1`, locked until the
     /// transaction ends (a failure report).
     const LOCK_JOB: &'static str;
@@ -334,17 +339,33 @@ where
         now: i64,
     ) -> StoreResult<Vec<LostLease>> {
         let mut tx = self.write.begin().await?;
+        // One statement for the whole batch; the rare beats it did not renew are looked at
+        // one by one to say why.
+        let json = serde_json::Value::Array(
+            beats
+                .iter()
+                .map(|b| {
+                    serde_json::json!({
+                        "jid": b.job_id,
+                        "tok": b.token,
+                        "p": b.progress.clamp(0.0, 1.0),
+                        "s": b.samples,
+                    })
+                })
+                .collect(),
+        )
+        .to_string();
+        let renewed: HashSet<(i64, String)> = sqlx::query(DB::RENEW_MANY)
+            .bind(now + ttl_ms)
+            .bind(json)
+            .fetch_all(&mut *tx)
+            .await?
+            .iter()
+            .map(|r| Ok((r.try_get("id")?, r.try_get("tok")?)))
+            .collect::<StoreResult<_>>()?;
         let mut lost = Vec::new();
         for b in beats {
-            let renewed = sqlx::query(sql::RENEW_LEASE)
-                .bind(now + ttl_ms)
-                .bind(b.progress.clamp(0.0, 1.0))
-                .bind(b.samples)
-                .bind(b.job_id)
-                .bind(b.token.as_str())
-                .execute(&mut *tx)
-                .await?;
-            if DB::rows_affected(&renewed) == 1 {
+            if renewed.contains(&(b.job_id, b.token.clone())) {
                 continue;
             }
             let r = sqlx::query(sql::SELECT_JOB_STATE)

@@ -8,7 +8,8 @@
 //! SQLite needs to use a partial index, and the planner then searches it instead of scanning
 //! the table (the conformance case `claim_query_uses_the_ready_index` pins the plan). One
 //! statement claims the rows of a whole lease batch and writes each row's worker from a JSON
-//! array; completions without outputs are likewise one statement over `json_each`.
+//! array; completions without outputs and lease renewals are likewise one statement each over
+//! `json_each`.
 
 use super::StoreError;
 use super::sql::job_columns;
@@ -47,10 +48,18 @@ const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = 
      WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
      RETURNING id, campaign_id, stage, started_ms, n_dependants";
 
+/// Renews the leases of a JSON array of `{jid, tok, p, s}` (SQLite: `json_each`).
+const RENEW_MANY: &str = "UPDATE jobs SET lease_expires_ms = $1, progress = v.p, samples = v.s \
+     FROM (SELECT value ->> 'jid' AS jid, value ->> 'tok' AS tok, value ->> 'p' AS p, \
+           value ->> 's' AS s FROM json_each($2)) AS v \
+     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING id, lease_token AS tok";
+
 impl Dialect for Sqlite {
     const BACKEND: &'static str = "sqlite";
     const CLAIM: &'static str = CLAIM;
     const COMPLETE_MANY: &'static str = COMPLETE_MANY;
+    const RENEW_MANY: &'static str = RENEW_MANY;
     // The single writer connection serialises write transactions: no row locks needed.
     const LOCK_JOB: &'static str =
         "SELECT state, lease_token, attempt, campaign_id, stage, key FROM jobs WHERE id = $1";

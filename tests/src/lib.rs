@@ -1,7 +1,8 @@
 //! Helpers of the whole-system tests: finding the workspace's binaries, starting processes
 //! that are killed when the test ends (with every process they started), finding a process's
-//! children, waiting on files and campaigns with deadlines, and a minimal HTTP GET for the
-//! metrics endpoint.
+//! children, waiting on files and campaigns with deadlines, a minimal HTTP GET for the
+//! metrics endpoint, and PostgreSQL for the tests that need it (the server of
+//! `scripts/postgres-test.sh`, or a cluster of a test's own that it may stop and start).
 //!
 //! The binaries are the ones `cargo test --workspace` builds (every crate with a binary has
 //! integration tests, so cargo builds its binary before any test runs) next to the test
@@ -9,6 +10,7 @@
 
 use anyhow::Context;
 use std::io::{Read, Write};
+use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -318,4 +320,169 @@ impl Up {
             token.trim().to_string(),
         )
     }
+}
+
+/// The PostgreSQL server the tests use (`PUSHGEN_TEST_POSTGRES_URL`, which
+/// `scripts/postgres-test.sh` exports), or `None` after a `SKIPPED: test: ...` line on stderr
+/// when it is unset; unset under `PUSHGEN_REQUIRE_POSTGRES=1` (`scripts/test.sh`) is a panic.
+pub fn postgres_url_or_skip(test: &str) -> Option<String> {
+    if let Ok(url) = std::env::var("PUSHGEN_TEST_POSTGRES_URL") {
+        return Some(url);
+    }
+    assert_ne!(
+        std::env::var("PUSHGEN_REQUIRE_POSTGRES").as_deref(),
+        Ok("1"),
+        "PUSHGEN_REQUIRE_POSTGRES=1 but PUSHGEN_TEST_POSTGRES_URL is unset: \
+         source scripts/postgres-test.sh first"
+    );
+    // Straight to stderr: the test harness would hide an `eprintln!` of a passing test.
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED: {test}: PUSHGEN_TEST_POSTGRES_URL unset \
+         (source scripts/postgres-test.sh to run it)"
+    );
+    None
+}
+
+/// A PostgreSQL program (`createdb`, `pg_ctl`, ...): from `PUSHGEN_PG_BIN`, else where
+/// Debian's postgresql-15 puts it, as `scripts/postgres-test.sh` finds them.
+pub fn postgres_program(name: &str) -> PathBuf {
+    std::env::var_os("PUSHGEN_PG_BIN")
+        .map_or_else(
+            || PathBuf::from("/usr/lib/postgresql/15/bin"),
+            PathBuf::from,
+        )
+        .join(name)
+}
+
+/// A PostgreSQL cluster of one test's own, in a temporary directory on a free loopback port,
+/// with the database `pushgen_test`: unlike the shared server of `scripts/postgres-test.sh`,
+/// the test may stop it and start it again (on the same port) without disturbing the tests
+/// running beside it. Stopped (immediately) and removed when dropped. `initdb` and `pg_ctl`
+/// refuse to run as root, so as root they run as the `postgres` user, as in the script.
+pub struct PostgresCluster {
+    dir: tempfile::TempDir,
+    port: u16,
+}
+
+impl PostgresCluster {
+    /// A new running cluster, or `None` (with [`postgres_url_or_skip`]'s `SKIPPED:` line, or
+    /// its panic) where the PostgreSQL tests are not asked for.
+    pub fn start_or_skip(test: &str) -> Option<Self> {
+        postgres_url_or_skip(test)?;
+        let dir = tempfile::Builder::new()
+            .prefix("pushgen-pg-own.")
+            .tempdir()
+            .expect("temporary directory");
+        // The cluster's files belong to whoever runs the server.
+        std::fs::set_permissions(
+            dir.path(),
+            std::os::unix::fs::PermissionsExt::from_mode(0o755),
+        )
+        .unwrap();
+        if running_as_root() {
+            run_ok(Command::new("chown").arg("postgres:").arg(dir.path()));
+        }
+        // A free port, from the kernel; the listener is closed before the server binds it.
+        let port = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let cluster = Self { dir, port };
+        run_ok(
+            cluster
+                .as_postgres("initdb")
+                .arg("-D")
+                .arg(cluster.data())
+                .args(["-U", "postgres", "-A", "trust", "--no-sync", "-E", "UTF8"]),
+        );
+        cluster.start();
+        run_ok(
+            cluster
+                .as_postgres("createdb")
+                .args(["-h", "127.0.0.1", "-p", &port.to_string(), "-U", "postgres"])
+                .arg("pushgen_test"),
+        );
+        Some(cluster)
+    }
+
+    /// The URL of its `pushgen_test` database.
+    pub fn url(&self) -> String {
+        format!("postgres://postgres@127.0.0.1:{}/pushgen_test", self.port)
+    }
+
+    /// Starts the server (again) on its port; returns once it accepts connections.
+    pub fn start(&self) {
+        let options = format!(
+            "-c listen_addresses=127.0.0.1 -p {} -k {} -c max_connections=200",
+            self.port,
+            self.dir.path().display()
+        );
+        run_ok(
+            self.as_postgres("pg_ctl")
+                .arg("-D")
+                .arg(self.data())
+                .arg("-l")
+                .arg(self.dir.path().join("server.log"))
+                .args(["-w", "-t", "60", "-o", &options, "start"]),
+        );
+    }
+
+    /// Stops the server the way an operator's restart does (`pg_ctl stop -m fast`: open
+    /// sessions are terminated); returns once it is down.
+    pub fn stop(&self) {
+        run_ok(&mut self.pg_ctl_stop("fast"));
+    }
+
+    fn data(&self) -> PathBuf {
+        self.dir.path().join("data")
+    }
+
+    fn pg_ctl_stop(&self, mode: &str) -> Command {
+        let mut cmd = self.as_postgres("pg_ctl");
+        cmd.arg("-D")
+            .arg(self.data())
+            .args(["-m", mode, "-w", "-t", "60", "stop"]);
+        cmd
+    }
+
+    /// `program` from [`postgres_program`], as the `postgres` user when running as root.
+    fn as_postgres(&self, program: &str) -> Command {
+        let path = postgres_program(program);
+        let mut cmd = if running_as_root() {
+            let mut c = Command::new("runuser");
+            c.args(["-u", "postgres", "--"]).arg(path);
+            c
+        } else {
+            Command::new(path)
+        };
+        cmd.current_dir(self.dir.path());
+        cmd
+    }
+}
+
+impl Drop for PostgresCluster {
+    fn drop(&mut self) {
+        // Already stopped (a test that failed mid-outage) is fine: nothing to end then.
+        let _ = self.pg_ctl_stop("immediate").output();
+    }
+}
+
+/// Whether this process runs as root (`/proc/self` belongs to the process's effective user).
+fn running_as_root() -> bool {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata("/proc/self").is_ok_and(|m| m.uid() == 0)
+}
+
+/// Runs `cmd` to completion; panics with its output if it fails.
+fn run_ok(cmd: &mut Command) {
+    let out = cmd
+        .output()
+        .unwrap_or_else(|e| panic!("running {cmd:?}: {e}"));
+    assert!(
+        out.status.success(),
+        "{cmd:?}: {}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

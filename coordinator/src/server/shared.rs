@@ -5,6 +5,7 @@ use super::auth::Auth;
 use super::batching::BatchQueues;
 use super::registry::{MAX_WORKERS, WorkerRegistry, eviction_horizon};
 use super::spec_cache::SpecCache;
+use super::watch::Watched;
 use crate::metrics::Metrics;
 use crate::store::SharedStore;
 use std::time::Instant;
@@ -25,6 +26,8 @@ pub(crate) struct Core {
     pub(crate) ready: Notify,
     /// Bumped on every change of any campaign (watchers re-read theirs).
     pub(crate) changed: watch::Sender<u64>,
+    /// The readers of the campaigns being watched (`WatchCampaign`).
+    pub(crate) watched: Watched,
     pub(crate) started: Instant,
 }
 
@@ -40,6 +43,7 @@ impl Core {
             batches,
             ready: Notify::new(),
             changed: watch::channel(0).0,
+            watched: Watched::default(),
             started: Instant::now(),
             config,
         }

@@ -71,7 +71,12 @@ struct Progress {
 
 impl Progress {
     fn set(&mut self, fraction: f64, samples: u64) {
-        self.fraction = fraction.clamp(0.0, 1.0);
+        // The coordinator refuses a progress outside [0, 1], NaN included.
+        self.fraction = if fraction.is_nan() {
+            0.0
+        } else {
+            fraction.clamp(0.0, 1.0)
+        };
         self.samples = samples;
     }
 }

@@ -33,15 +33,18 @@ impl JobError {
 }
 
 impl From<pushgen_artifacts::Error> for JobError {
-    /// Storage trouble (including an object that reads back damaged, which a rewrite by the
-    /// producing job's retry can repair) is retryable; bad keys, records and formats are not.
+    /// Storage trouble (the store unreachable past its own retries, an input not there yet, a
+    /// full disk that may be freed) is retryable. An input that reads back damaged is not: a
+    /// published key never changes (the artifacts crate's "Publish once"), so no retry, of
+    /// this job or of the one that made the input, can repair it, and the failure, naming the
+    /// key and both sha256s, fails the campaign at once. Neither are a key published with
+    /// other bytes, nor bad keys, records and formats.
     fn from(e: pushgen_artifacts::Error) -> Self {
         use pushgen_artifacts::Error as E;
         match e {
-            E::Store { .. }
-            | E::NotFound { .. }
-            | E::SizeMismatch { .. }
-            | E::ChecksumMismatch { .. } => JobError::Retryable(anyhow::Error::new(e)),
+            E::Store { .. } | E::NotFound { .. } | E::StorageFull { .. } => {
+                JobError::Retryable(anyhow::Error::new(e))
+            }
             other => JobError::Permanent(anyhow::Error::new(other)),
         }
     }
@@ -277,12 +280,41 @@ mod tests {
 
     #[test]
     fn storage_trouble_is_retryable_and_bad_data_is_not() {
-        let missing = pushgen_artifacts::Error::NotFound { key: "k".into() };
+        use pushgen_artifacts::Error as E;
+        let missing = E::NotFound { key: "k".into() };
         assert!(matches!(JobError::from(missing), JobError::Retryable(_)));
-        let bad_key = pushgen_artifacts::Error::InvalidKey {
+        let bad_key = E::InvalidKey {
             key: "a/../b".into(),
             reason: "`..` segment".into(),
         };
         assert!(matches!(JobError::from(bad_key), JobError::Permanent(_)));
+        // Damage at rest and a refused rewrite cannot be retried away; the message reaching
+        // the campaign's error names the key and both sha256s.
+        let (stored, read) = ("ab".repeat(32), "cd".repeat(32));
+        let corrupt = JobError::from(E::ChecksumMismatch {
+            key: "campaigns/c/experts/6x14/expert.pge".into(),
+            expected: stored.clone(),
+            actual: read.clone(),
+        });
+        assert!(matches!(corrupt, JobError::Permanent(_)), "{corrupt:?}");
+        let text = corrupt.to_string();
+        assert!(
+            text.contains("campaigns/c/experts/6x14/expert.pge")
+                && text.contains(&stored)
+                && text.contains(&read),
+            "{text}"
+        );
+        let truncated = E::SizeMismatch {
+            key: "k".into(),
+            expected: 5,
+            actual: 4,
+        };
+        assert!(matches!(JobError::from(truncated), JobError::Permanent(_)));
+        let rewrite = E::AlreadyPublished {
+            key: "k".into(),
+            existing_sha256: stored,
+            new_sha256: read,
+        };
+        assert!(matches!(JobError::from(rewrite), JobError::Permanent(_)));
     }
 }

@@ -31,6 +31,31 @@ pub enum Error {
         #[source]
         source: object_store::Error,
     },
+    /// The store ran out of space (a full disk, an exhausted quota); nothing was left under
+    /// the key.
+    #[error("artifact store {op} of {key:?} failed: no space left in the store: {source}")]
+    StorageFull {
+        /// The operation (put).
+        op: &'static str,
+        /// The key it was about.
+        key: String,
+        /// The store's error.
+        #[source]
+        source: object_store::Error,
+    },
+    /// A put found its key published already with other bytes: a published key never
+    /// changes, so the object keeps its first bytes.
+    #[error(
+        "artifact {key:?} is already published with other bytes (sha256 {existing_sha256} stored, {new_sha256} refused): a published key never changes"
+    )]
+    AlreadyPublished {
+        /// The key.
+        key: String,
+        /// sha256 (hex) of the bytes stored under it.
+        existing_sha256: String,
+        /// sha256 (hex) of the bytes this put was refused for.
+        new_sha256: String,
+    },
     /// The artifact does not exist.
     #[error("artifact {key:?} does not exist in the store")]
     NotFound {

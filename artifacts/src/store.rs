@@ -2,13 +2,35 @@
 //! S3-compatible bucket) that writes artifacts whole, describes each one by an [`ArtifactRef`]
 //! (key, kind, size, record count, sha256) and reads them back only after checking both.
 //!
+//! # Publish once
+//!
+//! A published key never changes. [`ArtifactStore::put`] is create-only (`PutMode::Create`):
+//! an absent key is written; a key that already holds the same bytes (same size and sha256)
+//! gives the same reference, so a retried job, or a zombie that lost its lease writing what its
+//! successor wrote, is harmless; a key that holds other bytes is refused with
+//! [`Error::AlreadyPublished`] and keeps the bytes it had. On a local directory the create is a
+//! hard link of the staged file (fails if the key exists); in memory a checked insert; on S3 a
+//! `PutObject` with `If-None-Match: *`, which S3 (and moto) answer with 412 when the key exists.
+//!
 //! # Atomic writes
 //!
 //! A reader never sees a half-written object. On a local directory, `object_store`'s
-//! `LocalFileSystem` writes every object to a staging file beside its destination and renames it
-//! into place (a rename within one directory is atomic on POSIX file systems). On S3 a single
-//! `PutObject` becomes visible only once complete. A retried job rewrites the same key with the
-//! same bytes, so a rewrite is harmless.
+//! `LocalFileSystem` writes every object to a staging file beside its destination (`KEY#N`),
+//! links it into place once complete and removes the staging file; a write that fails (a full
+//! disk: [`Error::StorageFull`]) removes its staging file and leaves nothing under the key. On
+//! S3 a single `PutObject` becomes visible only once complete.
+//!
+//! # Retries (S3)
+//!
+//! A failed S3 request (connection refused or reset before the request was sent, a 5xx, a 429)
+//! is retried inside the store with exponential backoff and jitter, within [`S3Retry`]'s
+//! bounds: by default at most 10 retries and 60 s from the first try, backoffs from 100 ms
+//! growing by up to 2x (drawn at random between 100 ms and twice the previous one) to at most
+//! 5 s, so an outage of some seconds costs a pause, not a failed job. Past those bounds the
+//! operation fails with an [`Error::Store`] that names the operation and the key, the job fails
+//! as retryable and the coordinator retries it after its own backoff, up to its attempts.
+//! `PUSHGEN_S3_MAX_RETRIES` and `PUSHGEN_S3_RETRY_TIMEOUT_S` override the two bounds.
+//! Connections time out after 5 s, requests after 120 s (a large shard on a slow link).
 //!
 //! # URLs
 //!
@@ -23,17 +45,21 @@
 use crate::error::{Error, Result};
 use bytes::Bytes;
 use futures::TryStreamExt;
-use object_store::aws::AmazonS3Builder;
+use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::local::LocalFileSystem;
 use object_store::memory::InMemory;
 use object_store::path::Path;
 use object_store::prefix::PrefixStore;
-use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+use object_store::{
+    BackoffConfig, ClientConfigKey, ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload,
+    RetryConfig,
+};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// What an artifact is. Written in JSON (manifests, references) as the snake-case name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -165,6 +191,22 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// Whether `e` comes from a full disk or an exhausted quota (ENOSPC, EDQUOT) somewhere in its
+/// chain of sources.
+fn is_out_of_space(e: &(dyn std::error::Error + 'static)) -> bool {
+    use std::io::ErrorKind;
+    let mut next = Some(e);
+    while let Some(e) = next {
+        if let Some(io) = e.downcast_ref::<std::io::Error>()
+            && matches!(io.kind(), ErrorKind::StorageFull | ErrorKind::QuotaExceeded)
+        {
+            return true;
+        }
+        next = e.source();
+    }
+    false
+}
+
 /// An object found by [`ArtifactStore::list`].
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ListedObject {
@@ -188,6 +230,68 @@ pub struct S3Options {
     pub secret_access_key: Option<String>,
     /// Allow plain HTTP (implied by an `http://` endpoint).
     pub allow_http: Option<bool>,
+    /// Retry bounds (default: [`S3Retry::from_env`]).
+    pub retry: Option<S3Retry>,
+}
+
+/// How far a failed S3 request is retried inside the store (see "Retries (S3)").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct S3Retry {
+    /// Retries after the first try, at most.
+    pub max_retries: usize,
+    /// No retry starts later than this after the first try.
+    pub retry_timeout: Duration,
+    /// The first backoff.
+    pub init_backoff: Duration,
+    /// The longest backoff.
+    pub max_backoff: Duration,
+}
+
+impl S3Retry {
+    /// The bounds every S3 store gets unless told otherwise: 10 retries, 60 s, backoffs from
+    /// 100 ms to 5 s.
+    pub const DEFAULT: Self = Self {
+        max_retries: 10,
+        retry_timeout: Duration::from_secs(60),
+        init_backoff: Duration::from_millis(100),
+        max_backoff: Duration::from_secs(5),
+    };
+
+    /// [`S3Retry::DEFAULT`] with `PUSHGEN_S3_MAX_RETRIES` (a count) and
+    /// `PUSHGEN_S3_RETRY_TIMEOUT_S` (seconds) applied where set; what is wrong with a bad value.
+    pub fn from_env() -> Result<Self, String> {
+        let var = |name: &str| std::env::var(name).ok().filter(|v| !v.trim().is_empty());
+        let bad =
+            |name: &str, value: &str, what: &str| format!("{name}={value:?}: expected {what}");
+        let mut r = Self::DEFAULT;
+        if let Some(v) = var("PUSHGEN_S3_MAX_RETRIES") {
+            r.max_retries = v
+                .trim()
+                .parse()
+                .map_err(|_| bad("PUSHGEN_S3_MAX_RETRIES", &v, "a count of retries"))?;
+        }
+        if let Some(v) = var("PUSHGEN_S3_RETRY_TIMEOUT_S") {
+            r.retry_timeout = v
+                .trim()
+                .parse::<f64>()
+                .ok()
+                .and_then(|s| Duration::try_from_secs_f64(s).ok())
+                .ok_or_else(|| bad("PUSHGEN_S3_RETRY_TIMEOUT_S", &v, "seconds, 0 or more"))?;
+        }
+        Ok(r)
+    }
+
+    fn config(&self) -> RetryConfig {
+        RetryConfig {
+            backoff: BackoffConfig {
+                init_backoff: self.init_backoff,
+                max_backoff: self.max_backoff,
+                base: 2.0,
+            },
+            max_retries: self.max_retries,
+            retry_timeout: self.retry_timeout,
+        }
+    }
 }
 
 /// Where artifacts live: a cheap-to-clone handle on an object store.
@@ -274,7 +378,20 @@ impl ArtifactStore {
                 "no bucket; write s3://bucket or s3://bucket/prefix",
             ));
         }
-        let mut b = AmazonS3Builder::from_env().with_bucket_name(bucket);
+        let retry = match s3.retry {
+            Some(r) => r,
+            None => S3Retry::from_env().map_err(|e| bad_url(url, e))?,
+        };
+        let mut b = AmazonS3Builder::from_env()
+            .with_bucket_name(bucket)
+            .with_retry(retry.config())
+            // Set key by key: `with_client_options` would drop what `from_env` read
+            // (`AWS_ALLOW_HTTP`, proxies).
+            .with_config(
+                AmazonS3ConfigKey::Client(ClientConfigKey::ConnectTimeout),
+                "5s",
+            )
+            .with_config(AmazonS3ConfigKey::Client(ClientConfigKey::Timeout), "120s");
         if let Some(e) = &s3.endpoint {
             b = b.with_endpoint(e);
         }
@@ -333,6 +450,11 @@ impl ArtifactStore {
             object_store::Error::NotFound { .. } => Error::NotFound {
                 key: key.to_string(),
             },
+            source if is_out_of_space(&source) => Error::StorageFull {
+                op,
+                key: key.to_string(),
+                source,
+            },
             source => Error::Store {
                 op,
                 key: key.to_string(),
@@ -341,7 +463,9 @@ impl ArtifactStore {
         }
     }
 
-    /// Writes `bytes` at `key` whole (see "Atomic writes") and returns its reference.
+    /// Publishes `bytes` at `key` once (see "Publish once" and "Atomic writes") and returns
+    /// its reference: the same reference again if the key already holds these bytes,
+    /// [`Error::AlreadyPublished`] if it holds others.
     pub async fn put(
         &self,
         key: &str,
@@ -352,12 +476,37 @@ impl ArtifactStore {
         let bytes: Bytes = bytes.into();
         let path = Self::path(key)?;
         let reference = ArtifactRef::of_bytes(key, kind, records, &bytes);
-        self.inner
-            .put(&path, PutPayload::from(bytes))
+        let create = PutOptions {
+            mode: PutMode::Create,
+            ..PutOptions::default()
+        };
+        match self
+            .inner
+            .put_opts(&path, PutPayload::from(bytes), create)
             .await
-            .map_err(|e| Self::store_err("put", key, e))?;
-        tracing::debug!(key, kind = %kind, size = reference.size_bytes, records, "artifact written");
-        Ok(reference)
+        {
+            Ok(_) => {
+                tracing::debug!(key, kind = %kind, size = reference.size_bytes, records, "artifact written");
+                Ok(reference)
+            }
+            Err(object_store::Error::AlreadyExists { .. }) => {
+                let existing = self.get_unverified(key).await?;
+                let existing_sha256 = sha256_hex(&existing);
+                if existing.len() as u64 == reference.size_bytes
+                    && existing_sha256 == reference.sha256
+                {
+                    tracing::debug!(key, kind = %kind, "artifact already published with the same bytes");
+                    Ok(reference)
+                } else {
+                    Err(Error::AlreadyPublished {
+                        key: key.to_string(),
+                        existing_sha256,
+                        new_sha256: reference.sha256,
+                    })
+                }
+            }
+            Err(e) => Err(Self::store_err("put", key, e)),
+        }
     }
 
     /// Reads the bytes at `key` without any check (prefer [`ArtifactStore::get_verified`]).

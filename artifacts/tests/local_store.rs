@@ -3,6 +3,7 @@
 mod common;
 
 use pushgen_artifacts::ArtifactStore;
+use pushgen_e2e::files_under;
 
 #[tokio::test]
 async fn local_directory_store_passes_the_artifact_path() {
@@ -13,7 +14,7 @@ async fn local_directory_store_passes_the_artifact_path() {
     // Objects are plain files under the directory, at their keys; no staging files remain.
     let shard = root.join("campaigns/c1/shards/6x14/000000-000002.safetensors");
     assert!(shard.is_file(), "{}", shard.display());
-    let leftovers: Vec<_> = walk(&root)
+    let leftovers: Vec<_> = files_under(&root)
         .into_iter()
         .filter(|p| p.to_string_lossy().contains('#'))
         .collect();
@@ -32,17 +33,4 @@ async fn file_url_store_passes_the_artifact_path() {
 #[tokio::test]
 async fn memory_store_passes_the_artifact_path() {
     common::exercise_store(&ArtifactStore::in_memory(), "c3").await;
-}
-
-fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut out = vec![];
-    for e in std::fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.is_dir() {
-            out.extend(walk(&p));
-        } else {
-            out.push(p);
-        }
-    }
-    out
 }

@@ -41,7 +41,7 @@ async fn python_ready(test: &str) -> bool {
             "{} lacks numpy/safetensors; run scripts/setup-python.sh",
             py.display()
         );
-        common::skip_or_fail("PUSHGEN_REQUIRE_PYTHON", test, &msg);
+        pushgen_e2e::skip_or_fail("PUSHGEN_REQUIRE_PYTHON", test, &msg);
     }
     ok
 }

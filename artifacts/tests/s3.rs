@@ -1,145 +1,41 @@
 //! The artifact path (put, get_verified, list, manifest, verify, corruption) against an
 //! S3-compatible server on loopback: `PUSHGEN_TEST_S3_ENDPOINT` when set (scripts/moto-test.sh
-//! sets it), else a `moto_server` from `.venv` that this test starts on port 0 and kills.
+//! sets it), else a `moto_server` from `.venv` that this test starts on port 0 and kills; and
+//! publish-once puts there (`If-None-Match: *`, which moto answers with 412 once the key
+//! exists).
 //! Skips with a notice when neither is available; fails instead when `PUSHGEN_REQUIRE_S3=1`.
 
 mod common;
 
-use pushgen_artifacts::{ArtifactStore, S3Options};
-use std::path::PathBuf;
-use std::process::Stdio;
+use pushgen_artifacts::{ArtifactKind, ArtifactStore, Error};
+use pushgen_e2e::s3::S3Server;
 use std::time::Duration;
-use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
-use tokio::process::{Child, Command};
+use tokio::process::Command;
 
 const BUCKET: &str = "pushgen-test";
 
-/// A moto server this test started; killed when dropped.
-struct Moto {
-    _child: Child,
-    endpoint: String,
-}
-
-async fn start_moto() -> Result<Moto, String> {
-    let bin = std::env::var_os("PUSHGEN_MOTO_SERVER")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/moto_server")
-        });
-    if !bin.exists() {
-        return Err(format!(
-            "no S3 endpoint: PUSHGEN_TEST_S3_ENDPOINT is unset and {} is missing (run scripts/setup-python.sh)",
-            bin.display()
-        ));
-    }
-    let mut child = Command::new(&bin)
-        .args(["-H", "127.0.0.1", "-p", "0"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true)
-        .spawn()
-        .map_err(|e| format!("cannot start {}: {e}", bin.display()))?;
-    // Werkzeug announces "Running on http://127.0.0.1:PORT"; keep draining both pipes after.
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<String>();
-    let out = child.stdout.take().unwrap();
-    let err = child.stderr.take().unwrap();
-    for pipe in [
-        Box::new(out) as Box<dyn tokio::io::AsyncRead + Unpin + Send>,
-        Box::new(err),
-    ] {
-        let tx = tx.clone();
-        tokio::spawn(async move {
-            let mut lines = BufReader::new(pipe).lines();
-            while let Ok(Some(l)) = lines.next_line().await {
-                let _ = tx.send(l);
-            }
-        });
-    }
-    drop(tx);
-    let found = tokio::time::timeout(Duration::from_secs(60), async {
-        while let Some(line) = rx.recv().await {
-            if let Some(i) = line.find("http://127.0.0.1:") {
-                let url: String = line[i..]
-                    .chars()
-                    .take_while(|c| !c.is_whitespace())
-                    .collect();
-                return Some(url);
-            }
+/// The S3 server and its bucket, or `None` after saying why `test` is skipped.
+fn server(test: &str) -> Option<S3Server> {
+    match S3Server::start() {
+        Ok(s) => {
+            s.create_bucket(BUCKET).unwrap();
+            Some(s)
         }
-        None
-    })
-    .await;
-    match found {
-        Ok(Some(endpoint)) => Ok(Moto {
-            _child: child,
-            endpoint,
-        }),
-        Ok(None) => Err("moto_server exited before it listened".into()),
-        Err(_) => Err("moto_server did not listen within 60 s".into()),
-    }
-}
-
-/// Creates the bucket with a plain `PUT /bucket` (moto does not check signatures).
-async fn create_bucket(endpoint: &str) -> Result<(), String> {
-    let host = endpoint
-        .strip_prefix("http://")
-        .ok_or("the endpoint must be http://")?
-        .trim_end_matches('/');
-    let mut s = tokio::net::TcpStream::connect(host)
-        .await
-        .map_err(|e| format!("cannot connect to {host}: {e}"))?;
-    let req = format!(
-        "PUT /{BUCKET} HTTP/1.1\r\nHost: {host}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
-    );
-    s.write_all(req.as_bytes())
-        .await
-        .map_err(|e| e.to_string())?;
-    let mut resp = String::new();
-    s.read_to_string(&mut resp)
-        .await
-        .map_err(|e| e.to_string())?;
-    let status = resp.split_whitespace().nth(1).unwrap_or("");
-    // 409: the bucket exists already (an earlier run against the same server).
-    if status == "200" || status == "409" {
-        Ok(())
-    } else {
-        Err(format!(
-            "creating bucket {BUCKET} answered {:?}",
-            resp.lines().next()
-        ))
+        Err(msg) => {
+            pushgen_e2e::skip_or_fail("PUSHGEN_REQUIRE_S3", test, &msg);
+            None
+        }
     }
 }
 
 #[tokio::test]
 async fn s3_store_passes_the_artifact_path() {
     let result = tokio::time::timeout(Duration::from_secs(240), async {
-        let mut _moto = None;
-        let endpoint = match std::env::var("PUSHGEN_TEST_S3_ENDPOINT") {
-            Ok(e) if !e.is_empty() => e,
-            _ => match start_moto().await {
-                Ok(m) => {
-                    let e = m.endpoint.clone();
-                    _moto = Some(m);
-                    e
-                }
-                Err(msg) => {
-                    return common::skip_or_fail(
-                        "PUSHGEN_REQUIRE_S3",
-                        "s3_store_passes_the_artifact_path",
-                        &msg,
-                    );
-                }
-            },
+        let Some(s3) = server("s3_store_passes_the_artifact_path") else {
+            return;
         };
-        create_bucket(&endpoint).await.unwrap();
-        let opts = S3Options {
-            endpoint: Some(endpoint.clone()),
-            region: Some("us-east-1".into()),
-            access_key_id: Some("test".into()),
-            secret_access_key: Some("test".into()),
-            allow_http: Some(true),
-        };
+        let endpoint = s3.endpoint.clone();
+        let opts = S3Server::options(&endpoint, None);
         let run = std::process::id();
         // With a prefix (PrefixStore) and at the bucket's root.
         let prefixed =
@@ -204,4 +100,65 @@ async fn s3_store_from_aws_env() {
     let store = ArtifactStore::open(&format!("s3://{BUCKET}/env/{}", std::process::id())).unwrap();
     common::exercise_store(&store, "env").await;
     eprintln!("AWS_* store passed");
+}
+
+/// Publish once on S3: the create-only put reaches the server as a conditional `PutObject`,
+/// so of two stores writing one key, the second with other bytes is refused and the object
+/// keeps the first bytes; the same bytes again are fine.
+#[tokio::test]
+async fn s3_puts_publish_once() {
+    let Some(s3) = server("s3_puts_publish_once") else {
+        return;
+    };
+    let opts = S3Server::options(&s3.endpoint, None);
+    let url = format!("s3://{BUCKET}/once/{}", std::process::id());
+    let (first, second) = (
+        ArtifactStore::open_with(&url, &opts).unwrap(),
+        ArtifactStore::open_with(&url, &opts).unwrap(),
+    );
+    let key = "campaigns/c/checkpoints/step-00000050.safetensors";
+    let published = first
+        .put(
+            key,
+            b"weights of run 1".to_vec(),
+            ArtifactKind::Checkpoint,
+            50,
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        second
+            .put(
+                key,
+                b"weights of run 1".to_vec(),
+                ArtifactKind::Checkpoint,
+                50
+            )
+            .await
+            .unwrap(),
+        published
+    );
+    match second
+        .put(
+            key,
+            b"weights of run 2".to_vec(),
+            ArtifactKind::Checkpoint,
+            50,
+        )
+        .await
+    {
+        Err(Error::AlreadyPublished {
+            key: k,
+            existing_sha256,
+            ..
+        }) => {
+            assert_eq!(k, key);
+            assert_eq!(existing_sha256, published.sha256);
+        }
+        other => panic!("S3 let a published key change: {other:?}"),
+    }
+    assert_eq!(
+        first.get_verified(&published).await.unwrap().as_ref(),
+        b"weights of run 1"
+    );
 }

@@ -1,11 +1,15 @@
 //! Helpers of the whole-system tests: finding the workspace's binaries, starting processes
 //! that are killed when the test ends (with every process they started), finding a process's
 //! children, waiting on files and campaigns with deadlines, and a minimal HTTP GET for the
-//! metrics endpoint.
+//! metrics endpoint; [`cluster`]: a coordinator and workers on any artifact store; [`s3`]: an
+//! S3 test server and a proxy to cut it; [`skip_or_fail`]: how a test says it was skipped.
 //!
 //! The binaries are the ones `cargo test --workspace` builds (every crate with a binary has
 //! integration tests, so cargo builds its binary before any test runs) next to the test
 //! executable's `deps/` directory.
+
+pub mod cluster;
+pub mod s3;
 
 use anyhow::Context;
 use std::io::{Read, Write};
@@ -318,4 +322,34 @@ impl Up {
             token.trim().to_string(),
         )
     }
+}
+
+/// Reports that `test` cannot run for `reason`: a `SKIPPED: test: reason` line on stderr
+/// (visible in `cargo test` output), or a panic when the environment variable `require`
+/// (`PUSHGEN_REQUIRE_S3`, `PUSHGEN_REQUIRE_PYTHON`; scripts/test.sh sets them) is `1`.
+pub fn skip_or_fail(require: &str, test: &str, reason: &str) {
+    if std::env::var(require).as_deref() == Ok("1") {
+        panic!("{require}=1 but {test} cannot run: {reason}");
+    }
+    // Straight to the process's stderr: the test harness captures `eprintln!` and shows it
+    // only for failed tests, and a skip must be visible in a passing run.
+    let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {reason}");
+}
+
+/// Every file under `dir` (recursively; directories themselves are not listed), sorted.
+pub fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = vec![];
+    let mut dirs = vec![dir.to_path_buf()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("listing {}: {e}", d.display())) {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    out
 }

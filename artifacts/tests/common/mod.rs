@@ -1,6 +1,6 @@
 //! Helpers shared by the integration tests: sample shards, the store path every backend
-//! must pass (put, get_verified, list, manifest, verify, corruption detection), and how a test
-//! that needs a server or Python says it is skipped.
+//! must pass (put, publish-once, get_verified, list, manifest, verify, corruption detection),
+//! (how a test that needs a server or Python says it is skipped: `pushgen_e2e::skip_or_fail`).
 
 #![allow(dead_code)]
 
@@ -8,22 +8,9 @@ use pushgen_artifacts::keys::{eval_key, shard_key};
 use pushgen_artifacts::shard::OBS_LEN;
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, ArtifactStore, Error, Manifest, ShardReader, ShardRecord,
-    ShardWriter, verify_manifest,
+    ShardWriter, sha256_hex, verify_manifest,
 };
 use pushgen_sim::CuboidSize;
-
-/// Reports that `test` cannot run for `reason`: a `SKIPPED: test: reason` line on stderr
-/// (visible in `cargo test` output), or a panic when the environment variable `require`
-/// (`PUSHGEN_REQUIRE_S3`, `PUSHGEN_REQUIRE_PYTHON`; scripts/test.sh sets them) is `1`.
-pub fn skip_or_fail(require: &str, test: &str, reason: &str) {
-    if std::env::var(require).as_deref() == Ok("1") {
-        panic!("{require}=1 but {test} cannot run: {reason}");
-    }
-    // Straight to the process's stderr: the test harness captures `eprintln!` and shows it
-    // only for failed tests, and a skip must be visible in a passing run.
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {reason}");
-}
 
 /// A shard of `seqs` sequences of 3 steps each, values a function of (seed, record, index).
 pub fn sample_shard(size: &str, begin: u64, seqs: u64, seed: u32) -> ShardWriter {
@@ -59,6 +46,16 @@ pub fn sample_shard(size: &str, begin: u64, seqs: u64, seed: u32) -> ShardWriter
     w
 }
 
+/// Replaces the object at `key` with `bytes` as damage at rest would, whatever the backend:
+/// delete, then publish again.
+pub async fn replace_at_rest(store: &ArtifactStore, key: &str, bytes: Vec<u8>) {
+    store.delete(key).await.unwrap();
+    store
+        .put(key, bytes, ArtifactKind::Report, 0)
+        .await
+        .unwrap();
+}
+
 /// Runs the whole artifact path against `store`, under campaign `campaign`.
 pub async fn exercise_store(store: &ArtifactStore, campaign: &str) {
     // Shards through the writer, read back through the verified reader.
@@ -76,8 +73,39 @@ pub async fn exercise_store(store: &ArtifactStore, campaign: &str) {
     assert_eq!(back.meta(), b.meta());
     assert_eq!(store.get_verified(&ra).await.unwrap(), a.to_bytes());
 
-    // A retried job rewrites the same key with the same bytes: same reference.
+    // Publish once: a retried job rewrites the same key with the same bytes and gets the same
+    // reference; other bytes are refused, naming the key and both sha256s, and the object
+    // keeps its first bytes.
     assert_eq!(a.write(store, campaign).await.unwrap(), ra);
+    let other_bytes = sample_shard("6x14", 0, 2, 9).to_bytes();
+    match store
+        .put(&ra.key, other_bytes.clone(), ArtifactKind::Shard, 6)
+        .await
+    {
+        Err(e @ Error::AlreadyPublished { .. }) => {
+            let text = e.to_string();
+            let Error::AlreadyPublished {
+                key,
+                existing_sha256,
+                new_sha256,
+            } = e
+            else {
+                unreachable!()
+            };
+            assert_eq!(key, ra.key);
+            assert_eq!(existing_sha256, ra.sha256);
+            assert_eq!(new_sha256, sha256_hex(&other_bytes));
+            assert!(
+                text.contains(&ra.key)
+                    && text.contains(&ra.sha256)
+                    && text.contains(&new_sha256)
+                    && text.contains("never changes"),
+                "{text}"
+            );
+        }
+        other => panic!("a rewrite with other bytes must be refused, got {other:?}"),
+    }
+    assert_eq!(store.get_verified(&ra).await.unwrap(), a.to_bytes());
 
     // Another kind of artifact, and a key in another campaign that must not be listed.
     let ek = eval_key(campaign, "baseline", CuboidSize::parse_cm("6x14").unwrap());
@@ -131,18 +159,13 @@ pub async fn exercise_store(store: &ArtifactStore, campaign: &str) {
     assert_eq!(v.artifacts, 3);
     assert_eq!(v.bytes, ra.size_bytes + rb.size_bytes + re.size_bytes);
 
-    // Corrupt one shard (same size, one byte flipped) and truncate another artifact.
+    // Corrupt one shard at rest (same size, one byte flipped) and truncate another artifact:
+    // put refuses both, so replace the objects behind the store's back.
     let mut bad = a.to_bytes().to_vec();
     let last = bad.len() - 1;
     bad[last] ^= 0x40;
-    store
-        .put(&ra.key, bad, ArtifactKind::Shard, 6)
-        .await
-        .unwrap();
-    store
-        .put(&ek, b"{}".to_vec(), ArtifactKind::Eval, 50)
-        .await
-        .unwrap();
+    replace_at_rest(store, &ra.key, bad).await;
+    replace_at_rest(store, &ek, b"{}".to_vec()).await;
     match ShardReader::load(store, &ra).await {
         Err(Error::ChecksumMismatch {
             key,

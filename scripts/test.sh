@@ -18,7 +18,7 @@ source scripts/postgres-test.sh
 # shellcheck source=scripts/moto-server.sh
 source scripts/moto-server.sh
 trap 'pushgen_moto_stop; pushgen_postgres_stop' EXIT
-export PUSHGEN_REQUIRE_POSTGRES=1 PUSHGEN_REQUIRE_S3=1 PUSHGEN_REQUIRE_PYTHON=1
+export PUSHGEN_REQUIRE_POSTGRES=1 PUSHGEN_REQUIRE_S3=1 PUSHGEN_REQUIRE_PYTHON=1 PUSHGEN_REQUIRE_TMPFS=1
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -129,13 +129,15 @@ impl Columns {
     }
 
     fn record(&self, i: usize) -> ShardRecord<'_> {
-        let arr = |v: &[f32], k: usize| -> Vec<f32> { v[i * k..(i + 1) * k].to_vec() };
+        fn arr(v: &[f32], i: usize, k: usize) -> &[f32] {
+            &v[i * k..(i + 1) * k]
+        }
         ShardRecord {
             observation: &self.observations[i * OBS_LEN..(i + 1) * OBS_LEN],
-            action: arr(&self.actions, 2).try_into().unwrap(),
-            state: arr(&self.states, STATE_LEN).try_into().unwrap(),
+            action: arr(&self.actions, i, 2).try_into().unwrap(),
+            state: arr(&self.states, i, STATE_LEN).try_into().unwrap(),
             state_index: self.state_index[i],
-            q_values: arr(&self.q_values, NUM_ACTIONS).try_into().unwrap(),
+            q_values: arr(&self.q_values, i, NUM_ACTIONS).try_into().unwrap(),
             sequence_id: self.sequence_ids[i],
             step_id: self.step_ids[i],
         }
@@ -181,6 +183,51 @@ fn all_finite(v: &[f32]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
+/// What makes `r` unfit to follow the record `(sequence, step)` = `previous` in a shard of
+/// sequences `begin..end`, if anything: an observation that is not 2 x 100 x 100, a value that
+/// is not finite, a sequence outside the range, a negative step or state index, or (sequence,
+/// step) not after the previous record's. The writer refuses such a record and the reader such
+/// a shard: one rule, so that what reads is exactly what could have been written.
+fn record_problem(
+    r: &ShardRecord<'_>,
+    (b, e): (u64, u64),
+    previous: Option<(i64, i64)>,
+) -> Option<String> {
+    if r.observation.len() != OBS_LEN {
+        return Some(format!(
+            "observation has {} floats, a shard holds 2 x {OBS_SIDE} x {OBS_SIDE} = {OBS_LEN}",
+            r.observation.len()
+        ));
+    }
+    if !all_finite(r.observation) {
+        return Some("observation holds a non-finite value".into());
+    }
+    if !(all_finite(&r.action) && all_finite(&r.state) && all_finite(&r.q_values)) {
+        return Some("action, state or q_values hold a non-finite value".into());
+    }
+    if r.sequence_id < 0 || !(b..e).contains(&(r.sequence_id as u64)) {
+        return Some(format!(
+            "sequence {} is outside the shard's range {b}..{e}",
+            r.sequence_id
+        ));
+    }
+    if r.step_id < 0 || r.state_index < 0 {
+        return Some(format!(
+            "step {} and state index {} must not be negative",
+            r.step_id, r.state_index
+        ));
+    }
+    if let Some((ps, pt)) = previous
+        && (r.sequence_id, r.step_id) <= (ps, pt)
+    {
+        return Some(format!(
+            "(sequence {}, step {}) does not follow (sequence {ps}, step {pt}): records go in (sequence, step) order",
+            r.sequence_id, r.step_id
+        ));
+    }
+    None
+}
+
 impl ShardWriter {
     /// An empty shard for the rollouts job of `size` over sequences `sequence_begin..sequence_end`.
     pub fn new(size: CuboidSize, sequence_begin: u64, sequence_end: u64) -> Self {
@@ -214,40 +261,18 @@ impl ShardWriter {
     /// 100, a value is not finite, the sequence is outside the job's range, a state index or
     /// step is negative, or (sequence, step) does not follow the previous record's.
     pub fn push(&mut self, r: &ShardRecord<'_>) -> Result<()> {
-        let index = self.len();
-        let bad = |reason: String| Err(Error::InvalidRecord { index, reason });
-        if r.observation.len() != OBS_LEN {
-            return bad(format!(
-                "observation has {} floats, a shard holds 2 x {OBS_SIDE} x {OBS_SIDE} = {OBS_LEN}",
-                r.observation.len()
-            ));
-        }
-        if !all_finite(r.observation) {
-            return bad("observation holds a non-finite value".into());
-        }
-        if !(all_finite(&r.action) && all_finite(&r.state) && all_finite(&r.q_values)) {
-            return bad("action, state or q_values hold a non-finite value".into());
-        }
-        let (b, e) = (self.meta.sequence_begin, self.meta.sequence_end);
-        if r.sequence_id < 0 || !(b..e).contains(&(r.sequence_id as u64)) {
-            return bad(format!(
-                "sequence {} is outside the shard's range {b}..{e}",
-                r.sequence_id
-            ));
-        }
-        if r.step_id < 0 || r.state_index < 0 {
-            return bad(format!(
-                "step {} and state index {} must not be negative",
-                r.step_id, r.state_index
-            ));
-        }
-        if let (Some(&ps), Some(&pt)) = (self.cols.sequence_ids.last(), self.cols.step_ids.last())
-            && (r.sequence_id, r.step_id) <= (ps, pt)
-        {
-            return bad(format!(
-                "(sequence {}, step {}) does not follow (sequence {ps}, step {pt}): records go in (sequence, step) order",
-                r.sequence_id, r.step_id
-            ));
+        let previous = self
+            .cols
+            .sequence_ids
+            .last()
+            .copied()
+            .zip(self.cols.step_ids.last().copied());
+        let range = (self.meta.sequence_begin, self.meta.sequence_end);
+        if let Some(reason) = record_problem(r, range, previous) {
+            return Err(Error::InvalidRecord {
+                index: self.len(),
+                reason,
+            });
         }
         self.cols.push(r);
         Ok(())
@@ -399,7 +424,8 @@ impl ShardReader {
     }
 
     /// Parses shard bytes (already verified against their reference) stored at `key`. Checks
-    /// the format, version, metadata, every tensor's dtype and shape, the record order and, when
+    /// the format, version, metadata, every tensor's dtype and shape, every record by the
+    /// writer's rule (range, order, finite values, no negative step or state index) and, when
     /// `key` is a shard key, that it names the same size and range as the metadata.
     pub fn parse(key: &str, bytes: &[u8]) -> Result<Self> {
         let bad = |reason: String| Error::InvalidShard {
@@ -517,31 +543,19 @@ impl ShardReader {
                 step_ids: i64s("step_ids")?,
             },
         };
-        shard.check_order().map_err(bad)?;
+        shard.check_records().map_err(bad)?;
         Ok(shard)
     }
 
-    fn check_order(&self) -> std::result::Result<(), String> {
-        let (b, e) = (self.meta.sequence_begin, self.meta.sequence_end);
-        let mut prev: Option<(i64, i64)> = None;
-        for (i, (&s, &t)) in self
-            .cols
-            .sequence_ids
-            .iter()
-            .zip(&self.cols.step_ids)
-            .enumerate()
-        {
-            if s < 0 || !(b..e).contains(&(s as u64)) || t < 0 {
-                return Err(format!(
-                    "record {i} has sequence {s} step {t}, outside sequences {b}..{e}"
-                ));
+    /// Applies the writer's rule ([`record_problem`]) to every record.
+    fn check_records(&self) -> std::result::Result<(), String> {
+        let range = (self.meta.sequence_begin, self.meta.sequence_end);
+        let mut previous = None;
+        for (i, r) in self.records().enumerate() {
+            if let Some(reason) = record_problem(&r, range, previous) {
+                return Err(format!("record {i}: {reason}"));
             }
-            if prev.is_some_and(|p| (s, t) <= p) {
-                return Err(format!(
-                    "record {i} (sequence {s}, step {t}) is out of (sequence, step) order"
-                ));
-            }
-            prev = Some((s, t));
+            previous = Some((r.sequence_id, r.step_id));
         }
         Ok(())
     }
@@ -806,5 +820,38 @@ mod tests {
         assert!(e.contains("tensor actions"), "{e}");
         let e = err(&patch("\"states\"", "\"stateZ\""), &key);
         assert!(e.contains("exactly"), "{e}");
+    }
+
+    /// Regression found by fuzzing (`pushgen-fuzz run shard`): the reader took records the
+    /// writer refuses (a non-finite value, a negative state index), which the trainer would
+    /// have trained on.
+    #[test]
+    fn records_the_writer_refuses_are_refused_when_read() {
+        let w = sample(1);
+        let key = w.key("c1");
+        let good = w.to_bytes().to_vec();
+        ShardReader::parse(&key, &good).unwrap();
+        let data = 8 + u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+        // Data layout (LAYOUT): sequence_ids, state_index, step_ids (8 bytes each), actions
+        // (2 x 4), then observations.
+        let patched = |offset: usize, bytes: &[u8]| {
+            let mut b = good.clone();
+            b[data + offset..data + offset + bytes.len()].copy_from_slice(bytes);
+            ShardReader::parse(&key, &b).unwrap_err().to_string()
+        };
+        let e = patched(40, &f32::NAN.to_le_bytes());
+        assert!(
+            e.contains("record 0: observation holds a non-finite value"),
+            "{e}"
+        );
+        let e = patched(24, &f32::INFINITY.to_le_bytes());
+        assert!(e.contains("record 0: action, state or q_values"), "{e}");
+        let e = patched(8, &(-1i64).to_le_bytes());
+        assert!(e.contains("state index -1 must not be negative"), "{e}");
+        let e = patched(0, &13i64.to_le_bytes());
+        assert!(
+            e.contains("sequence 13 is outside the shard's range 10..13"),
+            "{e}"
+        );
     }
 }

@@ -171,11 +171,23 @@ impl Architecture {
                     if *out_channels < 1 || *kernel_size < 1 || *stride < 1 || *padding < 0 {
                         return Err(err("channels, kernel and stride must be positive".into()));
                     }
-                    let o = |x: i64| (x + 2 * padding - kernel_size) / stride + 1;
-                    if o(h) < 1 || o(w) < 1 {
-                        return Err(err(format!("kernel {kernel_size} exceeds input {h}x{w}")));
-                    }
-                    vec![*out_channels, o(h), o(w)]
+                    // Checked: the numbers come from a checkpoint's metadata, and a kernel larger
+                    // than the padded input gives no output (not the 1 that truncating a
+                    // negative quotient would).
+                    let o = |x: i64| {
+                        let span = padding
+                            .checked_mul(2)
+                            .and_then(|p| p.checked_add(x))
+                            .and_then(|x| x.checked_sub(*kernel_size))
+                            .filter(|span| *span >= 0)?;
+                        Some(span / stride + 1)
+                    };
+                    let (Some(oh), Some(ow)) = (o(h), o(w)) else {
+                        return Err(err(format!(
+                            "kernel {kernel_size} with padding {padding} does not fit input {h}x{w}"
+                        )));
+                    };
+                    vec![*out_channels, oh, ow]
                 }
                 Layer::AvgPool2d {
                     kernel_size,
@@ -191,7 +203,10 @@ impl Architecture {
                     vec![c, o(h), o(w)]
                 }
                 Layer::Relu => shape,
-                Layer::Flatten => vec![shape.iter().product()],
+                Layer::Flatten => {
+                    let n = shape.iter().try_fold(1i64, |n, d| n.checked_mul(*d));
+                    vec![n.ok_or_else(|| err(format!("{shape:?} has more than 2^63 values")))?]
+                }
                 Layer::Linear {
                     in_features,
                     out_features,
@@ -409,5 +424,41 @@ mod tests {
         assert_eq!(c.channels, [8, 16, 32, 32]);
         assert_eq!(ArchConfig::parse(&c.label()).unwrap(), c);
         assert!(ArchConfig::parse("8,16/3,3,3,3/64").is_err());
+    }
+
+    /// Regressions found by fuzzing checkpoints (`fuzz_checkpoint`): layer sizes come from a
+    /// checkpoint's metadata, so their arithmetic must not overflow (a panic) and a kernel
+    /// larger than its padded input must not be taken for one output.
+    #[test]
+    fn layer_sizes_from_a_checkpoint_are_checked_without_overflow() {
+        let conv = |out_channels, kernel_size, stride, padding| Architecture {
+            layers: vec![
+                Layer::Conv2d {
+                    in_channels: 2,
+                    out_channels,
+                    kernel_size,
+                    stride,
+                    padding,
+                    weight: "w".into(),
+                    bias: "b".into(),
+                },
+                Layer::Flatten,
+            ],
+        };
+        for (arch, index) in [
+            (conv(1, 3, 1, i64::MAX), 0),
+            (conv(1, 1, 1, i64::MAX / 2), 0),
+            (conv(1, 101, 2, 0), 0),
+            (conv(i64::MAX, 1, 1, 0), 1),
+        ] {
+            let e = arch.shapes().unwrap_err();
+            assert!(
+                matches!(e, ArchError::Layer { index: i, .. } if i == index),
+                "{e}"
+            );
+        }
+        // A kernel as large as the padded input gives one output.
+        let fits = conv(1, 102, 1, 1).shapes().unwrap_err();
+        assert_eq!(fits, ArchError::Output(vec![1]));
     }
 }

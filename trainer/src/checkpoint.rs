@@ -294,13 +294,29 @@ impl Checkpoint {
             if view.dtype() != Dtype::F32 {
                 return Err(err(format!("tensor {name} is {:?}, not F32", view.dtype())));
             }
+            // safetensors checked that the shape's product matches the bytes present; a
+            // dimension can still exceed i64 (libtorch's size type) when another one is 0.
+            let shape = view
+                .shape()
+                .iter()
+                .map(|&d| i64::try_from(d))
+                .collect::<Result<Vec<i64>, _>>()
+                .map_err(|_| {
+                    err(format!(
+                        "tensor {name} has shape {:?}: a dimension exceeds {}",
+                        view.shape(),
+                        i64::MAX
+                    ))
+                })?;
             let v: Vec<f32> = view
                 .data()
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
                 .collect();
-            let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-            out.insert(name, Tensor::from_slice(&v).reshape(&shape));
+            let tensor = Tensor::f_from_slice(&v)
+                .and_then(|t| t.f_reshape(&shape))
+                .map_err(|e| err(format!("tensor {name} of shape {shape:?}: {e}")))?;
+            out.insert(name, tensor);
         }
         Ok(out)
     }
@@ -458,5 +474,58 @@ impl CheckpointStore for MemoryCheckpointStore {
     fn save(&mut self, checkpoint: &Checkpoint) -> Result<(), CheckpointError> {
         self.saved.push(checkpoint.clone());
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta() -> CheckpointMeta {
+        let training = TrainSettings {
+            adam: AdamConfig::default(),
+            data: DataConfig::default(),
+            total_steps: 1,
+            checkpoint_every: 1,
+            validate_every: 1,
+            init_seed: 1,
+        };
+        let dataset = DatasetInfo {
+            manifest_sha256: String::new(),
+            shards: 0,
+            train_records: 0,
+            validation_records: 0,
+            train_sequences: 0,
+            validation_sequences: 0,
+        };
+        CheckpointMeta::new(training, dataset)
+    }
+
+    /// safetensors bytes of one F32 tensor `w` of `shape` with no data (a shape with a 0).
+    fn empty_tensor(shape: &str) -> Vec<u8> {
+        let header = format!(r#"{{"w":{{"dtype":"F32","shape":{shape},"data_offsets":[0,0]}}}}"#);
+        let mut out = (header.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(header.as_bytes());
+        out
+    }
+
+    /// Regression found by fuzzing (`fuzz_checkpoint`): a dimension past i64::MAX next to a 0
+    /// passes safetensors' size check and made `reshape` panic.
+    #[test]
+    fn a_dimension_beyond_i64_is_an_error_not_a_panic() {
+        let ck = |shape: &str| Checkpoint {
+            meta: meta(),
+            weights: empty_tensor(shape),
+        };
+        let e = ck("[0,9223372036854775808]")
+            .tensors()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("tensor w has shape [0, 9223372036854775808]"),
+            "{e}"
+        );
+        let fine = ck("[0,9223372036854775807]").tensors().unwrap();
+        assert_eq!(fine["w"].size(), vec![0, i64::MAX]);
     }
 }

@@ -440,9 +440,7 @@ fn validate_sizes(field: &str, list: &[CuboidSize], min: usize) -> Result<(), Sp
     for (i, s) in list.iter().enumerate() {
         let f = format!("{field}[{i}]");
         let text = s.to_string();
-        // Keys write sizes to 0.01 cm: a finer size would share a key with another.
-        let back = CuboidSize::parse_cm(&text).map_err(|e| SpecError::new(&f, e.to_string()))?;
-        if (back.long - s.long).abs() > 1e-9 || (back.short - s.short).abs() > 1e-9 {
+        if at_hundredth_cm(s) != Some(*s) {
             return Err(SpecError::new(
                 &f,
                 format!("{text}: give sides to at most 0.01 cm"),
@@ -453,6 +451,17 @@ fn validate_sizes(field: &str, list: &[CuboidSize], min: usize) -> Result<(), Sp
         }
     }
     Ok(())
+}
+
+/// The size that `s`'s label (`"6x14"`, to 0.01 cm) stands for, when `s` is within 1e-9 m of
+/// it on both sides; `None` for a finer size. Keys name sizes by their label, so two sizes
+/// with one label must be the same size: the readers of both forms replace a size by this
+/// (floats in metres from the wire, or cm text such as `"5.0000000001x13"`, are off by a
+/// rounding), and validation refuses any size that is not its own.
+pub fn at_hundredth_cm(s: &CuboidSize) -> Option<CuboidSize> {
+    let back = CuboidSize::parse_cm(&s.to_string()).ok()?;
+    let close = (back.long - s.long).abs() <= 1e-9 && (back.short - s.short).abs() <= 1e-9;
+    close.then_some(back)
 }
 
 /// The wire form of a size.
@@ -466,12 +475,13 @@ pub fn size_to_proto(s: &CuboidSize) -> v1::CuboidSize {
 /// A size from the wire; `field` names it in the error.
 pub fn size_from_proto(s: Option<&v1::CuboidSize>, field: &str) -> Result<CuboidSize, SpecError> {
     let s = s.ok_or_else(|| SpecError::new(field, "missing"))?;
-    CuboidSize::new(s.short_m, s.long_m).map_err(|e| {
+    let size = CuboidSize::new(s.short_m, s.long_m).map_err(|e| {
         SpecError::new(
             field,
             format!("{} (short_m {} m, long_m {} m)", e, s.short_m, s.long_m),
         )
-    })
+    })?;
+    Ok(at_hundredth_cm(&size).unwrap_or(size))
 }
 
 /// Serde for `Vec<CuboidSize>` as `["6x14", ...]`.
@@ -491,7 +501,10 @@ mod sizes_cm {
         let texts = Vec::<String>::deserialize(d)?;
         texts
             .iter()
-            .map(|t| CuboidSize::parse_cm(t).map_err(D::Error::custom))
+            .map(|t| {
+                let size = CuboidSize::parse_cm(t).map_err(D::Error::custom)?;
+                Ok(super::at_hundredth_cm(&size).unwrap_or(size))
+            })
             .collect()
     }
 }
@@ -787,5 +800,28 @@ mod tests {
             reseeded.rollout_protocol(trained).seed,
             154_726_172_920_615_143
         );
+    }
+
+    /// Regression found by fuzzing (`pushgen-fuzz run spec-wire`): a size within the 1e-9 m
+    /// that validation tolerates was kept as sent, so the spec did not read back from its own
+    /// TOML, and two campaigns with different sides shared the size's keys.
+    #[test]
+    fn sizes_off_by_a_rounding_are_read_as_the_size_their_label_names() {
+        let mut p = CampaignSpec::smoke().to_proto();
+        p.novel_sizes[0].long_m = 0.12999999995998224;
+        let spec = CampaignSpec::from_proto(&p).unwrap();
+        assert_eq!(spec, CampaignSpec::smoke());
+        assert_eq!(CampaignSpec::from_toml(&spec.to_toml()).unwrap(), spec);
+        let text = CampaignSpec::smoke()
+            .to_toml()
+            .replace("\"5x13\"", "\"5.0000000001x13\"");
+        assert_eq!(
+            CampaignSpec::from_toml(&text).unwrap(),
+            CampaignSpec::smoke()
+        );
+        // A size finer than 0.01 cm is still refused, not rounded.
+        p.novel_sizes[0].long_m = 0.13001;
+        let e = CampaignSpec::from_proto(&p).unwrap_err();
+        assert_eq!(e.field, "novel_sizes[0]");
     }
 }

@@ -5,6 +5,12 @@
 //! sha256 of everything before it (32 bytes).
 //!
 //! A file of another version, kind or size is refused with an error saying what to rebuild.
+//!
+//! The bytes may come from anywhere (an artifact store, a file given on the command line), so
+//! reading never trusts them: the parameters in the header are validated (which bounds the
+//! state space to 1,000 x 1,000 cells x 360 bins) before any length is computed from them,
+//! every array length is checked against the bytes actually present before anything is
+//! allocated for it, and arithmetic on lengths is checked.
 
 use super::{ACTIONS, MdpError, Solution, SolveParams, TransitionParams, TransitionTable};
 use serde::{Deserialize, Serialize};
@@ -79,6 +85,15 @@ fn decode<'a>(
             .ok_or_else(|| bad("short header".into()))?,
     )
     .map_err(|e| bad(format!("header: {e}")))?;
+    header
+        .params
+        .validate()
+        .map_err(|e| bad(format!("header parameters: {e}")))?;
+    if let Some(solve) = &header.solve {
+        solve
+            .validate()
+            .map_err(|e| bad(format!("header solve parameters: {e}")))?;
+    }
     Ok((header, &body[17 + hlen..]))
 }
 
@@ -88,37 +103,55 @@ struct Reader<'a> {
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], MdpError> {
-        if self.rest.len() < n {
-            return Err(MdpError::BadFormat {
+    /// The next `n` elements of `width` bytes, refused (before anything is allocated) when
+    /// fewer bytes are left than the header's length claims.
+    fn take(&mut self, n: usize, width: usize) -> Result<&'a [u8], MdpError> {
+        match n.checked_mul(width) {
+            Some(bytes) if bytes <= self.rest.len() => {
+                let (a, b) = self.rest.split_at(bytes);
+                self.rest = b;
+                Ok(a)
+            }
+            _ => Err(MdpError::BadFormat {
                 what: self.what,
-                reason: "arrays shorter than the header says".into(),
-            });
+                reason: format!(
+                    "the header says {n} elements of {width} bytes, only {} bytes of arrays are left",
+                    self.rest.len()
+                ),
+            }),
         }
-        let (a, b) = self.rest.split_at(n);
-        self.rest = b;
-        Ok(a)
     }
     fn u32s(&mut self, n: usize) -> Result<Vec<u32>, MdpError> {
         Ok(self
-            .take(4 * n)?
+            .take(n, 4)?
             .chunks_exact(4)
             .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
             .collect())
     }
     fn u16s(&mut self, n: usize) -> Result<Vec<u16>, MdpError> {
         Ok(self
-            .take(2 * n)?
+            .take(n, 2)?
             .chunks_exact(2)
             .map(|c| u16::from_le_bytes(c.try_into().unwrap()))
             .collect())
     }
     fn f32s(&mut self, n: usize) -> Result<Vec<f32>, MdpError> {
         Ok(self
-            .take(4 * n)?
+            .take(n, 4)?
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
             .collect())
+    }
+    /// Refuses bytes left over after the last array.
+    fn finish(&self) -> Result<(), MdpError> {
+        if self.rest.is_empty() {
+            Ok(())
+        } else {
+            Err(MdpError::BadFormat {
+                what: self.what,
+                reason: format!("{} bytes follow the last array", self.rest.len()),
+            })
+        }
     }
 }
 
@@ -155,6 +188,7 @@ impl TransitionTable {
         let [n_offsets, n_next] = h.lens[..] else {
             return Err(bad("the header needs two array lengths".into()));
         };
+        // The space is validated (at most 3.6e8 states), so this cannot overflow.
         if h.states.start > h.states.end
             || h.states.end > h.params.space.len()
             || n_offsets != h.states.len() * ACTIONS + 1
@@ -169,6 +203,7 @@ impl TransitionTable {
         let offsets = r.u32s(n_offsets)?;
         let next = r.u32s(n_next)?;
         let counts = r.u16s(n_next)?;
+        r.finish()?;
         if offsets.first() != Some(&0)
             || offsets.last().map(|o| *o as usize) != Some(n_next)
             || offsets.windows(2).any(|w| w[0] > w[1])
@@ -226,7 +261,8 @@ impl Solution {
         let mut r = Reader { rest, what };
         let values = r.f32s(n)?;
         let q = r.f32s(n * ACTIONS)?;
-        let policy = r.take(n)?.to_vec();
+        let policy = r.take(n, 1)?.to_vec();
+        r.finish()?;
         if policy.iter().any(|a| *a as usize >= ACTIONS) {
             return Err(bad("a policy entry is not an action".into()));
         }
@@ -239,5 +275,105 @@ impl Solution {
             sweeps: h.sweeps,
             residual: h.residual,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Regressions found by fuzzing (`pushgen-fuzz run transitions expert`): headers whose
+    //! lengths or parameters would overflow or allocate without bound must be refused.
+    use super::*;
+    use crate::geometry::CuboidSize;
+    use crate::mdp::StateSpace;
+    use crate::world::{CuboidParams, PhysicsParams};
+
+    fn params(space: StateSpace) -> TransitionParams {
+        TransitionParams {
+            cuboid: CuboidParams::new(CuboidSize::parse_cm("6x14").unwrap()),
+            physics: PhysicsParams::default(),
+            space,
+            samples: 1,
+            seed: 1,
+        }
+    }
+
+    /// 2 x 2 cells, 12 bins: 48 states.
+    fn tiny() -> StateSpace {
+        StateSpace {
+            x_min: -0.05,
+            x_max: 0.05,
+            y_min: -0.05,
+            y_max: 0.05,
+            cell: 0.05,
+            ori_bins: 12,
+        }
+    }
+
+    fn header(space: StateSpace, states: Range<usize>, lens: Vec<usize>) -> Header {
+        Header {
+            params: params(space),
+            states,
+            lens,
+            solve: Some(SolveParams::default()),
+            sweeps: 1,
+            residual: 0.0,
+        }
+    }
+
+    fn reason(e: MdpError) -> String {
+        match e {
+            MdpError::BadFormat { reason, .. } => reason,
+            other => panic!("not a format error: {other}"),
+        }
+    }
+
+    #[test]
+    fn a_header_claiming_more_elements_than_bytes_is_refused_before_allocating() {
+        let offsets = vec![0u8; 4 * (ACTIONS + 1)];
+        for n_next in [1_000_000_000_000usize, usize::MAX / 2, usize::MAX] {
+            let h = header(tiny(), 0..1, vec![ACTIONS + 1, n_next]);
+            let bytes = encode(KIND_TRANSITIONS, &h, &[&offsets]);
+            let e = reason(TransitionTable::from_bytes(&bytes).unwrap_err());
+            assert!(e.contains(&format!("says {n_next} elements")), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_header_whose_space_is_not_valid_is_refused_before_its_size_is_computed() {
+        // 1e-300 m cells: nx * ny * bins overflowed (a panic) before the space was checked.
+        let space = StateSpace {
+            cell: 1e-300,
+            ..tiny()
+        };
+        let h = header(space, 0..0, vec![usize::MAX]);
+        let bytes = encode(KIND_SOLUTION, &h, &[]);
+        let e = reason(Solution::from_bytes(&bytes).unwrap_err());
+        assert!(
+            e.starts_with("header parameters") && e.contains("cell"),
+            "{e}"
+        );
+        let bytes = encode(KIND_TRANSITIONS, &h, &[]);
+        let e = reason(TransitionTable::from_bytes(&bytes).unwrap_err());
+        assert!(e.starts_with("header parameters"), "{e}");
+        let mut h = header(tiny(), 0..48, vec![48]);
+        h.solve = Some(SolveParams {
+            discount: 2.0,
+            ..SolveParams::default()
+        });
+        let e = reason(Solution::from_bytes(&encode(KIND_SOLUTION, &h, &[])).unwrap_err());
+        assert!(e.contains("discount"), "{e}");
+    }
+
+    #[test]
+    fn bytes_after_the_last_array_are_refused() {
+        let values = vec![0u8; 4 * 48];
+        let q = vec![0u8; 4 * 48 * ACTIONS];
+        let policy = vec![0u8; 48];
+        let h = header(tiny(), 0..48, vec![48]);
+        let exact = encode(KIND_SOLUTION, &h, &[&values, &q, &policy]);
+        Solution::from_bytes(&exact).unwrap();
+        let longer = encode(KIND_SOLUTION, &h, &[&values, &q, &policy, &[0]]);
+        let e = reason(Solution::from_bytes(&longer).unwrap_err());
+        assert!(e.contains("1 bytes follow the last array"), "{e}");
     }
 }

@@ -25,8 +25,10 @@ done
 
 start=$SECONDS
 echo "== fuzz: build"
-cargo build --locked -q -p pushgen-fuzz --bin pushgen-fuzz
-cargo build --locked -q -p pushgen-trainer --example fuzz_checkpoint
+# The whole workspace's targets, as `cargo test --workspace` builds them: the same feature
+# set, so after scripts/test.sh's tests this is a no-op (building only the fuzz crate would
+# resolve other features and rebuild dependencies).
+cargo build --locked -q --workspace --all-targets
 target_dir="$(cargo metadata --locked --format-version 1 --no-deps |
     python3 -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
 args=(run --seconds "$seconds" --execs "$execs" --seed "$seed")

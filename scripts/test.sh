@@ -2,7 +2,7 @@
 # The project's test command (README, `.ci/run`). Installs what the tests need when it is
 # missing (the project-local .venv with numpy, safetensors, moto[server] and torch==2.15.0 for
 # tch), starts a throwaway PostgreSQL 15 and an S3 test server (moto) on loopback, then runs
-# formatting, lints, the build of every binary and every test, with the PostgreSQL, S3 and
+# formatting, lints, the build of every binary and every test, bounded fuzzing, with the PostgreSQL, S3 and
 # Python tests required (a missing server is a failure, not a skip). Exits non-zero on any
 # failure; the servers stop when it exits.
 set -euo pipefail
@@ -28,4 +28,8 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 # the whole-system tests in tests/ start them.
 echo "== cargo test"
 cargo test --workspace --locked
+# Bounded fuzzing of the readers of untrusted input (about 2 minutes; BENCHMARKS.md has the
+# 1,000,000-execution runs).
+echo "== fuzz"
+scripts/fuzz.sh --seconds-per-target 15
 echo "== all tests passed"

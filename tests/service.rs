@@ -397,12 +397,13 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     let train = spec.train.unwrap();
     let m = verified_manifest(&data.join("artifacts"), &id);
     // A checkpoint every `checkpoint_every` steps, weights and metadata each.
-    let steps: Vec<String> = m
+    // Campaign checkpoint keys end in their weights' hash: `step-00000050-{sha16}.json`.
+    let steps: Vec<u64> = m
         .of_kind(ArtifactKind::CheckpointMeta)
-        .map(|e| e.key.rsplit('/').next().unwrap().to_string())
+        .map(|e| pushgen_artifacts::keys::parse_checkpoint_key(&e.key).unwrap())
         .collect();
-    let expected: Vec<String> = (1..=train.steps / train.checkpoint_every)
-        .map(|k| format!("step-{:08}.json", k * train.checkpoint_every))
+    let expected: Vec<u64> = (1..=train.steps / train.checkpoint_every)
+        .map(|k| k * train.checkpoint_every)
         .collect();
     assert_eq!(steps, expected);
     assert_eq!(m.of_kind(ArtifactKind::Checkpoint).count(), expected.len());

@@ -386,7 +386,7 @@ fn child(target: &Target, args: &RunArgs, replay: &Replay) -> Result<bool> {
                 return Ok(Some((input, reason)));
             }
             execs += 1;
-            if generated % PROGRESS_EVERY == 0 {
+            if generated.is_multiple_of(PROGRESS_EVERY) {
                 writeln!(stdout, "progress {generated}")?;
                 stdout.flush()?;
             }
@@ -454,8 +454,12 @@ fn child_command(target: &Target, args: &RunArgs) -> Result<Command> {
     Ok(cmd)
 }
 
-/// Runs a child and returns its exit status and the last `progress` / `done` line it printed.
-fn run_child(mut cmd: Command) -> Result<(std::process::ExitStatus, u64, Option<(u64, f64)>)> {
+/// What a fuzzing child ended with: its exit status, the last `progress` count it printed,
+/// and its `done` line's (executions, seconds), if it got that far.
+type ChildEnd = (std::process::ExitStatus, u64, Option<(u64, f64)>);
+
+/// Runs a child and returns how it ended.
+fn run_child(mut cmd: Command) -> Result<ChildEnd> {
     let mut child = cmd.spawn().context("starting the fuzzing child")?;
     let stdout = child.stdout.take().expect("stdout is piped");
     let (mut progress, mut done) = (0u64, None);

@@ -360,6 +360,8 @@ fn replace_in_header(bytes: &mut Vec<u8>, width: usize, from: &str, to: &str) {
 
 /// The framing of `transitions.bin` and `expert.bin`: the header length (u32 at 13, the
 /// JSON from 17), then the trailing sha256.
+// `&mut Vec`: it is a `Target::fixup`, whose other fixups may resize the input.
+#[allow(clippy::ptr_arg)]
 fn mdp_fixup(input: &mut Vec<u8>) {
     resync_json_length(input, 13, 4);
     reseal_sha256_trailer(input);

@@ -16,7 +16,8 @@
 //! coordinator reconnects by itself, and the campaign ends with the same bytes. A shorter
 //! test checks just that for the RPCs, without a campaign.
 
-use pushgen_artifacts::{ArtifactStore, Manifest, verify_manifest};
+use pushgen_artifacts::ArtifactStore;
+use pushgen_e2e::cluster::{self, list_jobs};
 use pushgen_e2e::{
     PostgresCluster, Proc, bin, json_of, postgres_program, postgres_url_or_skip, pushgen, wait_for,
 };
@@ -144,48 +145,10 @@ fn status(endpoint: &str, id: &str) -> serde_json::Value {
     ]))
 }
 
-/// The jobs of campaign `id`, from the coordinator.
-fn list_jobs(endpoint: &str, id: &str) -> Vec<v1::JobInfo> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let mut c = pushgen_proto::connect_campaigns(endpoint, TOKEN, None)
-            .await
-            .unwrap();
-        c.list_jobs(v1::ListJobsRequest {
-            campaign_id: id.to_string(),
-            state: 0,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-    })
-}
-
-/// Every artifact of campaign `id` (manifest verified against the store): key relative to
-/// the campaign -> sha256.
+/// Every artifact of campaign `id` in the local store at `artifacts`.
 fn artifact_digests(artifacts: &Path, id: &str) -> BTreeMap<String, String> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
     let store = ArtifactStore::open(artifacts.to_str().unwrap()).unwrap();
-    let m = rt.block_on(async {
-        let m = Manifest::read_campaign(&store, id).await.unwrap();
-        verify_manifest(&store, &m).await.unwrap();
-        m
-    });
-    let prefix = format!("campaigns/{id}/");
-    m.artifacts
-        .iter()
-        .map(|e| {
-            let key = e.key.strip_prefix(&prefix).unwrap_or(&e.key).to_string();
-            (key, e.sha256.clone())
-        })
-        .collect()
+    cluster::artifact_digests(&store, id)
 }
 
 /// Lines of `log` that contain `needle`.
@@ -375,7 +338,7 @@ fn campaign_survives(db: Option<&str>, fault: Fault<'_>) {
     assert_eq!(s["jobs"]["succeeded"], s["jobs"]["total"], "{s:#}");
     if matches!(fault, Fault::CoordinatorKilled { down_for } if !down_for.is_zero()) {
         // The leases held across the outage expired and their jobs were leased again.
-        let jobs = list_jobs(&endpoint, &id);
+        let jobs = list_jobs(&endpoint, TOKEN, &id);
         assert!(
             jobs.iter().any(|j| j.attempt >= 2),
             "no job was leased again: {jobs:#?}"

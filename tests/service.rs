@@ -4,6 +4,7 @@
 //! with a trainer, and a trainer killed after its first checkpoint resuming from it.
 
 use pushgen_artifacts::{ArtifactKind, ArtifactStore, Manifest, ShardReader, verify_manifest};
+use pushgen_e2e::cluster::{list_jobs, manifest_digests};
 use pushgen_e2e::{Proc, Up, assert_all_end, bin, http_get, json_of, pushgen, wait_for};
 use pushgen_proto::{CampaignSpec, v1};
 use std::collections::{BTreeMap, BTreeSet};
@@ -251,23 +252,6 @@ fn registered_keys(grpc: &str, token: &str, id: &str) -> Vec<String> {
         .into_iter()
         .filter_map(|a| a.artifact.map(|r| r.key))
         .collect()
-    })
-}
-
-/// The jobs of campaign `id`, from the coordinator.
-fn list_jobs(grpc: &str, token: &str, id: &str) -> Vec<v1::JobInfo> {
-    runtime().block_on(async {
-        let mut c = pushgen_proto::connect_campaigns(grpc, token, None)
-            .await
-            .unwrap();
-        c.list_jobs(v1::ListJobsRequest {
-            campaign_id: id.to_string(),
-            state: 0,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
     })
 }
 
@@ -582,20 +566,6 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
     );
 }
 
-/// Every artifact of a manifest: key (relative to the campaign) -> sha256.
-fn artifact_digests(m: &Manifest) -> BTreeMap<String, String> {
-    let prefix = format!("campaigns/{}/", m.campaign_id);
-    m.artifacts
-        .iter()
-        .map(|e| {
-            (
-                e.key.strip_prefix(&prefix).unwrap().to_string(),
-                e.sha256.clone(),
-            )
-        })
-        .collect()
-}
-
 /// `pushgen up` supervises: a worker SIGKILLed while both workers hold leases is logged and
 /// started again, the other processes keep running, the campaign succeeds with every
 /// artifact byte-identical to an undisturbed run, and SIGTERM still stops everything.
@@ -674,8 +644,8 @@ fn a_sigkilled_worker_is_restarted_and_the_campaign_keeps_its_bytes() {
     let reference = submit_and_watch(&d, &["--preset", "smoke", "--no-train"]);
     let artifacts = up.data.join("artifacts");
     assert_eq!(
-        artifact_digests(&verified_manifest(&artifacts, &id)),
-        artifact_digests(&verified_manifest(&artifacts, &reference))
+        manifest_digests(&verified_manifest(&artifacts, &id)),
+        manifest_digests(&verified_manifest(&artifacts, &reference))
     );
     stop_with_sigterm(&mut up);
 }

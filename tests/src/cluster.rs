@@ -146,24 +146,29 @@ impl Cluster {
 
     /// The jobs of campaign `id`, from the coordinator.
     pub fn jobs(&self, id: &str) -> Vec<v1::JobInfo> {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async {
-            let mut c = pushgen_proto::connect_campaigns(&self.endpoint, &self.token, None)
-                .await
-                .unwrap();
-            c.list_jobs(v1::ListJobsRequest {
-                campaign_id: id.to_string(),
-                state: 0,
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .jobs
-        })
+        list_jobs(&self.endpoint, &self.token, id)
     }
+}
+
+/// The jobs of campaign `id`, from the coordinator at `endpoint`.
+pub fn list_jobs(endpoint: &str, token: &str, id: &str) -> Vec<v1::JobInfo> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut c = pushgen_proto::connect_campaigns(endpoint, token, None)
+            .await
+            .unwrap();
+        c.list_jobs(v1::ListJobsRequest {
+            campaign_id: id.to_string(),
+            state: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+    })
 }
 
 /// Every artifact of campaign `id` in `store` (manifest verified against the store): key
@@ -178,7 +183,12 @@ pub fn artifact_digests(store: &ArtifactStore, id: &str) -> BTreeMap<String, Str
         verify_manifest(store, &m).await.unwrap();
         m
     });
-    let prefix = format!("campaigns/{id}/");
+    manifest_digests(&m)
+}
+
+/// Every artifact of manifest `m`: key relative to the campaign -> sha256.
+pub fn manifest_digests(m: &Manifest) -> BTreeMap<String, String> {
+    let prefix = format!("campaigns/{}/", m.campaign_id);
     m.artifacts
         .iter()
         .map(|e| {

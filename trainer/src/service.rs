@@ -286,12 +286,14 @@ async fn learned_eval_job(
         .and_then(|wk| weights.iter().find(|r| r.key == wk))
         .ok_or_else(|| JobError::permanent(format!("no weights for {}", meta.key)))?
         .clone();
-    let store = ctx.store.clone();
+    // Read here, not on the blocking pool, so that the store's error keeps its class: a
+    // corrupt checkpoint fails the job at once, an unreachable store is retried.
+    let weights_bytes = ctx.store.get_verified(&w).await?;
+    let meta_bytes = ctx.store.get_verified(&meta).await?;
     let protocol = ctx.spec.evaluation_protocol(size);
-    let handle = Handle::current();
     let summary = tokio::task::spawn_blocking(move || {
-        let c = read_checkpoint(&handle, &store, &w, &meta)
-            .map_err(|e| JobError::Retryable(anyhow::Error::new(e)))?;
+        let c = Checkpoint::from_parts(&meta_bytes, weights_bytes.to_vec(), &meta.key)
+            .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))?;
         run_learned_eval_job(&c, size, &protocol)
             .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))
     })

@@ -15,6 +15,9 @@ scripts/setup-torch.sh
 echo "== PostgreSQL 15 and moto (S3) on loopback"
 # shellcheck source=scripts/postgres-test.sh
 source scripts/postgres-test.sh
+# moto stops by itself after PUSHGEN_MOTO_LIFETIME_S; from a fresh clone on a loaded 2-core
+# machine the S3 tests can start 35 minutes in, so give it CI's whole 90-minute bound.
+export PUSHGEN_MOTO_LIFETIME_S="${PUSHGEN_MOTO_LIFETIME_S:-5400}"
 # shellcheck source=scripts/moto-server.sh
 source scripts/moto-server.sh
 trap 'pushgen_moto_stop; pushgen_postgres_stop' EXIT

@@ -24,9 +24,11 @@
 //!
 //! A failed S3 request (connection refused or reset before the request was sent, a 5xx, a 429)
 //! is retried inside the store with exponential backoff and jitter, within [`S3Retry`]'s
-//! bounds: by default at most 10 retries and 60 s from the first try, backoffs from 100 ms
+//! bounds: by default at most 40 retries and 60 s from the first try, backoffs from 100 ms
 //! growing by up to 2x (drawn at random between 100 ms and twice the previous one) to at most
-//! 5 s, so an outage of some seconds costs a pause, not a failed job. Past those bounds the
+//! 5 s, so an outage of some seconds costs a pause, not a failed job. The time is the bound
+//! that binds: backoffs drawn at random can stay short, and 10 retries were once used up
+//! within a 2 s outage. Past those bounds the
 //! operation fails with an [`Error::Store`] that names the operation and the key, the job fails
 //! as retryable and the coordinator retries it after its own backoff, up to its attempts.
 //! `PUSHGEN_S3_MAX_RETRIES` and `PUSHGEN_S3_RETRY_TIMEOUT_S` override the two bounds.
@@ -248,10 +250,10 @@ pub struct S3Retry {
 }
 
 impl S3Retry {
-    /// The bounds every S3 store gets unless told otherwise: 10 retries, 60 s, backoffs from
+    /// The bounds every S3 store gets unless told otherwise: 40 retries, 60 s, backoffs from
     /// 100 ms to 5 s.
     pub const DEFAULT: Self = Self {
-        max_retries: 10,
+        max_retries: 40,
         retry_timeout: Duration::from_secs(60),
         init_backoff: Duration::from_millis(100),
         max_backoff: Duration::from_secs(5),

@@ -151,7 +151,7 @@ pub async fn run(cfg: BenchConfig) -> Result<BenchReport, BenchError> {
     let campaign = bench_campaign(cfg.jobs);
     let campaign_id = campaign.id.clone();
     store.create_campaign(campaign, crate::now_ms()).await?;
-    let claim_plan = store.explain_claim().await?;
+    let claim_plan = store.explain(store::HotStatement::Claim).await?;
 
     let token = uuid::Uuid::new_v4().simple().to_string();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;

@@ -11,7 +11,8 @@ use futures::FutureExt;
 use pushgen_coordinator::bench::bench_campaign;
 use pushgen_coordinator::server::{new_campaign, new_campaign_id};
 use pushgen_coordinator::store::{
-    self, Beat, Completion, JobStore, Lease, LeaseRequest, RetryPolicy, SharedStore, StoreError,
+    self, Beat, Completion, HotStatement, JobStore, Lease, LeaseRequest, RetryPolicy, SharedStore,
+    StoreError,
 };
 use pushgen_proto::{CampaignSpec, v1};
 use sqlx::Connection;
@@ -51,6 +52,7 @@ conformance_suite!(
     no_double_grants,
     reopening_keeps_the_data,
     claim_query_uses_the_ready_index,
+    renewals_and_completions_look_jobs_up_by_id,
     stage_counts_of_many_campaigns,
 );
 
@@ -775,7 +777,7 @@ async fn claim_query_uses_the_ready_index(s: &TestStore) {
     s.analyze().await;
     // Asked of a store opened afterwards: a SQLite connection explains with the schema and
     // statistics it read when it opened.
-    let plan = s.reopen().await.explain_claim().await.unwrap();
+    let plan = s.reopen().await.explain(HotStatement::Claim).await.unwrap();
     eprintln!("{} claim plan:\n{plan}", s.backend());
     assert!(plan.contains("jobs_ready"), "claim plan: {plan}");
     match s.backend() {
@@ -830,5 +832,51 @@ async fn stage_counts_of_many_campaigns(s: &TestStore) {
         let alone = sorted(s.stage_counts(id).await.unwrap());
         assert!(!alone.is_empty());
         assert_eq!(sorted(all[id].clone()), alone, "{id}");
+    }
+}
+
+/// Heartbeats are most of the writes: the renewal and the completion must find each job of
+/// the batch by its id, not scan the leased rows. Found under load (BENCHMARKS.md, "Load"):
+/// PostgreSQL planned them as a bitmap scan of a `jobs_leased` index on the expiry, which
+/// every renewal grew by a dead entry, so their latency grew with the run.
+async fn renewals_and_completions_look_jobs_up_by_id(s: &TestStore) {
+    // 3,000 noop jobs: 2,900 finished and 100 leased, like a fleet mid-campaign.
+    s.create_campaign(bench_campaign(3_000), 1_000)
+        .await
+        .unwrap();
+    let mut finished = 0;
+    while finished < 2_900 {
+        let batch: Vec<Completion> = lease(s, &["noop"], 100, 2_000)
+            .await
+            .iter()
+            .map(|l| Completion {
+                job_id: l.job.id,
+                token: l.token.clone(),
+                outputs: vec![],
+                summary_json: String::new(),
+            })
+            .collect();
+        for r in s.complete(&batch, 2_001).await.unwrap() {
+            r.unwrap();
+        }
+        finished += batch.len();
+    }
+    assert_eq!(lease(s, &["noop"], 100, 2_002).await.len(), 100);
+    s.analyze().await;
+    let reopened = s.reopen().await;
+    for statement in [HotStatement::Renew, HotStatement::Complete] {
+        let plan = reopened.explain(statement).await.unwrap();
+        eprintln!("{} {statement:?} plan:\n{plan}", s.backend());
+        match s.backend() {
+            "sqlite" => assert!(
+                plan.contains("USING INTEGER PRIMARY KEY") && !plan.contains("SCAN jobs"),
+                "{statement:?} plan does not look jobs up by id: {plan}"
+            ),
+            "postgres" => assert!(
+                plan.contains("Index Cond: (id = ") && !plan.contains("Bitmap"),
+                "{statement:?} plan does not look jobs up by id: {plan}"
+            ),
+            other => panic!("no plan check for backend {other}"),
+        }
     }
 }

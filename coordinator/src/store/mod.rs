@@ -463,9 +463,22 @@ pub trait JobStore: Send + Sync + 'static {
     /// Job counts over every campaign by (kind, stage, state), for metrics.
     async fn job_counts(&self) -> StoreResult<Vec<StageCount>>;
 
-    /// The query plan of the claim query as the database explains it (to check that it uses
-    /// the `jobs_ready` index rather than a full scan).
-    async fn explain_claim(&self) -> StoreResult<String>;
+    /// The query plan of one of the hot statements as the database explains it (to check
+    /// that the claim uses the `jobs_ready` index and that renewals and completions look
+    /// their jobs up by id, rather than scanning).
+    async fn explain(&self, statement: HotStatement) -> StoreResult<String>;
+}
+
+/// The statements every lease, heartbeat and completion runs, whose plans are pinned by the
+/// conformance suite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HotStatement {
+    /// The claim of ready jobs (LeaseJobs).
+    Claim,
+    /// The renewal of a batch of leases (Heartbeat).
+    Renew,
+    /// The completion of a batch of jobs (CompleteJob).
+    Complete,
 }
 
 /// A shared store.

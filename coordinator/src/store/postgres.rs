@@ -33,20 +33,40 @@ const CLAIM: &str = concat!(
     ", lease_token, n_deps, n_published"
 );
 
+/// The ids of the JSON batch `$2`, as an array. The batch statements restrict `jobs` by
+/// `id = ANY (...)` besides joining on it: the planner cannot know how long the batch is
+/// (it assumes 100 rows for a JSON array) and, with few leased rows, chose to hash-join every
+/// leased row instead of looking the batch's rows up by id; the array condition makes the
+/// primary-key lookup the only sensible access path (conformance case
+/// `renewals_and_completions_look_jobs_up_by_id`).
+macro_rules! batch_ids {
+    () => {
+        "jobs.id = ANY (ARRAY(SELECT (e ->> 'jid')::bigint FROM json_array_elements($2::json) e))"
+    };
+}
+
 /// Completes the jobs of a JSON array of `{jid, tok, summ}` (PostgreSQL:
 /// `json_to_recordset`).
-const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
+const COMPLETE_MANY: &str = concat!(
+    "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
      summary_json = v.summ, progress = 1.0, samples = 0, error = '' \
      FROM json_to_recordset($2::json) AS v(jid BIGINT, tok TEXT, summ TEXT) \
-     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
-     RETURNING id, campaign_id, stage, started_ms, n_dependants";
+     WHERE jobs.id = v.jid AND ",
+    batch_ids!(),
+    " AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING id, campaign_id, stage, started_ms, n_dependants"
+);
 
 /// Renews the leases of a JSON array of `{jid, tok, p, s}` (PostgreSQL:
 /// `json_to_recordset`).
-const RENEW_MANY: &str = "UPDATE jobs SET lease_expires_ms = $1, progress = v.p, samples = v.s \
+const RENEW_MANY: &str = concat!(
+    "UPDATE jobs SET lease_expires_ms = $1, progress = v.p, samples = v.s \
      FROM json_to_recordset($2::json) AS v(jid BIGINT, tok TEXT, p DOUBLE PRECISION, s BIGINT) \
-     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
-     RETURNING jobs.id AS id, jobs.lease_token AS tok";
+     WHERE jobs.id = v.jid AND ",
+    batch_ids!(),
+    " AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING jobs.id AS id, jobs.lease_token AS tok"
+);
 
 impl Dialect for Postgres {
     const BACKEND: &'static str = "postgres";

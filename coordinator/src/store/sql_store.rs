@@ -682,17 +682,22 @@ where
             .collect()
     }
 
-    async fn explain_claim(&self) -> StoreResult<String> {
-        // The claim itself, with the parameters of a 16-job `noop` lease (nothing runs).
-        let explain = format!("{} {}", DB::EXPLAIN, DB::CLAIM);
-        let rows = sqlx::query(sqlx::AssertSqlSafe(explain))
-            .bind(0i64)
-            .bind("[]")
-            .bind(0i64)
-            .bind("noop")
-            .bind(16i64)
-            .fetch_all(&self.read)
-            .await?;
+    async fn explain(&self, statement: HotStatement) -> StoreResult<String> {
+        // Each statement with the parameters of a small batch (EXPLAIN runs nothing).
+        let sql = match statement {
+            HotStatement::Claim => DB::CLAIM,
+            HotStatement::Renew => DB::RENEW_MANY,
+            HotStatement::Complete => DB::COMPLETE_MANY,
+        };
+        let explain = format!("{} {sql}", DB::EXPLAIN);
+        let query = sqlx::query(sqlx::AssertSqlSafe(explain)).bind(0i64);
+        let query = match statement {
+            // A 16-job `noop` lease.
+            HotStatement::Claim => query.bind("[]").bind(0i64).bind("noop").bind(16i64),
+            HotStatement::Renew => query.bind(r#"[{"jid":1,"tok":"t","p":0.5,"s":0}]"#),
+            HotStatement::Complete => query.bind(r#"[{"jid":1,"tok":"t","summ":""}]"#),
+        };
+        let rows = query.fetch_all(&self.read).await?;
         let lines = rows
             .iter()
             .map(|r| r.try_get::<String, _>(DB::PLAN_COLUMN))

@@ -40,20 +40,38 @@ const CLAIM: &str = concat!(
     ", lease_token, n_deps, n_published"
 );
 
+/// The batch statements restrict `jobs` to the ids of the JSON batch `$2` besides joining on
+/// them, and write the state test as `+jobs.state` (SQLite's way of saying "not through an
+/// index"), so that SQLite looks each job up by rowid instead of scanning the `jobs_leased`
+/// index against the batch (conformance case `renewals_and_completions_look_jobs_up_by_id`).
+macro_rules! batch_ids {
+    () => {
+        "jobs.id IN (SELECT value ->> 'jid' FROM json_each($2))"
+    };
+}
+
 /// Completes the jobs of a JSON array of `{jid, tok, summ}` (SQLite: `json_each`).
-const COMPLETE_MANY: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
+const COMPLETE_MANY: &str = concat!(
+    "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
      summary_json = v.summ, progress = 1.0, samples = 0, error = '' \
      FROM (SELECT value ->> 'jid' AS jid, value ->> 'tok' AS tok, value ->> 'summ' AS summ \
            FROM json_each($2)) AS v \
-     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
-     RETURNING id, campaign_id, stage, started_ms, n_dependants";
+     WHERE jobs.id = v.jid AND ",
+    batch_ids!(),
+    " AND +jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING id, campaign_id, stage, started_ms, n_dependants"
+);
 
 /// Renews the leases of a JSON array of `{jid, tok, p, s}` (SQLite: `json_each`).
-const RENEW_MANY: &str = "UPDATE jobs SET lease_expires_ms = $1, progress = v.p, samples = v.s \
+const RENEW_MANY: &str = concat!(
+    "UPDATE jobs SET lease_expires_ms = $1, progress = v.p, samples = v.s \
      FROM (SELECT value ->> 'jid' AS jid, value ->> 'tok' AS tok, value ->> 'p' AS p, \
            value ->> 's' AS s FROM json_each($2)) AS v \
-     WHERE jobs.id = v.jid AND jobs.state = 'leased' AND jobs.lease_token = v.tok \
-     RETURNING id, lease_token AS tok";
+     WHERE jobs.id = v.jid AND ",
+    batch_ids!(),
+    " AND +jobs.state = 'leased' AND jobs.lease_token = v.tok \
+     RETURNING id, lease_token AS tok"
+);
 
 impl Dialect for Sqlite {
     const BACKEND: &'static str = "sqlite";

@@ -4,7 +4,7 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use pushgen_artifacts::shard::OBS_LEN;
-use pushgen_artifacts::{ShardReader, ShardRecord, ShardWriter, sha256_hex};
+use pushgen_artifacts::{ShardReader, ShardRecord, ShardWriter, SparseImage, sha256_hex};
 use pushgen_sim::CuboidSize;
 use std::hint::black_box;
 
@@ -22,7 +22,7 @@ fn shard() -> ShardWriter {
             };
         }
         w.push(&ShardRecord {
-            observation: &obs,
+            image: SparseImage::from_dense(&obs).pixels(),
             action: [0.0, 0.03],
             state: [0.0, 0.0, 1.0, 0.1, -0.2],
             state_index: i as i64,

@@ -1,28 +1,28 @@
 #!/usr/bin/env python3
-"""Read a pushgen shard with safetensors.numpy + numpy and print what it holds as one JSON object.
+"""Read a pushgen shard with ``pushgen_shard.load_shard`` and print what it holds as one JSON object.
 
 Usage: read_shard.py SHARD.safetensors
 
-Prints the ``__metadata__``, each tensor's dtype, shape, sha256 of its little-endian bytes and
-the float64 sum of its values, a few observation pixels by [record, channel, row, col] index,
-and every record's ids, action, state and Q-values. The Rust test
+Prints the ``__metadata__``, each dense tensor's dtype, shape, sha256 of its little-endian
+bytes and the float64 sum of its values, a few observation pixels by [record, channel, row,
+col] index, and every record's ids, action, state and Q-values. The Rust test
 ``artifacts/tests/python_shard.rs`` compares this with what the Rust reader sees.
 """
 
 import hashlib
 import json
+import os
 import sys
 
 import numpy as np
-from safetensors import safe_open
-from safetensors.numpy import load_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from pushgen_shard import load_shard, load_shard_metadata  # noqa: E402
 
 
 def describe(path):
-    tensors = load_file(path)
-    with safe_open(path, framework="np") as f:
-        metadata = f.metadata()
-    out = {"metadata": metadata, "tensors": {}}
+    tensors = load_shard(path)
+    out = {"metadata": load_shard_metadata(path), "tensors": {}}
     for name, arr in sorted(tensors.items()):
         little = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
         out["tensors"][name] = {

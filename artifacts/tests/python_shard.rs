@@ -1,6 +1,7 @@
-//! Python reads our shards: `artifacts/python/read_shard.py` (safetensors.numpy + numpy) on a
-//! shard written by `ShardWriter` must see the same metadata, dtypes, shapes, bytes and values
-//! as the Rust reader. Uses `.venv/bin/python` (or `PUSHGEN_PYTHON`); skips with a notice when
+//! Python reads our shards: `artifacts/python/read_shard.py` (`pushgen_shard.load_shard`:
+//! safetensors.numpy + numpy) on a shard written by `ShardWriter` (sparse, version 2) and on a
+//! dense version 1 shard must see the same metadata, dtypes, shapes, dense bytes and values as
+//! the Rust reader. Uses `.venv/bin/python` (or `PUSHGEN_PYTHON`); skips with a notice when
 //! it lacks safetensors, fails instead when `PUSHGEN_REQUIRE_PYTHON=1`.
 
 mod common;
@@ -59,12 +60,49 @@ async fn python_reads_the_same_shard() {
         return;
     }
     let w = common::sample_shard("6.5x14", 40, 4, 9);
-    let bytes = w.to_bytes();
-    let key = w.key("py");
-    let r = ShardReader::parse(&key, &bytes).unwrap();
+    let v = read_with_python(&w.to_bytes()).await;
+    let meta = &v["metadata"];
+    assert_eq!(meta["format"], "pushgen-shard");
+    assert_eq!(meta["version"], "2");
+    assert_eq!(meta["size_cm"], "6.5x14");
+    assert_eq!(meta["sequence_begin"], "40");
+    assert_eq!(meta["sequence_end"], "44");
+    assert_eq!(meta.as_object().unwrap().len(), 5);
+    let r = ShardReader::parse(&w.key("py"), &w.to_bytes()).unwrap();
+    assert_same_records(&v, &r);
+}
+
+/// A dense shard of the format before sparse observations: Python's loader gives the same
+/// dense arrays as from the Rust reader, and as from the same records written sparse.
+#[tokio::test]
+async fn python_reads_dense_version_1_shards_as_the_same_arrays() {
+    if !python_ready("python_reads_dense_version_1_shards_as_the_same_arrays").await {
+        return;
+    }
+    let v1 = include_bytes!("fixtures/shard-v1.safetensors");
+    let dense = read_with_python(v1).await;
+    assert_eq!(dense["metadata"]["version"], "1");
+    let r = ShardReader::parse("v1.safetensors", v1).unwrap();
+    assert_same_records(&dense, &r);
+    let mut w = pushgen_artifacts::ShardWriter::new(
+        r.meta().size,
+        r.meta().sequence_begin,
+        r.meta().sequence_end,
+    );
+    for rec in r.records() {
+        w.push(&rec).unwrap();
+    }
+    let sparse = read_with_python(&w.to_bytes()).await;
+    assert_eq!(sparse["metadata"]["version"], "2");
+    assert_eq!(sparse["tensors"], dense["tensors"]);
+    assert_eq!(sparse["records"], dense["records"]);
+}
+
+/// What `read_shard.py` prints of shard `bytes`.
+async fn read_with_python(bytes: &[u8]) -> Value {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("shard.safetensors");
-    std::fs::write(&path, &bytes).unwrap();
+    std::fs::write(&path, bytes).unwrap();
     let script = workspace_root().join("artifacts/python/read_shard.py");
     let out = run(tokio::process::Command::new(python())
         .arg(&script)
@@ -75,16 +113,12 @@ async fn python_reads_the_same_shard() {
         "read_shard.py failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
 
-    let meta = &v["metadata"];
-    assert_eq!(meta["format"], "pushgen-shard");
-    assert_eq!(meta["version"], "1");
-    assert_eq!(meta["size_cm"], "6.5x14");
-    assert_eq!(meta["sequence_begin"], "40");
-    assert_eq!(meta["sequence_end"], "44");
-    assert_eq!(meta.as_object().unwrap().len(), 5);
-
+/// Python's description `v` holds exactly the records the Rust reader `r` decoded.
+fn assert_same_records(v: &Value, r: &ShardReader) {
+    let observations = r.dense_observations();
     let n = r.len();
     // (name, numpy dtype, shape, little-endian bytes, sum of values)
     type Expected<'a> = (&'a str, &'a str, Vec<usize>, Vec<u8>, f64);
@@ -93,8 +127,8 @@ async fn python_reads_the_same_shard() {
             "observations",
             "float32",
             vec![n, 2, 100, 100],
-            le_f32(r.observations()),
-            sum_f32(r.observations()),
+            le_f32(&observations),
+            sum_f32(&observations),
         ),
         (
             "actions",
@@ -156,8 +190,8 @@ async fn python_reads_the_same_shard() {
     // Pixel layout: [record, channel, row, col], channel-major.
     for p in v["probes"].as_array().unwrap() {
         let ix: Vec<usize> = serde_json::from_value(p["index"].clone()).unwrap();
-        let rec = r.record(ix[0]);
-        let want = rec.observation[ix[1] * 100 * 100 + ix[2] * 100 + ix[3]] as f64;
+        let want =
+            observations[ix[0] * 2 * 100 * 100 + ix[1] * 100 * 100 + ix[2] * 100 + ix[3]] as f64;
         assert_eq!(p["value"].as_f64().unwrap(), want, "{ix:?}");
     }
     let recs = v["records"].as_array().unwrap();

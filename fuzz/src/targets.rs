@@ -5,7 +5,7 @@
 //! Their seeds come from the project's own writers plus a few hand-made edge cases.
 
 use prost::Message;
-use pushgen_artifacts::{ShardReader, ShardRecord, ShardWriter};
+use pushgen_artifacts::{ShardReader, ShardRecord, ShardWriter, SparseImage};
 use pushgen_fuzz::Target;
 use pushgen_fuzz::fixup::{reseal_sha256_trailer, resync_json_length};
 use pushgen_proto::{CampaignSpec, v1};
@@ -302,11 +302,20 @@ fn shard(input: &[u8]) -> Result<(), String> {
 
 fn shard_seeds() -> Vec<(String, Vec<u8>)> {
     let size = CuboidSize::parse_cm("6x14").unwrap();
+    // A cuboid seen in a 10 x 20 block of pixels, as the camera sees one.
     let obs: Vec<f32> = (0..pushgen_artifacts::shard::OBS_LEN)
-        .map(|i| (i % 17) as f32 * 0.01)
+        .map(|i| {
+            let (row, col) = ((i % 10_000) / 100, i % 100);
+            if (40..50).contains(&row) && (30..50).contains(&col) {
+                col as f32 * 0.01 - (i / 10_000) as f32 * 0.2
+            } else {
+                0.0
+            }
+        })
         .collect();
+    let image = SparseImage::from_dense(&obs);
     let record = |sequence_id: i64, step_id: i64| ShardRecord {
-        observation: &obs,
+        image: image.pixels(),
         action: [0.03, -0.01],
         state: [0.0, 0.01, 1.5, -0.1, -0.2],
         state_index: 7 + step_id,
@@ -331,10 +340,15 @@ fn shard_seeds() -> Vec<(String, Vec<u8>)> {
     replace_in_header(
         &mut claims,
         8,
-        "\"shape\":[0,2,100,100]",
-        "\"shape\":[1000000000000,2,100,100]",
+        "\"shape\":[0,2]",
+        "\"shape\":[1000000000000,2]",
     );
-    seeds.push(("edge-claims-1e12-records.safetensors".into(), claims));
+    seeds.push(("edge-claims-1e12-pixels.safetensors".into(), claims));
+    // A dense shard of the format before sparse observations (version 1), which still reads.
+    seeds.push((
+        "v1-dense-two-sequences.safetensors".into(),
+        include_bytes!("../../artifacts/tests/fixtures/shard-v1.safetensors").to_vec(),
+    ));
     let mut long_header = empty.to_bytes().to_vec();
     long_header[..8].copy_from_slice(&u64::MAX.to_le_bytes());
     seeds.push(("edge-header-length-max.safetensors".into(), long_header));

@@ -5,9 +5,10 @@
 
 use crate::adam::{Adam, AdamConfig};
 use crate::arch::Architecture;
-use crate::data::{Record, SparseImage, densify};
+use crate::data::{Record, densify};
 use crate::model::{IMAGE_LEN, ModelError, Normalisation, PushNet};
 use crate::train::{batch_tensors, train_step};
+use pushgen_artifacts::SparseImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};

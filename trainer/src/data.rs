@@ -6,8 +6,8 @@
 //! memory.
 //!
 //! Memory: an observation is 80 kB dense but holds only the few hundred pixels that see the
-//! cuboid, so records are kept sparse ([`SparseImage`], ~10 bytes a set pixel) everywhere
-//! except in the batch being assembled. What is resident is one shard being decoded, the
+//! cuboid, so records are kept sparse, as the shards store them ([`SparseImage`], ~10 bytes a
+//! set pixel), everywhere except in the batch being assembled. What is resident is one shard being decoded, the
 //! shuffle buffer ([`DataConfig::shuffle_buffer`] records), the prefetched batches
 //! ([`DataConfig::prefetch_batches`]) and the validation records (at most
 //! [`DataConfig::max_validation_records`]), whatever the size of the dataset.
@@ -20,7 +20,7 @@
 use crate::model::{IMAGE_LEN, Normalisation};
 use pushgen_artifacts::keys::{CAMPAIGNS_DIR, MANIFEST_FILE, manifest_key, parse_shard_key};
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, sha256_hex,
+    ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, SparseImage, sha256_hex,
 };
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -295,53 +295,6 @@ pub fn read_verified(
     Ok(parsed)
 }
 
-/// Image `i` of a shard, channel-major.
-fn observation(shard: &ShardReader, i: usize) -> &[f32] {
-    &shard.observations()[i * IMAGE_LEN..(i + 1) * IMAGE_LEN]
-}
-
-/// An observation with only its set pixels: pixel index (row * 100 + col) and both channels.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct SparseImage {
-    /// Pixel indices, ascending.
-    pub index: Vec<u16>,
-    /// Channel 0 (x) at those pixels.
-    pub x: Vec<f32>,
-    /// Channel 1 (y) at those pixels.
-    pub y: Vec<f32>,
-}
-
-impl SparseImage {
-    /// Keeps the pixels where either channel is non-zero.
-    pub fn from_dense(image: &[f32]) -> Self {
-        let plane = IMAGE_LEN / 2;
-        let mut s = SparseImage::default();
-        for i in 0..plane {
-            let (x, y) = (image[i], image[plane + i]);
-            if x != 0.0 || y != 0.0 {
-                s.index.push(i as u16);
-                s.x.push(x);
-                s.y.push(y);
-            }
-        }
-        s
-    }
-
-    /// Writes the image into a zeroed dense buffer of [`IMAGE_LEN`] floats.
-    pub fn scatter_into(&self, out: &mut [f32]) {
-        let plane = IMAGE_LEN / 2;
-        for ((&i, &x), &y) in self.index.iter().zip(&self.x).zip(&self.y) {
-            out[i as usize] = x;
-            out[plane + i as usize] = y;
-        }
-    }
-
-    /// Approximate heap bytes.
-    pub fn heap_bytes(&self) -> usize {
-        self.index.capacity() * 2 + (self.x.capacity() + self.y.capacity()) * 4
-    }
-}
-
 /// One training pair.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Record {
@@ -452,7 +405,7 @@ pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan
                 scan.validation_sequences += new_seq as u64;
                 if scan.validation.len() < config.max_validation_records {
                     scan.validation.push(Record {
-                        image: SparseImage::from_dense(observation(&shard, i)),
+                        image: shard.record(i).image.to_image(),
                         action,
                     });
                 }
@@ -460,13 +413,17 @@ pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan
             }
             scan.train_records += 1;
             scan.train_sequences += new_seq as u64;
-            let obs = observation(&shard, i);
-            for c in 0..2 {
-                for &v in &obs[c * IMAGE_LEN / 2..(c + 1) * IMAGE_LEN / 2] {
-                    let v = v as f64;
+            // Over the set pixels only: the others are zeros, which add nothing to either
+            // sum, so this is the dense sum bit for bit (same order within each channel).
+            let image = shard.record(i).image;
+            for pixel in image.xy.chunks_exact(2) {
+                for c in 0..2 {
+                    let v = pixel[c] as f64;
                     px_sum[c] += v;
                     px_sq[c] += v * v;
                 }
+            }
+            for c in 0..2 {
                 let a = action[c] as f64;
                 a_sum[c] += a;
                 a_sq[c] += a * a;
@@ -643,7 +600,7 @@ fn producer(
                 }
                 any = true;
                 let record = Record {
-                    image: SparseImage::from_dense(observation(&shard, i)),
+                    image: shard.record(i).image.to_image(),
                     action: [actions[2 * i], actions[2 * i + 1]],
                 };
                 if buffer.len() < config.shuffle_buffer {
@@ -683,19 +640,6 @@ fn producer(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn sparse_round_trip() {
-        let mut dense = vec![0f32; IMAGE_LEN];
-        dense[5] = 0.1;
-        dense[IMAGE_LEN / 2 + 5] = -0.2;
-        dense[IMAGE_LEN / 2 + 9_999] = 0.3;
-        let s = SparseImage::from_dense(&dense);
-        assert_eq!(s.index, vec![5, 9_999]);
-        let mut back = vec![0f32; IMAGE_LEN];
-        s.scatter_into(&mut back);
-        assert_eq!(back, dense);
-    }
 
     /// The split's hash, computed independently (Python: `hashlib.sha256(struct.pack('<Q',
     /// seed) + size.encode() + struct.pack('<q', sequence))`, first 8 bytes little-endian over

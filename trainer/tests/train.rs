@@ -189,7 +189,8 @@ fn checkpoint_save_then_load_gives_identical_outputs() {
     let back = Checkpoint::read(&json).unwrap();
     assert_eq!(back, ck);
     let shard = read_verified(&*source(data), &source(data).shards()[0]).unwrap();
-    let images = &shard.observations()[..8 * IMAGE_LEN];
+    let dense = shard.dense_observations();
+    let images = &dense[..8 * IMAGE_LEN];
     let a = ck.model(Device::Cpu).unwrap().predict(images, 8).unwrap();
     let b = back.model(Device::Cpu).unwrap().predict(images, 8).unwrap();
     assert_eq!(a, b);

@@ -8,7 +8,7 @@ use pushgen_artifacts::keys::{eval_key, shard_key};
 use pushgen_artifacts::shard::OBS_LEN;
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, ArtifactStore, Error, Manifest, ShardReader, ShardRecord,
-    ShardWriter, sha256_hex, verify_manifest,
+    ShardWriter, SparseImage, sha256_hex, verify_manifest,
 };
 use pushgen_sim::CuboidSize;
 
@@ -31,7 +31,7 @@ pub fn sample_shard(size: &str, begin: u64, seqs: u64, seed: u32) -> ShardWriter
             }
             let f = i as f32;
             w.push(&ShardRecord {
-                observation: &obs,
+                image: SparseImage::from_dense(&obs).pixels(),
                 action: [0.01 * (f % 3.0), 0.02 - 0.01 * (f % 5.0)],
                 state: [0.001 * f, -0.002 * f, 0.1 * f, -0.1, -0.2 + 0.001 * f],
                 state_index: 147_000 + i as i64,

@@ -32,6 +32,9 @@ pub struct ConnectArgs {
     /// The bearer token (default: from --data).
     #[arg(long, env = "PUSHGEN_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// PEM of a CA to trust for an https:// endpoint (a coordinator serving TLS).
+    #[arg(long, env = "PUSHGEN_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
 }
 
 impl ConnectArgs {
@@ -51,7 +54,14 @@ impl ConnectArgs {
     /// A connected `Campaigns` client.
     pub async fn connect(&self) -> anyhow::Result<CampaignsClient<AuthChannel>> {
         let (endpoint, token) = self.resolve()?;
-        connect_campaigns(&endpoint, &token, None)
+        let tls = match &self.tls_ca {
+            Some(p) => Some(pushgen_proto::ClientTls {
+                ca_pem: Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+                domain: None,
+            }),
+            None => None,
+        };
+        connect_campaigns(&endpoint, &token, tls)
             .await
             .map_err(|e| match e {
                 pushgen_proto::ClientError::Connect { .. } => {

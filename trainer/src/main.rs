@@ -241,6 +241,9 @@ struct ServeArgs {
     /// A file holding the bearer token.
     #[arg(long, env = "PUSHGEN_TOKEN_FILE")]
     token_file: Option<PathBuf>,
+    /// PEM of a CA to trust for an https:// endpoint (a coordinator serving TLS).
+    #[arg(long, env = "PUSHGEN_TLS_CA")]
+    tls_ca: Option<PathBuf>,
     /// Name shown in logs and by the coordinator.
     #[arg(long, env = "PUSHGEN_TRAINER_NAME")]
     name: Option<String>,
@@ -260,11 +263,18 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
             "no token: pass --token or --token-file (or set PUSHGEN_TOKEN); `pushgen up` writes one under its --data directory"
         ),
     };
+    let tls = match &a.tls_ca {
+        Some(p) => Some(pushgen_proto::ClientTls {
+            ca_pem: Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+            domain: None,
+        }),
+        None => None,
+    };
     let (kinds, eval_policies) = pushgen_trainer::service::trainer_job_kinds();
     let connection = pushgen_agent::Connection {
         endpoint: a.endpoint,
         token,
-        tls: None,
+        tls,
     };
     let config = pushgen_agent::AgentConfig {
         name: a

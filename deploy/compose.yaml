@@ -41,6 +41,13 @@ services:
       POSTGRES_PASSWORD_FILE: /run/secrets/pg-password
     secrets: [pg-password]
     volumes: [postgres:/var/lib/postgresql/data]
+    # Healthy once the server listens on TCP (during its first initialisation it listens on
+    # its socket only), so the coordinator does not start against a database being made.
+    healthcheck:
+      test: ["CMD", "pg_isready", "-h", "127.0.0.1", "-U", "pushgen", "-d", "pushgen"]
+      interval: 2s
+      timeout: 3s
+      retries: 60
     networks: [pushgen]
     restart: unless-stopped
 
@@ -99,7 +106,9 @@ services:
       interval: 5s
       timeout: 3s
       retries: 12
-    depends_on: [postgres]
+    depends_on:
+      postgres:
+        condition: service_healthy
     networks: [pushgen]
     restart: unless-stopped
 

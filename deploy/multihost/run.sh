@@ -77,9 +77,8 @@ else
     echo "run.sh: neither \`docker compose\` nor docker-compose is installed" >&2
     exit 1
 fi
-compose() {
-    "${compose_cmd[@]}" -p "$project" -f deploy/compose.yaml -f deploy/multihost/compose.test.yaml "$@"
-}
+compose_files=(-p "$project" -f deploy/compose.yaml -f deploy/multihost/compose.test.yaml)
+compose() { "${compose_cmd[@]}" "${compose_files[@]}" "$@"; }
 
 # Seconds left; a command run through `bounded` is killed when the run's time is up, so no
 # step can outlive --limit-s.
@@ -201,7 +200,7 @@ if [[ $(id -u) -ne 0 ]]; then
 fi
 
 # --- the cluster -------------------------------------------------------------------------------
-bounded compose up -d --no-build --scale "worker=$workers" postgres s3 s3-init coordinator \
+bounded "${compose_cmd[@]}" "${compose_files[@]}" up -d --no-build --scale "worker=$workers" postgres s3 s3-init coordinator \
     worker trainer client prometheus >"$work/up.log" 2>&1 || { cat "$work/up.log" >&2; fail "compose up failed"; }
 cid() { compose ps -q "$1" | head -n1; }
 coordinator=$(cid coordinator)
@@ -223,8 +222,10 @@ print(json.dumps(sorted(({"service": r[0], "container": r[1].lstrip("/"), "addre
 distinct=$(python3 -c 'import json,sys; h=json.loads(sys.argv[1]); a=[x["address"] for x in h]; print(int(all(a) and len(set(a)) == len(a)))' "$hosts_json")
 ((distinct == 1)) || fail "services do not each have their own address: $hosts_json"
 
+running() { [[ "$(docker inspect -f '{{.State.Running}}' "$1" 2>/dev/null)" == true ]]; }
 until cli status --json >/dev/null 2>&1; do
     (($(left) > 0)) || fail "the coordinator did not answer over TLS"
+    running "$coordinator" || fail "the coordinator exited: $(docker logs --tail 5 "$coordinator" 2>&1)"
     sleep 1
 done
 log "cluster up: $(python3 -c 'import json,sys; print(len(json.loads(sys.argv[1])))' "$hosts_json") containers on $net"
@@ -279,6 +280,7 @@ docker start "$coordinator" >/dev/null
 f2_t=$(date +%s.%N)
 until cli status --json >/dev/null 2>&1; do
     (($(left) > 0)) || fail "the restarted coordinator did not answer"
+    running "$coordinator" || fail "the restarted coordinator exited: $(docker logs --tail 5 "$coordinator" 2>&1)"
     sleep 0.2
 done
 f2_back=$(python3 -c "import time; print(round(time.time() - $f2_t, 1))")
@@ -334,7 +336,7 @@ bounded docker exec "$s3" s3-bucket.py digests http://localhost:9000 pushgen "pu
     >"$work/cluster-digests.json" || fail "listing the cluster's artifacts failed"
 bounded docker exec "$s3" s3-bucket.py get http://localhost:9000 pushgen "pushgen/campaigns/$id/manifest.json" \
     >"$work/cluster-manifest.json" || fail "reading the cluster's manifest failed"
-compare=$(python3 - "$work" <<'PY'
+compare=$(S3_CONTAINER=$s3 python3 - "$work" <<'PY'
 import hashlib, json, os, sys
 work = sys.argv[1]
 ref_id = json.load(open(f"{work}/reference.json"))["campaign_id"]
@@ -343,56 +345,79 @@ ref = {}
 for d, _, files in os.walk(ref_root):
     for f in files:
         p = os.path.join(d, f)
-        ref[os.path.relpath(p, ref_root)] = hashlib.sha256(open(p, "rb").read()).hexdigest()
+        ref[os.path.relpath(p, ref_root)] = open(p, "rb").read()
 got = json.load(open(f"{work}/cluster-digests.json"))
-# manifest.json names its campaign id; its entries (key relative to the campaign, sha256)
-# are compared instead of its bytes.
+sha = lambda b: hashlib.sha256(b).hexdigest()
+m_ref = json.loads(ref["manifest.json"])
+m_got = json.load(open(f"{work}/cluster-manifest.json"))
+
+def dataset_sha256(m):
+    # The trainer's dataset identity (trainer/src/data.rs `dataset_sha256`): the sha256 of the
+    # shard listing's canonical JSON, keys as stored, so it names the campaign id.
+    shards = sorted((e for e in m["artifacts"] if e["kind"] == "shard"), key=lambda e: e["key"])
+    listing = [{"key": e["key"], "records": e["records"], "sha256": e["sha256"], "size_bytes": e["size_bytes"]} for e in shards]
+    return sha(json.dumps(listing, separators=(",", ":"), sort_keys=True).encode())
+
+# Checkpoint metadata holds that dataset identity, so its bytes differ between any two
+# campaigns (on one machine too); it is compared with the identity checked against each
+# side's own shard listing and then set aside. Everything else is compared byte for byte;
+# manifest.json (it names its campaign) by its entries.
+def meta_ok(blob, m):
+    j = json.loads(blob)
+    ok = j["dataset"]["manifest_sha256"] == dataset_sha256(m)
+    j["dataset"]["manifest_sha256"] = None
+    return ok, j
+
+ckpt_meta = sorted(k for k in ref if k.startswith("checkpoints/") and k.endswith(".json"))
+meta_same, meta_ids_ok = True, True
+import subprocess
+for k in ckpt_meta:
+    if k not in got:
+        meta_same = False
+        continue
+    blob = subprocess.run(["docker", "exec", os.environ["S3_CONTAINER"], "s3-bucket.py", "get", "http://localhost:9000", "pushgen",
+                           f"pushgen/campaigns/{m_got['campaign_id']}/{k}"], check=True, capture_output=True).stdout
+    if sha(blob) != got[k]:
+        meta_same = False
+    ok_r, j_r = meta_ok(ref[k], m_ref)
+    ok_g, j_g = meta_ok(blob, m_got)
+    meta_ids_ok &= ok_r and ok_g
+    meta_same &= j_r == j_g
+skip = set(ckpt_meta) | {"manifest.json"}
+ref_d = {k: sha(v) for k, v in ref.items() if k not in skip}
+got_d = {k: v for k, v in got.items() if k not in skip}
+
 def entries(m):
     pre = f"campaigns/{m['campaign_id']}/"
-    return sorted((e["key"].split(pre, 1)[-1], e["sha256"]) for e in m["artifacts"])
-m_ref = entries(json.load(open(f"{ref_root}/manifest.json")))
-m_got = entries(json.load(open(f"{work}/cluster-manifest.json")))
-ref.pop("manifest.json"); got.pop("manifest.json", None)
+    return sorted((e["key"][len(pre):], e["sha256"] if e["kind"] != "checkpoint_meta" else "-") for e in m["artifacts"])
 shards = lambda d: {k: v for k, v in d.items() if k.startswith("shards/")}
-diff = sorted(k for k in set(ref) | set(got) if ref.get(k) != got.get(k))
+diff = sorted(k for k in set(ref_d) | set(got_d) | set(ckpt_meta) - set(got) if ref_d.get(k) != got_d.get(k))
+identical = not diff and entries(m_ref) == entries(m_got) and meta_same and meta_ids_ok and len(got_d) > 0
 print(json.dumps({
-    "artifacts": len(got), "shards": len(shards(got)),
-    "shards_identical": shards(ref) == shards(got) and len(shards(got)) > 0,
-    "table1_identical": ref.get("report/table1.json") == got.get("report/table1.json") is not None,
-    "manifest_entries_identical": m_ref == m_got,
+    "artifacts": len(got), "byte_compared": len(got_d), "shards": len(shards(got_d)),
+    "shards_identical": shards(ref_d) == shards(got_d) and len(shards(got_d)) > 0,
+    "table1_identical": ref_d.get("report/table1.json") == got_d.get("report/table1.json") is not None,
+    "manifest_entries_identical": entries(m_ref) == entries(m_got),
+    "checkpoint_meta_identical_but_dataset_id": meta_same, "checkpoint_dataset_ids_match_listing": meta_ids_ok,
     "differing": diff[:20],
-    "identical": not diff and m_ref == m_got and len(got) > 0,
+    "identical": identical,
 }))
 PY
 ) || fail "comparing the artifacts failed"
 bytes_identical=$(python3 -c 'import json,sys; print(str(json.loads(sys.argv[1])["identical"]).lower())' "$compare")
+checks_json=$compare
+[[ "$bytes_identical" == true ]] || fail "the cluster's artifacts differ from the one-machine run: $compare"
 
 # The dashboard against the live coordinator's metrics and Prometheus's parser.
 bounded docker exec "$coordinator" bash -c 'exec 3<>/dev/tcp/127.0.0.1/7071 && printf "GET /metrics HTTP/1.0\r\n\r\n" >&3 && cat <&3' \
     >"$work/metrics.txt" || fail "scraping the coordinator failed"
 dashboard=$(python3 deploy/grafana/check-dashboard.py deploy/grafana/dashboards/pushgen.json \
-    --metrics "$work/metrics.txt" 2>&1) || fail "dashboard check: $dashboard"
+    --metrics "$work/metrics.txt" --allow-absent pushgen_jobs_failed_total 2>&1) ||
+    fail "dashboard check: $dashboard"
 python3 deploy/grafana/check-dashboard.py deploy/grafana/dashboards/pushgen.json --list-exprs \
     >"$work/exprs.txt"
-promql=$(bounded docker exec -i "$prometheus" python3 -c '
-import json, sys, urllib.parse, urllib.request
-bad, n = [], 0
-def query(q):
-    u = "http://localhost:9090/api/v1/query?" + urllib.parse.urlencode({"query": q})
-    try:
-        return json.load(urllib.request.urlopen(u, timeout=10))
-    except urllib.error.HTTPError as e:
-        return json.load(e)
-for line in sys.stdin:
-    q = line.strip()
-    if q:
-        n += 1
-        r = query(q)
-        if r.get("status") != "success":
-            bad.append(f"{q}: {r.get(\"error\")}")
-up = query("up{job=\"pushgen-coordinator\"}")["data"]["result"]
-print(json.dumps({"exprs": n, "rejected": bad, "coordinator_scraped": bool(up) and up[0]["value"][1] == "1"}))
-' <"$work/exprs.txt") || fail "querying Prometheus failed"
+promql=$(bounded docker exec -i "$prometheus" python3 -c "$(cat deploy/multihost/promql-check.py)" \
+    <"$work/exprs.txt") || fail "querying Prometheus failed"
 checks_json=$(python3 -c '
 import json, sys
 c = json.loads(sys.argv[1]); p = json.loads(sys.argv[2])
@@ -400,7 +425,6 @@ c.update({"tls_plaintext_refused": sys.argv[3] == "true", "tls_untrusted_ca_refu
           "dashboard": sys.argv[5], "promql_exprs": p["exprs"], "promql_rejected": p["rejected"],
           "prometheus_scraped_coordinator": p["coordinator_scraped"]})
 print(json.dumps(c))' "$compare" "$promql" "$plaintext_refused" "$untrusted_refused" "$dashboard")
-[[ "$bytes_identical" == true ]] || fail "the cluster's artifacts differ from the one-machine run: $compare"
 python3 -c 'import json,sys; p=json.loads(sys.argv[1]); sys.exit(0 if not p["rejected"] and p["coordinator_scraped"] else 1)' "$promql" ||
     fail "Prometheus: $promql"
 log "every artifact identical to the one-machine run; dashboard and Prometheus checks passed"

@@ -35,4 +35,5 @@ cargo test --workspace --locked
 # 1,000,000-execution runs).
 echo "== fuzz"
 scripts/fuzz.sh --seconds-per-target 15
+echo "== deploy: k8s manifests validated, multi-host test (docker compose)" && bash deploy/ci.sh
 echo "== all tests passed"

@@ -6,9 +6,9 @@
 #   deploy/gen-secrets.sh                       # token, CA, coordinator certificate, DB password
 #   deploy/build-images.sh                      # pushgen:dev and pushgen-trainer:dev
 #   docker compose -f deploy/compose.yaml up -d --scale worker=4
-#   docker compose -f deploy/compose.yaml run --rm cli pushgen submit --preset quick
-#   docker compose -f deploy/compose.yaml run --rm cli pushgen watch ID
-#   docker compose -f deploy/compose.yaml run --rm cli pushgen report ID
+#   docker compose -f deploy/compose.yaml run --rm -T cli pushgen submit --preset quick
+#   docker compose -f deploy/compose.yaml run --rm -T cli pushgen watch ID
+#   docker compose -f deploy/compose.yaml run --rm -T cli pushgen report ID
 #
 # Published ports (PUSHGEN_*_PUBLISH: [ADDRESS:]PORT, "127.0.0.1:" for a free loopback port):
 # Grafana: http://localhost:3000 (admin / $PUSHGEN_GRAFANA_PASSWORD, default admin), dashboard
@@ -145,7 +145,7 @@ services:
     networks: [pushgen]
     restart: unless-stopped
 
-  # The CLI on the network: `docker compose run --rm cli pushgen status`.
+  # The CLI on the network: `docker compose run --rm -T cli pushgen status`.
   cli:
     image: pushgen:${PUSHGEN_TAG:-dev}
     user: "${PUSHGEN_UID:-10001}:${PUSHGEN_GID:-10001}"

@@ -5,7 +5,8 @@
 # - the network is internal (no route out): containers reach each other by name, run.sh
 #   reaches them with `docker exec`; run.sh publishes compose.yaml's ports on free loopback
 #   ports only (PUSHGEN_*_PUBLISH=127.0.0.1:), so nothing on this host's ports is disturbed;
-# - short leases (3 s, heartbeats every 0.5 s) so the faults take seconds, one thread per
+# - short leases (3 s, heartbeats every 0.5 s; PUSHGEN_TEST_LEASE_TTL_S, _HEARTBEAT_S) so the
+#   faults take seconds, one thread per
 #   worker and trainer so the bytes match the one-machine reference run exactly;
 # - a `client` container, another host on the network, from which the CLI talks to the
 #   coordinator over TLS.
@@ -27,8 +28,8 @@ services:
 
   coordinator:
     environment:
-      PUSHGEN_LEASE_TTL_S: 3
-      PUSHGEN_HEARTBEAT_S: 0.5
+      PUSHGEN_LEASE_TTL_S: ${PUSHGEN_TEST_LEASE_TTL_S:-3}
+      PUSHGEN_HEARTBEAT_S: ${PUSHGEN_TEST_HEARTBEAT_S:-0.5}
     # run.sh restarts it itself (the coordinator fault); Docker must not do it first.
     restart: "no"
 

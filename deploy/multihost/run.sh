@@ -411,6 +411,10 @@ checks_json=$compare
 # The dashboard against the live coordinator's metrics and Prometheus's parser.
 bounded docker exec "$coordinator" bash -c 'exec 3<>/dev/tcp/127.0.0.1/7071 && printf "GET /metrics HTTP/1.0\r\n\r\n" >&3 && cat <&3' \
     >"$work/metrics.txt" || fail "scraping the coordinator failed"
+# The coordinator's side of fault 3 (its counters restart with it, and fault 3 comes after the
+# restart): it expired the frozen worker's lease.
+expired=$(python3 -c 'import re,sys; print(int(sum(float(v) for v in re.findall(r"^pushgen_leases_expired_total\S* (\S+)$", open(sys.argv[1]).read(), re.M))))' "$work/metrics.txt")
+((expired > 0)) || fail "the coordinator expired no lease after its restart (pushgen_leases_expired_total = 0)"
 dashboard=$(python3 deploy/grafana/check-dashboard.py deploy/grafana/dashboards/pushgen.json \
     --metrics "$work/metrics.txt" --allow-absent pushgen_jobs_failed_total 2>&1) ||
     fail "dashboard check: $dashboard"
@@ -421,10 +425,10 @@ promql=$(bounded docker exec -i "$prometheus" python3 -c "$(cat deploy/multihost
 checks_json=$(python3 -c '
 import json, sys
 c = json.loads(sys.argv[1]); p = json.loads(sys.argv[2])
-c.update({"tls_plaintext_refused": sys.argv[3] == "true", "tls_untrusted_ca_refused": sys.argv[4] == "true",
+c.update({"leases_expired_after_restart": int(sys.argv[6]), "tls_plaintext_refused": sys.argv[3] == "true", "tls_untrusted_ca_refused": sys.argv[4] == "true",
           "dashboard": sys.argv[5], "promql_exprs": p["exprs"], "promql_rejected": p["rejected"],
           "prometheus_scraped_coordinator": p["coordinator_scraped"]})
-print(json.dumps(c))' "$compare" "$promql" "$plaintext_refused" "$untrusted_refused" "$dashboard")
+print(json.dumps(c))' "$compare" "$promql" "$plaintext_refused" "$untrusted_refused" "$dashboard" "$expired")
 python3 -c 'import json,sys; p=json.loads(sys.argv[1]); sys.exit(0 if not p["rejected"] and p["coordinator_scraped"] else 1)' "$promql" ||
     fail "Prometheus: $promql"
 log "every artifact identical to the one-machine run; dashboard and Prometheus checks passed"

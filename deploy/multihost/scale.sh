@@ -3,7 +3,7 @@
 # (bench/workers.toml, data only) on 1, 2 and 4 worker containers of one simulation thread
 # each, on the multi-host test's stack (deploy/compose.yaml + compose.test.yaml: PostgreSQL,
 # the S3 test server, TLS), with the compose.yaml lease settings (30 s TTL, 5 s heartbeats).
-# For each count: campaign wall time from submit to `succeeded`, image/action pairs per
+# For each count: campaign wall time from submit to the end of `pushgen watch`, image/action pairs per
 # second, and the coordinator's load per worker: its CPU seconds and PostgreSQL's (cgroup
 # cpuacct), leases and completions (its /metrics), per job and per worker-second.
 # A fresh stack per count; everything it made is removed, also on failure.
@@ -72,21 +72,21 @@ for n in $counts; do
     p0=$(cpu_ns "$postgres")
     t0=$(date +%s.%N)
     id=$(docker exec "$client" pushgen submit --spec /spec/workers.toml)
-    state=""
-    for _ in $(seq 2400); do
-        state=$(docker exec "$client" pushgen status "$id" --json | python3 -c 'import json,sys; print(json.load(sys.stdin)["state"])')
-        [[ "$state" == succeeded || "$state" == failed || "$state" == cancelled ]] && break
-        sleep 0.25
-    done
+    load0=$(cut -d' ' -f1 /proc/loadavg)
+    # One WatchCampaign stream until the end (a status poll loop would add its own load).
+    timeout 600 docker exec "$client" pushgen watch "$id" >/dev/null 2>&1 || true
+    state=$(docker exec "$client" pushgen status "$id" --json | python3 -c 'import json,sys; print(json.load(sys.stdin)["state"])')
     t1=$(date +%s.%N)
     c1=$(cpu_ns "$coordinator")
     p1=$(cpu_ns "$postgres")
     [[ "$state" == succeeded ]] || { echo "scale.sh: $n workers: campaign $state" >&2; exit 1; }
     docker exec "$client" pushgen report "$id" --json >"$work/report.json"
     docker exec "$coordinator" bash -c 'exec 3<>/dev/tcp/127.0.0.1/7071 && printf "GET /metrics HTTP/1.0\r\n\r\n" >&3 && cat <&3' >"$work/metrics.txt"
-    python3 - "$n" "$t0" "$t1" "$c0" "$c1" "$p0" "$p1" "$work/report.json" "$work/metrics.txt" <<'PY'
+    load1=$(cut -d' ' -f1 /proc/loadavg)
+    python3 - "$n" "$t0" "$t1" "$c0" "$c1" "$p0" "$p1" "$work/report.json" "$work/metrics.txt" "$load0" "$load1" <<'PY'
 import json, re, sys
 n, t0, t1, c0, c1, p0, p1 = int(sys.argv[1]), *map(float, sys.argv[2:8])
+load = [float(sys.argv[10]), float(sys.argv[11])]
 pairs = json.load(open(sys.argv[8]))["dataset"]["pairs"]
 text = open(sys.argv[9]).read()
 total = lambda name: sum(float(v) for v in re.findall(rf"^{name}(?:{{[^}}]*}})? (\S+)$", text, re.M))
@@ -100,6 +100,7 @@ print(json.dumps({
     "coordinator_cpu_ms_per_job": round(1000 * coord / done, 1),
     "postgres_cpu_ms_per_job": round(1000 * pg / done, 1),
     "coordinator_cpu_share_per_worker": round(coord / secs / n, 4),
+    "load_average_1m_start_end": load,
 }))
 PY
     compose down -v --remove-orphans -t 5 >/dev/null 2>&1

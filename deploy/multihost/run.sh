@@ -326,6 +326,7 @@ print(json.dumps([
 PY
 )
 ((f1_abandoned > 0)) || fail "the disconnected worker did not give up its expired lease"
+((f1_after > 0)) || fail "the reconnected worker completed no job afterwards"
 ((f2_reregistered > 0)) || fail "no worker registered again with the restarted coordinator"
 ((f3_refused > 0)) || fail "the paused worker's late work was not refused"
 

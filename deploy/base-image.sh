@@ -44,10 +44,20 @@ if ((force == 0)) && [[ -s "$tarball" ]] && import_tarball; then
     exit 0
 fi
 
-command -v debootstrap >/dev/null || {
-    echo "base-image.sh: debootstrap is missing (apt-get install debootstrap)" >&2
-    exit 1
-}
+# A fresh machine of the project's kind has no debootstrap: install it (Debian's mirror is
+# reachable), as the README's commands install what they need.
+if ! command -v debootstrap >/dev/null; then
+    if [[ $(id -u) -eq 0 ]] && command -v apt-get >/dev/null; then
+        echo "base-image.sh: installing debootstrap" >&2
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq debootstrap >/dev/null 2>&1 ||
+            { apt-get update -qq >/dev/null 2>&1 &&
+                DEBIAN_FRONTEND=noninteractive apt-get install -y -qq debootstrap >/dev/null; }
+    fi
+    command -v debootstrap >/dev/null || {
+        echo "base-image.sh: debootstrap is missing and could not be installed (apt-get install debootstrap)" >&2
+        exit 1
+    }
+fi
 root=$(mktemp -d /tmp/pushgen-debootstrap.XXXXXX)
 trap 'rm -rf "$root"' EXIT
 echo "base-image.sh: debootstrap bookworm from $mirror (about a minute)" >&2

@@ -41,6 +41,8 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("shard_500");
     g.throughput(Throughput::Bytes(bytes.len() as u64));
     g.sample_size(20);
+    // Building the writer from dense images (the pattern's cost is in both versions alike).
+    g.bench_function("push_500", |b| b.iter(|| black_box(shard())));
     g.bench_function("to_bytes", |b| b.iter(|| black_box(w.to_bytes())));
     g.bench_function("sha256", |b| b.iter(|| black_box(sha256_hex(&bytes))));
     g.bench_function("parse", |b| {

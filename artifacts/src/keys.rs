@@ -171,6 +171,15 @@ pub struct ShardKeyParts {
     pub sequence_end: u64,
 }
 
+/// The part of `key` below its campaign's prefix (`shards/6x14/000000-000050.safetensors` of
+/// `campaigns/ID/shards/...`), or the whole key when it is not under `campaigns/{id}/`: what
+/// names an artifact whatever the campaign id.
+pub fn campaign_relative_key(key: &str) -> &str {
+    key.strip_prefix("campaigns/")
+        .and_then(|rest| rest.split_once('/'))
+        .map_or(key, |(_, relative)| relative)
+}
+
 /// Parses a key built by [`shard_key`]; `None` for anything else.
 pub fn parse_shard_key(key: &str) -> Option<ShardKeyParts> {
     let rest = key.strip_prefix("campaigns/")?;
@@ -194,6 +203,16 @@ pub fn parse_shard_key(key: &str) -> Option<ShardKeyParts> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn relative_keys_drop_only_the_campaign_prefix() {
+        let key = shard_key("c1", s("6x14"), 0, 50);
+        assert_eq!(
+            campaign_relative_key(&key),
+            "shards/6x14/000000-000050.safetensors"
+        );
+        assert_eq!(campaign_relative_key("elsewhere/x"), "elsewhere/x");
+    }
 
     fn s(text: &str) -> CuboidSize {
         CuboidSize::parse_cm(text).unwrap()

@@ -337,7 +337,7 @@ bounded docker exec "$s3" s3-bucket.py digests http://localhost:9000 pushgen "pu
     >"$work/cluster-digests.json" || fail "listing the cluster's artifacts failed"
 bounded docker exec "$s3" s3-bucket.py get http://localhost:9000 pushgen "pushgen/campaigns/$id/manifest.json" \
     >"$work/cluster-manifest.json" || fail "reading the cluster's manifest failed"
-compare=$(S3_CONTAINER=$s3 python3 - "$work" <<'PY'
+compare=$(python3 - "$work" <<'PY'
 import hashlib, json, os, sys
 work = sys.argv[1]
 ref_id = json.load(open(f"{work}/reference.json"))["campaign_id"]
@@ -352,54 +352,26 @@ sha = lambda b: hashlib.sha256(b).hexdigest()
 m_ref = json.loads(ref["manifest.json"])
 m_got = json.load(open(f"{work}/cluster-manifest.json"))
 
-def dataset_sha256(m):
-    # The trainer's dataset identity (trainer/src/data.rs `dataset_sha256`): the sha256 of the
-    # shard listing's canonical JSON, keys as stored, so it names the campaign id.
-    shards = sorted((e for e in m["artifacts"] if e["kind"] == "shard"), key=lambda e: e["key"])
-    listing = [{"key": e["key"], "records": e["records"], "sha256": e["sha256"], "size_bytes": e["size_bytes"]} for e in shards]
-    return sha(json.dumps(listing, separators=(",", ":"), sort_keys=True).encode())
-
-# Checkpoint metadata holds that dataset identity, so its bytes differ between any two
-# campaigns (on one machine too); it is compared with the identity checked against each
-# side's own shard listing and then set aside. Everything else is compared byte for byte;
-# manifest.json (it names its campaign) by its entries.
-def meta_ok(blob, m):
-    j = json.loads(blob)
-    ok = j["dataset"]["manifest_sha256"] == dataset_sha256(m)
-    j["dataset"]["manifest_sha256"] = None
-    return ok, j
-
-ckpt_meta = sorted(k for k in ref if k.startswith("checkpoints/") and k.endswith(".json"))
-meta_same, meta_ids_ok = True, True
-import subprocess
-for k in ckpt_meta:
-    if k not in got:
-        meta_same = False
-        continue
-    blob = subprocess.run(["docker", "exec", os.environ["S3_CONTAINER"], "s3-bucket.py", "get", "http://localhost:9000", "pushgen",
-                           f"pushgen/campaigns/{m_got['campaign_id']}/{k}"], check=True, capture_output=True).stdout
-    if sha(blob) != got[k]:
-        meta_same = False
-    ok_r, j_r = meta_ok(ref[k], m_ref)
-    ok_g, j_g = meta_ok(blob, m_got)
-    meta_ids_ok &= ok_r and ok_g
-    meta_same &= j_r == j_g
-skip = set(ckpt_meta) | {"manifest.json"}
+# Everything is compared byte for byte (checkpoint metadata too: its dataset identity names
+# shards below the campaign's prefix, so it does not depend on the campaign id);
+# manifest.json, which names its campaign, by its entries.
+skip = {"manifest.json"}
 ref_d = {k: sha(v) for k, v in ref.items() if k not in skip}
 got_d = {k: v for k, v in got.items() if k not in skip}
 
 def entries(m):
     pre = f"campaigns/{m['campaign_id']}/"
-    return sorted((e["key"][len(pre):], e["sha256"] if e["kind"] != "checkpoint_meta" else "-") for e in m["artifacts"])
+    return sorted((e["key"][len(pre):], e["sha256"]) for e in m["artifacts"])
 shards = lambda d: {k: v for k, v in d.items() if k.startswith("shards/")}
-diff = sorted(k for k in set(ref_d) | set(got_d) | set(ckpt_meta) - set(got) if ref_d.get(k) != got_d.get(k))
-identical = not diff and entries(m_ref) == entries(m_got) and meta_same and meta_ids_ok and len(got_d) > 0
+ckpt_meta = [k for k in ref_d if k.startswith("checkpoints/") and k.endswith(".json")]
+diff = sorted(k for k in set(ref_d) | set(got_d) if ref_d.get(k) != got_d.get(k))
+identical = not diff and entries(m_ref) == entries(m_got) and len(got_d) > 0 and len(ckpt_meta) > 0
 print(json.dumps({
     "artifacts": len(got), "byte_compared": len(got_d), "shards": len(shards(got_d)),
     "shards_identical": shards(ref_d) == shards(got_d) and len(shards(got_d)) > 0,
     "table1_identical": ref_d.get("report/table1.json") == got_d.get("report/table1.json") is not None,
     "manifest_entries_identical": entries(m_ref) == entries(m_got),
-    "checkpoint_meta_identical_but_dataset_id": meta_same, "checkpoint_dataset_ids_match_listing": meta_ids_ok,
+    "checkpoint_meta_compared": len(ckpt_meta),
     "differing": diff[:20],
     "identical": identical,
 }))

@@ -18,7 +18,9 @@
 //! resumed run can skip to (epoch, batch) and see exactly the batches it would have seen.
 
 use crate::model::{IMAGE_LEN, Normalisation};
-use pushgen_artifacts::keys::{CAMPAIGNS_DIR, MANIFEST_FILE, manifest_key, parse_shard_key};
+use pushgen_artifacts::keys::{
+    CAMPAIGNS_DIR, MANIFEST_FILE, campaign_relative_key, manifest_key, parse_shard_key,
+};
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, SparseImage, sha256_hex,
 };
@@ -114,15 +116,19 @@ pub trait ShardSource: Send + Sync {
 }
 
 /// sha256 of the canonical JSON of the shard listing sorted by key (`[{"key", "records",
-/// "sha256", "size_bytes"}, ...]`): the identity of a dataset.
+/// "sha256", "size_bytes"}, ...]`, each key below its campaign's prefix): the identity of a
+/// dataset, the same whatever campaign holds it.
 pub fn dataset_sha256(shards: &[ShardInfo]) -> String {
     let mut sorted = shards.to_vec();
     sorted.sort_by(|a, b| a.key.cmp(&b.key));
     let v: Vec<serde_json::Value> = sorted
         .iter()
         .map(|s| {
+            // The key below the campaign's prefix: the same data gives the same checkpoint
+            // metadata whatever the campaign id (docs/SERVICE-CONTRACT.md, "Determinism").
             serde_json::json!({
-                "key": s.key, "records": s.records, "sha256": s.sha256, "size_bytes": s.size_bytes
+                "key": campaign_relative_key(&s.key), "records": s.records,
+                "sha256": s.sha256, "size_bytes": s.size_bytes
             })
         })
         .collect();
@@ -691,9 +697,21 @@ mod tests {
             records,
         };
         let listing = [shard(0, 7, "ab", 1234), shard(2, 5, "cd", 999)];
-        let expected = "47f71ab0a3fb9895e7f2db9bc11938d8a2f62d6747b8b4c66996643a10a6b75d";
+        // Python: sha256(json.dumps([{"key": "shards/6x14/000000-000002.safetensors",
+        // "records": 7, "sha256": "ab" * 32, "size_bytes": 1234}, {... 2..4, 5, "cd", 999}],
+        // separators=(",", ":"), sort_keys=True)).
+        let expected = "f09cd53d5bd575184c323d073e6558f1127a50e98dc79f2d39d43ca479ebdc17";
         assert_eq!(dataset_sha256(&listing), expected);
         let reversed = [listing[1].clone(), listing[0].clone()];
         assert_eq!(dataset_sha256(&reversed), expected);
+        // The same data in another campaign is the same dataset.
+        let elsewhere: Vec<ShardInfo> = listing
+            .iter()
+            .map(|s| ShardInfo {
+                key: s.key.replacen("campaigns/c/", "campaigns/other/", 1),
+                ..s.clone()
+            })
+            .collect();
+        assert_eq!(dataset_sha256(&elsewhere), expected);
     }
 }

@@ -756,24 +756,7 @@ async fn claim_query_uses_the_ready_index(s: &TestStore) {
     let bench = bench_campaign(3_000);
     s.create_campaign(bench, 1_000).await.unwrap();
     submit(s, &small(), 1_000).await;
-    let mut finished = 0;
-    while finished < 2_900 {
-        let leases = lease(s, &["noop"], 100, 2_000).await;
-        assert_eq!(leases.len(), 100);
-        let batch: Vec<Completion> = leases
-            .iter()
-            .map(|l| Completion {
-                job_id: l.job.id,
-                token: l.token.clone(),
-                outputs: vec![],
-                summary_json: String::new(),
-            })
-            .collect();
-        for r in s.complete(&batch, 2_001).await.unwrap() {
-            r.unwrap();
-        }
-        finished += batch.len();
-    }
+    finish_noop_jobs(s, 2_900).await;
     s.analyze().await;
     // Asked of a store opened afterwards: a SQLite connection explains with the schema and
     // statistics it read when it opened.
@@ -844,23 +827,7 @@ async fn renewals_and_completions_look_jobs_up_by_id(s: &TestStore) {
     s.create_campaign(bench_campaign(3_000), 1_000)
         .await
         .unwrap();
-    let mut finished = 0;
-    while finished < 2_900 {
-        let batch: Vec<Completion> = lease(s, &["noop"], 100, 2_000)
-            .await
-            .iter()
-            .map(|l| Completion {
-                job_id: l.job.id,
-                token: l.token.clone(),
-                outputs: vec![],
-                summary_json: String::new(),
-            })
-            .collect();
-        for r in s.complete(&batch, 2_001).await.unwrap() {
-            r.unwrap();
-        }
-        finished += batch.len();
-    }
+    finish_noop_jobs(s, 2_900).await;
     assert_eq!(lease(s, &["noop"], 100, 2_002).await.len(), 100);
     s.analyze().await;
     let reopened = s.reopen().await;
@@ -878,5 +845,27 @@ async fn renewals_and_completions_look_jobs_up_by_id(s: &TestStore) {
             ),
             other => panic!("no plan check for backend {other}"),
         }
+    }
+}
+
+/// Leases and completes `n` noop jobs (a multiple of 100), 100 at a time.
+async fn finish_noop_jobs(s: &TestStore, n: usize) {
+    let mut finished = 0;
+    while finished < n {
+        let leases = lease(s, &["noop"], 100, 2_000).await;
+        assert_eq!(leases.len(), 100);
+        let batch: Vec<Completion> = leases
+            .iter()
+            .map(|l| Completion {
+                job_id: l.job.id,
+                token: l.token.clone(),
+                outputs: vec![],
+                summary_json: String::new(),
+            })
+            .collect();
+        for r in s.complete(&batch, 2_001).await.unwrap() {
+            r.unwrap();
+        }
+        finished += batch.len();
     }
 }

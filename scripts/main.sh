@@ -10,5 +10,12 @@ cd "$(dirname "$0")/.."
 preset=${PUSHGEN_PRESET:-quick}
 scripts/setup-torch.sh
 cargo build --release --locked -p pushgen-cli -p pushgen-coordinator -p pushgen-worker -p pushgen-trainer
+# The quick campaign trains while workers still evaluate, and two libtorch threads beside
+# other busy processes on 2 cores spin-wait for each other (BENCHMARKS.md, "Trainer"): one
+# thread each there. The paper campaign's evaluations end before it trains: all cores.
+threads=()
+if [[ "$preset" == quick ]]; then
+    threads=(--worker-threads 1 --trainer-threads 1)
+fi
 exec "${CARGO_TARGET_DIR:-target}/release/pushgen" run --preset "$preset" --workers 2 --trainers 1 \
-    --worker-threads 1 --trainer-threads 1 --data "${PUSHGEN_DATA:-pushgen-data}"
+    "${threads[@]}" --data "${PUSHGEN_DATA:-pushgen-data}"

@@ -433,6 +433,7 @@ fn assert_store_calls_unavailable(endpoint: &str, id: &str) {
                     lease_token: "0".repeat(32),
                     progress: 0.5,
                     samples: 0,
+                    training: None,
                 }],
             }))
             .await

@@ -97,6 +97,25 @@ fn smoke_campaign_end_to_end_with_two_workers() {
     let total = spec.job_count() as u64;
     assert_eq!(status["jobs"]["total"], total, "{status:#}");
     assert_eq!(status["jobs"]["succeeded"], total, "{status:#}");
+    // Where the time went: every stage's span, in DAG order, and the shares of the runners'
+    // busy time adding up to the whole.
+    let stages = status["stages"].as_object().unwrap();
+    let at = |stage: &str, field: &str| stages[stage][field].as_i64().unwrap();
+    for (name, s) in stages {
+        assert!(
+            at(name, "started_at_ms") <= at(name, "finished_at_ms"),
+            "{name}: {s:#}"
+        );
+        assert!(s["job_seconds"].as_f64().unwrap() >= 0.0, "{name}: {s:#}");
+    }
+    assert!(at("transitions", "finished_at_ms") <= at("solve", "finished_at_ms"));
+    assert!(at("solve", "finished_at_ms") <= at("rollouts", "finished_at_ms"));
+    assert!(at("rollouts", "finished_at_ms") <= at("report", "started_at_ms"));
+    let shares: f64 = stages
+        .values()
+        .map(|s| s["job_time_share"].as_f64().unwrap())
+        .sum();
+    assert!((shares - 1.0).abs() < 1e-9, "{status:#}");
 
     // The manifest lists what the spec implies, and every checksum verifies.
     let artifacts = data.join("artifacts");
@@ -218,6 +237,13 @@ fn start_coordinator(data: &Path, token: &str) -> (Proc, String) {
         Some(format!("http://{}", v["grpc"].as_str()?))
     });
     (coordinator, grpc)
+}
+
+/// The metrics address of the coordinator [`start_coordinator`] started under `data`.
+fn metrics_address(data: &Path) -> String {
+    let ready: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("ready.json")).unwrap()).unwrap();
+    ready["metrics"].as_str().unwrap().to_string()
 }
 
 /// Starts `binary args... --endpoint grpc --token token --name name`, logging at info level
@@ -408,6 +434,13 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     }
     // Rollout strips of the learned policy, stored with the report: two training sizes and
     // one novel size at most.
+    // The final checkpoint's loss curve, drawn into the report.
+    let loss = m
+        .of_kind(ArtifactKind::Report)
+        .find(|e| e.key == format!("campaigns/{id}/report/loss.png"))
+        .expect("the report has loss.png");
+    let png = std::fs::read(data.join("artifacts").join(&loss.key)).unwrap();
+    assert!(png.starts_with(b"\x89PNG"));
     let strips = report_strips(&data.join("artifacts"), &m, "learned");
     assert_eq!(
         strips,
@@ -483,6 +516,33 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
 
     let victim = trainer("victim");
     let id = submit(&conn, &["--spec", spec_path]);
+    // Training progress reaches the coordinator as the trainer goes: the training gauges on
+    // `/metrics`, labelled with the campaign, and the train job's `JobInfo.training`.
+    let metrics = metrics_address(data);
+    let gauge = |text: &str, name: &str| -> Option<f64> {
+        let prefix = format!("{name}{{campaign=\"{id}\"}} ");
+        text.lines()
+            .find_map(|l| l.strip_prefix(&prefix))?
+            .trim()
+            .parse()
+            .ok()
+    };
+    let seen = wait_for("training progress on /metrics", CAMPAIGN_TIMEOUT, || {
+        let text = http_get(&metrics, "/metrics").ok()?;
+        let step = gauge(&text, "pushgen_training_step")?;
+        (step > 0.0).then_some(text)
+    });
+    assert_eq!(gauge(&seen, "pushgen_training_total_steps"), Some(400.0));
+    assert!(gauge(&seen, "pushgen_training_images_per_second").unwrap() > 0.0);
+    let train_progress = || {
+        list_jobs(&grpc, token, &id)
+            .into_iter()
+            .find(|j| j.kind == v1::JobKind::Train as i32)
+            .and_then(|j| j.training)
+    };
+    let t = train_progress().expect("the train job's JobInfo has its training progress");
+    assert_eq!(t.total_steps, 400);
+    assert!(t.step as f64 >= gauge(&seen, "pushgen_training_step").unwrap());
     // Kill once the coordinator has registered the first checkpoint (both files): a file on
     // disk alone may not be published yet, and the next trainer would rightly start over.
     // Campaign checkpoint keys end in their weights' sha256 (`step-00000050-{sha16}`).
@@ -505,6 +565,15 @@ fn killed_trainer_resumes_from_its_last_checkpoint() {
     let orphan = artifacts.join(&orphan_key);
     std::fs::write(&orphan, b"a zombie's weights").unwrap();
     let _survivor = trainer("survivor");
+    // The first loss-curve point (step 250, the service's validation period) reaches both.
+    let with_loss = wait_for("a training loss on /metrics", CAMPAIGN_TIMEOUT, || {
+        let text = http_get(&metrics, "/metrics").ok()?;
+        gauge(&text, "pushgen_training_loss").map(|_| text)
+    });
+    assert!(gauge(&with_loss, "pushgen_training_loss").unwrap() > 0.0);
+    assert!(gauge(&with_loss, "pushgen_training_validation_loss").unwrap() > 0.0);
+    let t = train_progress().unwrap();
+    assert!(t.loss_step >= 250 && t.validation_loss.is_some(), "{t:?}");
     assert_eq!(watch_json(&conn, &id)["state"], "succeeded");
     assert!(
         !orphan.exists(),

@@ -70,6 +70,23 @@ pub trait JobExecutor: Send + Sync + 'static {
 struct Progress {
     fraction: f64,
     samples: u64,
+    training: Option<v1::TrainingProgress>,
+}
+
+/// `t` as the coordinator accepts it: steps in order, numbers finite and not negative (a
+/// value that is not is left out or 0), so one bad number cannot get a heartbeat refused.
+fn accepted_training(mut t: v1::TrainingProgress) -> v1::TrainingProgress {
+    let ok = |x: f64| x.is_finite() && x >= 0.0;
+    t.step = t.step.min(t.total_steps);
+    t.loss_step = t.loss_step.min(t.step);
+    if !ok(t.images_per_s) {
+        t.images_per_s = 0.0;
+    }
+    if !ok(t.train_loss) {
+        t.train_loss = 0.0;
+    }
+    t.validation_loss = t.validation_loss.filter(|v| ok(*v));
+    t
 }
 
 impl Progress {
@@ -130,16 +147,21 @@ impl JobContext {
         self.progress.lock().unwrap().set(fraction, samples);
     }
 
+    /// Reports a train job's training progress (sent with the next heartbeats).
+    pub fn set_training(&self, training: v1::TrainingProgress) {
+        self.progress.lock().unwrap().training = Some(accepted_training(training));
+    }
+
     /// A shareable progress reporter for worker threads: `(fraction, samples)`.
     pub fn progress_reporter(&self) -> impl Fn(f64, u64) + Send + Sync + 'static {
         let progress = self.progress.clone();
         move |fraction, samples| progress.lock().unwrap().set(fraction, samples)
     }
 
-    /// The progress last reported, `(fraction, samples)`.
-    pub(crate) fn progress(&self) -> (f64, u64) {
+    /// The progress last reported, `(fraction, samples, training)`.
+    pub(crate) fn progress(&self) -> (f64, u64, Option<v1::TrainingProgress>) {
         let p = self.progress.lock().unwrap();
-        (p.fraction, p.samples)
+        (p.fraction, p.samples, p.training)
     }
 
     /// Whether the lease is gone: stop working, nothing will be accepted.

@@ -367,7 +367,7 @@ impl<E: JobExecutor> Agent<E> {
                     return abandon("the lease's deadline passed without a successful heartbeat (cut off from the coordinator?)", &watched, &task);
                 }
                 _ = ticker.tick() => {
-                    let (progress, samples) = watched.progress();
+                    let (progress, samples, training) = watched.progress();
                     let sent = Instant::now();
                     let beat = self.client.heartbeat(v1::HeartbeatRequest {
                         worker_id: self.worker_id(),
@@ -376,6 +376,7 @@ impl<E: JobExecutor> Agent<E> {
                             lease_token: token.clone(),
                             progress,
                             samples,
+                            training,
                         }],
                     });
                     // A heartbeat that hangs must not carry the job past its deadline.

@@ -31,6 +31,7 @@ enum Call {
         token: String,
         progress: f64,
         samples: u64,
+        training: Option<v1::TrainingProgress>,
     },
     Complete {
         job_id: u64,
@@ -177,6 +178,7 @@ impl CoordinatorClient for FakeCoordinator {
                 token: lease.lease_token.clone(),
                 progress: lease.progress,
                 samples: lease.samples,
+                training: lease.training,
             },
             next.unwrap_or_else(|| Ok(v1::HeartbeatResponse::default())),
         )
@@ -401,6 +403,7 @@ fn beat(job_id: u64, progress: f64, samples: u64) -> Call {
         token: token(job_id),
         progress,
         samples,
+        training: None,
     }
 }
 
@@ -768,6 +771,61 @@ async fn a_completed_job_reports_its_progress_and_outputs() {
                     r#"{"pairs":40}"#
                 )
             ),
+        ]
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn training_progress_rides_the_heartbeats_as_the_coordinator_accepts_it() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(4)])].into(),
+        ..Script::default()
+    });
+    let at = |step, train_loss, validation_loss| v1::TrainingProgress {
+        step,
+        total_steps: 100,
+        images_per_s: 300.0,
+        loss_step: step,
+        train_loss,
+        validation_loss,
+    };
+    h.run(
+        config(secs(10.0), Some(1)),
+        Jobs(move |ctx: JobContext| async move {
+            ctx.set_training(at(50, 0.5, Some(0.6)));
+            sleep(secs(1.5)).await;
+            // A value the coordinator would refuse the whole heartbeat for is left out.
+            ctx.set_training(v1::TrainingProgress {
+                step: 200,
+                images_per_s: f64::NAN,
+                ..at(90, f64::INFINITY, Some(-1.0))
+            });
+            sleep(secs(1.0)).await;
+            Ok(JobOutcome::default())
+        }),
+    )
+    .await
+    .unwrap();
+    let sent: Vec<_> = h
+        .coordinator
+        .calls()
+        .into_iter()
+        .filter_map(|(_, c)| match c {
+            Call::Heartbeat { training, .. } => Some(training),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        sent,
+        vec![
+            None,
+            Some(at(50, 0.5, Some(0.6))),
+            Some(v1::TrainingProgress {
+                step: 100,
+                images_per_s: 0.0,
+                loss_step: 90,
+                ..at(100, 0.0, None)
+            }),
         ]
     );
 }

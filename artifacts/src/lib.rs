@@ -16,6 +16,8 @@ pub mod store;
 pub use error::{Error, Result};
 pub use eval::{EvalRecord, Split};
 pub use manifest::{DatasetCounts, Manifest, ManifestEntry, VerifySummary, verify_manifest};
-pub use report::{RenderedReport, Table1, Table1Row, example_strips, render_rollout_strip};
+pub use report::{
+    LossPoint, RenderedReport, Table1, Table1Row, example_strips, render_rollout_strip,
+};
 pub use shard::{Pixels, ShardMeta, ShardReader, ShardRecord, ShardWriter, SparseImage};
 pub use store::{ArtifactKind, ArtifactRef, ArtifactStore, ListedObject, S3Options, sha256_hex};

@@ -5,8 +5,8 @@
 
 use pushgen_artifacts::report::{POLICIES, plot_success_png, plot_travel_png};
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactStore, DatasetCounts, EvalRecord, RenderedReport, Split, Table1,
-    example_strips, render_rollout_strip,
+    ArtifactKind, ArtifactStore, DatasetCounts, EvalRecord, LossPoint, RenderedReport, Split,
+    Table1, example_strips, render_rollout_strip,
 };
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, TrialResult, evaluate, wilson_interval};
@@ -389,7 +389,30 @@ async fn rollout_strips_and_the_whole_report() {
 
     // Everything the report job writes, stored under report/.
     let t = Table1::build(&campaign_records(true), dataset()).unwrap();
-    let report = RenderedReport::render(t, vec![("learned-6x14".into(), png)]).unwrap();
+    let losses = [
+        LossPoint {
+            step: 250,
+            train: 0.42,
+            validation: Some(0.47),
+        },
+        LossPoint {
+            step: 500,
+            train: 0.21,
+            validation: Some(0.26),
+        },
+    ];
+    let report = RenderedReport::render(
+        t,
+        vec![("learned-6x14".into(), png)],
+        Some((&losses[..], 64)),
+    )
+    .unwrap();
+    // Both curves are drawn: training in blue, validation in orange.
+    let (_, loss_png) = report.files.iter().find(|(n, _)| n == "loss.png").unwrap();
+    // (The legend holds 256 pixels of each.)
+    assert!(count_colour(loss_png, (76, 114, 176)) > 356);
+    assert!(count_colour(loss_png, (221, 132, 82)) > 356);
+    keep("loss.png", loss_png);
     let store = ArtifactStore::in_memory();
     let refs = report.write(&store, "c5").await.unwrap();
     let keys: Vec<&str> = refs.iter().map(|r| r.key.as_str()).collect();
@@ -400,6 +423,7 @@ async fn rollout_strips_and_the_whole_report() {
             "campaigns/c5/report/table1.json",
             "campaigns/c5/report/success.png",
             "campaigns/c5/report/travel.png",
+            "campaigns/c5/report/loss.png",
             "campaigns/c5/report/rollout-learned-6x14.png",
         ]
     );

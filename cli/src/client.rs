@@ -290,6 +290,8 @@ fn counts_json(c: Option<&v1::JobCounts>) -> serde_json::Value {
 
 /// The JSON `status --json` prints for one campaign.
 pub fn campaign_json(c: &v1::Campaign) -> serde_json::Value {
+    let all_job_ms: i64 = c.stages.iter().map(|s| s.job_ms).sum();
+    let ms = |t: i64| (t > 0).then_some(t);
     let stages: BTreeMap<String, serde_json::Value> = c
         .stages
         .iter()
@@ -300,6 +302,22 @@ pub fn campaign_json(c: &v1::Campaign) -> serde_json::Value {
                     "jobs": counts_json(s.counts.as_ref()),
                     "progress": s.progress,
                     "samples": s.samples,
+                    // Where the time went: the stage's span, and its runners' busy time and
+                    // share of the campaign's.
+                    "started_at_ms": ms(s.started_at_ms),
+                    "finished_at_ms": ms(s.finished_at_ms),
+                    "seconds": (s.started_at_ms > 0 && s.finished_at_ms > 0)
+                        .then(|| (s.finished_at_ms - s.started_at_ms) as f64 / 1000.0),
+                    "job_seconds": s.job_ms as f64 / 1000.0,
+                    "job_time_share": (all_job_ms > 0).then(|| s.job_ms as f64 / all_job_ms as f64),
+                    "training": s.training.map(|t| json!({
+                        "step": t.step,
+                        "total_steps": t.total_steps,
+                        "images_per_s": t.images_per_s,
+                        "loss_step": t.loss_step,
+                        "train_loss": t.train_loss,
+                        "validation_loss": t.validation_loss,
+                    })),
                 }),
             )
         })
@@ -329,12 +347,11 @@ fn print_campaign(c: &v1::Campaign) {
     for s in &c.stages {
         let k = s.counts.unwrap_or_default();
         println!(
-            "  {:<18} {:>5}/{:<5} {:>5.1}%  samples {}",
+            "  {:<18} {:>5}/{:<5} {}",
             s.stage,
             k.succeeded,
             k.total,
-            100.0 * s.progress,
-            s.samples
+            stage_message(s)
         );
     }
     if !c.error.is_empty() {
@@ -504,6 +521,34 @@ pub async fn watch(a: CampaignArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The text beside a stage's bar: progress, samples, failures, and for the train stage the
+/// step, images/s and the latest losses.
+fn stage_message(s: &v1::StageStatus) -> String {
+    let counts = s.counts.unwrap_or_default();
+    let mut msg = format!("{:.0}%", 100.0 * s.progress);
+    match &s.training {
+        Some(t) => {
+            msg.push_str(&format!(
+                "  step {}/{}  {:.0} images/s",
+                t.step, t.total_steps, t.images_per_s
+            ));
+            if t.loss_step > 0 {
+                msg.push_str(&format!("  loss {:.4}", t.train_loss));
+                if let Some(v) = t.validation_loss {
+                    msg.push_str(&format!("  validation {v:.4}"));
+                }
+                msg.push_str(&format!(" (step {})", t.loss_step));
+            }
+        }
+        None if s.samples > 0 => msg.push_str(&format!("  {} samples", s.samples)),
+        None => {}
+    }
+    if counts.failed > 0 {
+        msg.push_str(&format!("  {} failed", counts.failed));
+    }
+    msg
+}
+
 /// Follows a campaign's events until it ends, with a progress bar per stage (when `bars`),
 /// and returns its final state.
 pub async fn watch_campaign(
@@ -554,14 +599,7 @@ async fn watch_campaign_counting(
                 });
                 bar.set_length(u64::from(counts.total));
                 bar.set_position(u64::from(counts.succeeded));
-                let mut msg = format!("{:.0}%", 100.0 * s.progress);
-                if s.samples > 0 {
-                    msg.push_str(&format!("  {} samples", s.samples));
-                }
-                if counts.failed > 0 {
-                    msg.push_str(&format!("  {} failed", counts.failed));
-                }
-                bar.set_message(msg);
+                bar.set_message(stage_message(&s));
             }
             Some(v1::campaign_event::Event::Artifact(a)) => {
                 if let Some(r) = a.record.and_then(|r| r.artifact)
@@ -594,4 +632,38 @@ async fn watch_campaign_counting(
             .unwrap_or(v1::CampaignState::Unspecified);
     }
     Ok(last_state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_train_bar_shows_step_speed_and_losses() {
+        let mut s = v1::StageStatus {
+            stage: "train".into(),
+            progress: 0.25,
+            samples: 1_250,
+            counts: Some(v1::JobCounts {
+                leased: 1,
+                total: 1,
+                ..Default::default()
+            }),
+            training: Some(v1::TrainingProgress {
+                step: 1_250,
+                total_steps: 5_000,
+                images_per_s: 341.6,
+                loss_step: 1_000,
+                train_loss: 0.21349,
+                validation_loss: Some(0.25),
+            }),
+            ..Default::default()
+        };
+        assert_eq!(
+            stage_message(&s),
+            "25%  step 1250/5000  342 images/s  loss 0.2135  validation 0.2500 (step 1000)"
+        );
+        s.training = None;
+        assert_eq!(stage_message(&s), "25%  1250 samples");
+    }
 }

@@ -1,16 +1,20 @@
 //! Metrics on their own HTTP port: Prometheus text at `/metrics`, JSON at `/status`.
 //!
-//! `/metrics` needs no token (scrapers rarely carry one): it holds only counts, by job kind,
-//! stage and state, and no campaign id, name, error or worker name. `/status` lists campaigns
+//! `/metrics` needs no token (scrapers rarely carry one): it holds counts by job kind, stage
+//! and state, RPC latencies by method, and the training gauges of each running train job
+//! labelled with its campaign id (an id opens nothing without the token); no campaign name,
+//! spec or error and no worker name. `/status` lists campaigns
 //! with their errors and the registered workers by name, so it needs the coordinator's bearer
 //! token like every RPC (`authorization: Bearer <token>`); without it the answer is
 //! `401 Unauthorized` and nothing else.
 //!
 //! Counters and histograms are kept in memory as events happen (leases granted and expired,
 //! retries, failures, completions, samples and bytes written, job durations, store batch
-//! sizes); the gauges of jobs by kind and state and of live workers are read from the store
-//! and the worker registry at scrape time, so they are exact after a restart.
+//! sizes, RPC durations); the gauges of jobs by kind and state and of live workers are read
+//! from the store and the worker registry at scrape time, so they are exact after a restart;
+//! the training gauges come from the training board at scrape time (live train jobs only).
 
+use crate::server::LiveTraining;
 use crate::server::{Core, campaign_messages};
 use crate::store::Completed;
 use axum::Router;
@@ -27,6 +31,8 @@ use prometheus_client::registry::Registry;
 use pushgen_proto::v1;
 use std::sync::Arc;
 use std::sync::Mutex;
+use std::sync::atomic::AtomicU64;
+use std::time::Duration;
 
 /// Label set of per-stage metrics.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -48,6 +54,23 @@ pub struct JobLabels {
     pub state: String,
 }
 
+/// Label set of the RPC latency histogram.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct RpcLabels {
+    /// The method, e.g. `LeaseJobs` (`other` for a path the protocol does not have).
+    pub rpc: String,
+}
+
+/// Label set of the training gauges.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct CampaignLabels {
+    /// The campaign id.
+    pub campaign: String,
+}
+
+/// A gauge of a real number.
+type FloatGauge = Gauge<f64, AtomicU64>;
+
 /// Label set of the batch-size histogram.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct OpLabels {
@@ -61,6 +84,12 @@ fn duration_histogram() -> Histogram {
 
 fn batch_histogram() -> Histogram {
     Histogram::new(exponential_buckets(1.0, 2.0, 8))
+}
+
+/// 0.1 ms to 6.5 s: a loopback heartbeat is a fraction of a millisecond, a long-polling
+/// `LeaseJobs` waits up to its poll time.
+fn rpc_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(0.0001, 2.0, 17))
 }
 
 /// The coordinator's metrics.
@@ -79,6 +108,12 @@ pub struct Metrics {
     artifacts_published: Counter,
     job_duration: Family<StageLabels, Histogram, fn() -> Histogram>,
     batch_size: Family<OpLabels, Histogram, fn() -> Histogram>,
+    rpc_duration: Family<RpcLabels, Histogram, fn() -> Histogram>,
+    training_step: Family<CampaignLabels, Gauge>,
+    training_total_steps: Family<CampaignLabels, Gauge>,
+    training_images_per_s: Family<CampaignLabels, FloatGauge>,
+    training_loss: Family<CampaignLabels, FloatGauge>,
+    training_validation_loss: Family<CampaignLabels, FloatGauge>,
 }
 
 fn kind_of(stage: &str) -> String {
@@ -116,6 +151,12 @@ impl Metrics {
             artifacts_published: Counter::default(),
             job_duration: Family::new_with_constructor(duration_histogram),
             batch_size: Family::new_with_constructor(batch_histogram),
+            rpc_duration: Family::new_with_constructor(rpc_histogram),
+            training_step: Family::default(),
+            training_total_steps: Family::default(),
+            training_images_per_s: Family::default(),
+            training_loss: Family::default(),
+            training_validation_loss: Family::default(),
         };
         {
             let mut r = m.registry.lock().unwrap_or_else(|e| e.into_inner());
@@ -172,6 +213,36 @@ impl Metrics {
                 "Calls served by one store transaction",
                 m.batch_size.clone(),
             );
+            r.register(
+                "rpc_duration_seconds",
+                "gRPC calls, from the request to the response's headers, by method",
+                m.rpc_duration.clone(),
+            );
+            r.register(
+                "training_step",
+                "Optimiser steps done by a running train job",
+                m.training_step.clone(),
+            );
+            r.register(
+                "training_total_steps",
+                "Optimiser steps of a running train job's whole run",
+                m.training_total_steps.clone(),
+            );
+            r.register(
+                "training_images_per_second",
+                "Training images per second of a running train job",
+                m.training_images_per_s.clone(),
+            );
+            r.register(
+                "training_loss",
+                "Mean training loss (normalised MSE) at the latest loss-curve point",
+                m.training_loss.clone(),
+            );
+            r.register(
+                "training_validation_loss",
+                "Validation loss at the latest loss-curve point",
+                m.training_validation_loss.clone(),
+            );
         }
         m
     }
@@ -227,6 +298,44 @@ impl Metrics {
             .observe(n as f64);
     }
 
+    pub(crate) fn observe_rpc(&self, rpc: &str, took: Duration) {
+        self.rpc_duration
+            .get_or_create(&RpcLabels {
+                rpc: rpc.to_string(),
+            })
+            .observe(took.as_secs_f64());
+    }
+
+    /// Sets the training gauges to the live train jobs, and only those.
+    fn set_training(&self, live: &[LiveTraining]) {
+        self.training_step.clear();
+        self.training_total_steps.clear();
+        self.training_images_per_s.clear();
+        self.training_loss.clear();
+        self.training_validation_loss.clear();
+        for t in live {
+            let l = CampaignLabels {
+                campaign: t.campaign_id.clone(),
+            };
+            let p = &t.progress;
+            self.training_step
+                .get_or_create(&l)
+                .set(p.step.min(i64::MAX as u64) as i64);
+            self.training_total_steps
+                .get_or_create(&l)
+                .set(p.total_steps.min(i64::MAX as u64) as i64);
+            self.training_images_per_s
+                .get_or_create(&l)
+                .set(p.images_per_s);
+            if p.loss_step > 0 {
+                self.training_loss.get_or_create(&l).set(p.train_loss);
+            }
+            if let Some(v) = p.validation_loss {
+                self.training_validation_loss.get_or_create(&l).set(v);
+            }
+        }
+    }
+
     fn encode(&self) -> String {
         let mut out = String::new();
         let r = self.registry.lock().unwrap_or_else(|e| e.into_inner());
@@ -269,6 +378,7 @@ async fn metrics_handler(State(core): State<Arc<Core>>) -> impl IntoResponse {
         }
     }
     core.metrics.live_workers.set(core.live_workers() as i64);
+    core.metrics.set_training(&core.training.live());
     (
         StatusCode::OK,
         [(
@@ -309,7 +419,7 @@ async fn status_handler(State(core): State<Arc<Core>>, headers: HeaderMap) -> Re
         Ok(r) => r,
         Err(e) => return unavailable(e.to_string()),
     };
-    let messages = match campaign_messages(store, rows, false).await {
+    let messages = match campaign_messages(store, &core.training, rows, false).await {
         Ok(m) => m,
         Err(e) => return unavailable(e.message().to_string()),
     };

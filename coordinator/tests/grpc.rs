@@ -274,6 +274,8 @@ async fn end_to_end() {
         want.sort();
         let got: Vec<String> = j.inputs.iter().map(|a| a.key.clone()).collect();
         assert_eq!(got, want, "inputs of {}", j.key);
+        // Every job's heartbeat carries training progress here: only a train job's is kept.
+        let is_train = j.kind == v1::JobKind::Train as i32;
         w.heartbeat(v1::HeartbeatRequest {
             worker_id: reg.worker_id.clone(),
             leases: vec![v1::LeaseProgress {
@@ -281,10 +283,12 @@ async fn end_to_end() {
                 lease_token: j.lease_token.clone(),
                 progress: 0.5,
                 samples: 3,
+                training: Some(TRAINING),
             }],
         })
         .await
         .unwrap();
+        training_is_shown(&mut c, srv.metrics, &id, j.job_id, is_train).await;
         let summary = match v1::JobKind::try_from(j.kind).unwrap() {
             v1::JobKind::Report => {
                 serde_json::json!({"markdown": "# Table I", "json": {"rows": 3}}).to_string()
@@ -392,6 +396,15 @@ async fn end_to_end() {
     assert!(text.contains("pushgen_leases_expired_total"), "{text}");
     assert!(text.contains("pushgen_job_duration_seconds_bucket"));
     assert!(text.contains("pushgen_live_workers "), "{text}");
+    // Every RPC's server-side latency, by method.
+    for rpc in ["LeaseJobs", "Heartbeat", "CompleteJob", "SubmitCampaign"] {
+        assert!(
+            text.contains(&format!(
+                "pushgen_rpc_duration_seconds_count{{rpc=\"{rpc}\"}}"
+            )),
+            "{rpc}: {text}"
+        );
+    }
     let status: serde_json::Value =
         serde_json::from_str(&http_get(srv.metrics, "/status").await).unwrap();
     assert_eq!(status["backend"], "sqlite");
@@ -408,6 +421,66 @@ async fn end_to_end() {
 
 /// Worker A leases a job and goes silent; its lease expires and worker B gets the job;
 /// A's CompleteJob is then refused and B's accepted.
+/// The training progress every heartbeat of [`end_to_end`] sends.
+const TRAINING: v1::TrainingProgress = v1::TrainingProgress {
+    step: 300,
+    total_steps: 1_000,
+    images_per_s: 321.5,
+    loss_step: 250,
+    train_loss: 0.125,
+    validation_loss: Some(0.25),
+};
+
+/// After a heartbeat of job `job_id` with [`TRAINING`]: a train job's progress is in its
+/// `JobInfo`, in the train stage's status and on `/metrics` labelled with the campaign; any
+/// other job's is nowhere.
+async fn training_is_shown(
+    c: &mut CampaignsClient<AuthChannel>,
+    metrics: SocketAddr,
+    id: &str,
+    job_id: u64,
+    is_train: bool,
+) {
+    let jobs = c
+        .list_jobs(v1::ListJobsRequest {
+            campaign_id: id.to_string(),
+            state: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
+    let job = jobs.iter().find(|j| j.job_id == job_id).unwrap();
+    let campaign = c
+        .get_campaign(v1::GetCampaignRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let stage = campaign.stages.iter().find(|s| s.stage == "train").unwrap();
+    let text = http_get(metrics, "/metrics").await;
+    let step = format!("pushgen_training_step{{campaign=\"{id}\"}} 300");
+    if is_train {
+        assert_eq!(job.training, Some(TRAINING));
+        assert_eq!(stage.training, Some(TRAINING));
+        for line in [
+            step.as_str(),
+            &format!("pushgen_training_total_steps{{campaign=\"{id}\"}} 1000"),
+            &format!("pushgen_training_images_per_second{{campaign=\"{id}\"}} 321.5"),
+            &format!("pushgen_training_loss{{campaign=\"{id}\"}} 0.125"),
+            &format!("pushgen_training_validation_loss{{campaign=\"{id}\"}} 0.25"),
+        ] {
+            assert!(text.lines().any(|l| l == line), "no {line:?} in\n{text}");
+        }
+    } else {
+        assert_eq!(job.training, None, "{job:?}");
+        if stage.training.is_none() {
+            assert!(!text.contains("pushgen_training_step{"), "{text}");
+        }
+    }
+}
+
 async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str) {
     let spec = CampaignSpec::smoke().with_no_train();
     let id = c
@@ -450,6 +523,7 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
                 lease_token: ja.lease_token.clone(),
                 progress: 0.9,
                 samples: 1,
+                training: None,
             }],
         })
         .await
@@ -531,6 +605,7 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
                 lease_token: j.lease_token.clone(),
                 progress: 0.1,
                 samples: 0,
+                training: None,
             }],
         })
         .await

@@ -199,12 +199,24 @@ fn artifact() -> v1::ArtifactRef {
     }
 }
 
+fn training_progress() -> v1::TrainingProgress {
+    v1::TrainingProgress {
+        step: 5,
+        total_steps: 10,
+        images_per_s: 300.0,
+        loss_step: 5,
+        train_loss: 0.5,
+        validation_loss: Some(0.6),
+    }
+}
+
 fn lease_progress() -> v1::LeaseProgress {
     v1::LeaseProgress {
         job_id: 1,
         lease_token: "t".into(),
         progress: 0.5,
         samples: 0,
+        training: None,
     }
 }
 
@@ -544,6 +556,73 @@ fn bad_requests() -> BTreeMap<&'static str, Vec<Case>> {
                     ..lease_progress()
                 }]),
                 "leases[0].samples",
+            ),
+            invalid(
+                "training step past its total",
+                beat(vec![v1::LeaseProgress {
+                    training: Some(v1::TrainingProgress {
+                        step: 11,
+                        total_steps: 10,
+                        ..training_progress()
+                    }),
+                    ..lease_progress()
+                }]),
+                "leases[0].training.step",
+            ),
+            invalid(
+                "training steps past the spec's limit",
+                beat(vec![v1::LeaseProgress {
+                    training: Some(v1::TrainingProgress {
+                        total_steps: u64::MAX,
+                        ..training_progress()
+                    }),
+                    ..lease_progress()
+                }]),
+                "leases[0].training.total_steps",
+            ),
+            invalid(
+                "a training loss that is not a number",
+                beat(vec![v1::LeaseProgress {
+                    training: Some(v1::TrainingProgress {
+                        train_loss: f64::NAN,
+                        ..training_progress()
+                    }),
+                    ..lease_progress()
+                }]),
+                "leases[0].training.train_loss",
+            ),
+            invalid(
+                "a negative validation loss",
+                beat(vec![v1::LeaseProgress {
+                    training: Some(v1::TrainingProgress {
+                        validation_loss: Some(-1.0),
+                        ..training_progress()
+                    }),
+                    ..lease_progress()
+                }]),
+                "leases[0].training.validation_loss",
+            ),
+            invalid(
+                "infinite images per second",
+                beat(vec![v1::LeaseProgress {
+                    training: Some(v1::TrainingProgress {
+                        images_per_s: f64::INFINITY,
+                        ..training_progress()
+                    }),
+                    ..lease_progress()
+                }]),
+                "leases[0].training.images_per_s",
+            ),
+            invalid(
+                "a loss point after the current step",
+                beat(vec![v1::LeaseProgress {
+                    training: Some(v1::TrainingProgress {
+                        loss_step: 6,
+                        ..training_progress()
+                    }),
+                    ..lease_progress()
+                }]),
+                "leases[0].training.loss_step",
             ),
             case(
                 "unknown worker",

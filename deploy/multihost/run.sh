@@ -388,8 +388,11 @@ bounded docker exec "$coordinator" bash -c 'exec 3<>/dev/tcp/127.0.0.1/7071 && p
 # restart): it expired the frozen worker's lease.
 expired=$(python3 -c 'import re,sys; print(int(sum(float(v) for v in re.findall(r"^pushgen_leases_expired_total\S* (\S+)$", open(sys.argv[1]).read(), re.M))))' "$work/metrics.txt")
 ((expired > 0)) || fail "the coordinator expired no lease after its restart (pushgen_leases_expired_total = 0)"
+# The training gauges exist only while a train job runs; this scrape is taken after it.
+training_gauges=pushgen_training_step,pushgen_training_total_steps,pushgen_training_images_per_second
+training_gauges+=,pushgen_training_loss,pushgen_training_validation_loss
 dashboard=$(python3 deploy/grafana/check-dashboard.py deploy/grafana/dashboards/pushgen.json \
-    --metrics "$work/metrics.txt" --allow-absent pushgen_jobs_failed_total 2>&1) ||
+    --metrics "$work/metrics.txt" --allow-absent "pushgen_jobs_failed_total,$training_gauges" 2>&1) ||
     fail "dashboard check: $dashboard"
 python3 deploy/grafana/check-dashboard.py deploy/grafana/dashboards/pushgen.json --list-exprs \
     >"$work/exprs.txt"

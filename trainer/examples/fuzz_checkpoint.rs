@@ -86,6 +86,7 @@ fn meta() -> CheckpointMeta {
         adam: AdamConfig::default(),
         data: DataConfig::default(),
         total_steps: 10,
+        lr_schedule: pushgen_proto::LrSchedule::Constant,
         checkpoint_every: 5,
         validate_every: 5,
         init_seed: 3,

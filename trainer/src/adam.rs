@@ -104,6 +104,11 @@ impl Adam {
         self.step
     }
 
+    /// Sets the learning rate of the next steps (a schedule's rate for the coming step).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.config.lr = lr;
+    }
+
     /// The hyper-parameters.
     pub fn config(&self) -> &AdamConfig {
         &self.config

@@ -69,6 +69,10 @@ pub struct TrainSettings {
     pub data: DataConfig,
     /// Steps the run is configured for.
     pub total_steps: u64,
+    /// How the learning rate changes over the steps (left out of the JSON when constant, so
+    /// that checkpoints of constant-rate runs keep their bytes).
+    #[serde(default, skip_serializing_if = "LrSchedule::is_constant")]
+    pub lr_schedule: LrSchedule,
     /// Steps between checkpoints.
     pub checkpoint_every: u64,
     /// Steps between validations.
@@ -95,16 +99,10 @@ pub struct DatasetInfo {
     pub validation_sequences: u64,
 }
 
-/// One point of the loss curve.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct LossPoint {
-    /// Step after which it was measured.
-    pub step: u64,
-    /// Mean training loss (normalised MSE) since the previous point.
-    pub train: f64,
-    /// Validation loss (normalised MSE over the kept validation records), if measured.
-    pub validation: Option<f64>,
-}
+use pushgen_proto::LrSchedule;
+
+/// One point of the loss curve (defined with the report that plots it).
+pub use pushgen_artifacts::LossPoint;
 
 /// The JSON metadata of a checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -374,7 +372,9 @@ impl Checkpoint {
         Ok(json)
     }
 
-    /// Reads the checkpoint whose metadata is `json` (the weights file is beside it).
+    /// Reads the checkpoint whose metadata is `json`. The weights are beside it: the file of
+    /// the same stem (a campaign's `step-XXXXXXXX-{sha16}.safetensors` next to its JSON), else
+    /// the metadata's `weights_file` (a local `step-XXXXXXXX.safetensors`).
     pub fn read(json: &Path) -> Result<Self, CheckpointError> {
         let io = |path: &Path| {
             let p = path.display().to_string();
@@ -386,10 +386,14 @@ impl Checkpoint {
                 path: json.display().to_string(),
                 reason: e.to_string(),
             })?;
-        let weights_path = json
-            .parent()
-            .unwrap_or(Path::new("."))
-            .join(&meta.weights_file);
+        let same_stem = json.with_extension("safetensors");
+        let weights_path = if same_stem.is_file() {
+            same_stem
+        } else {
+            json.parent()
+                .unwrap_or(Path::new("."))
+                .join(&meta.weights_file)
+        };
         let weights = std::fs::read(&weights_path).map_err(io(&weights_path))?;
         Self::from_parts(&meta_bytes, weights, &json.display().to_string())
     }
@@ -486,6 +490,7 @@ mod tests {
             adam: AdamConfig::default(),
             data: DataConfig::default(),
             total_steps: 1,
+            lr_schedule: pushgen_proto::LrSchedule::Constant,
             checkpoint_every: 1,
             validate_every: 1,
             init_seed: 1,

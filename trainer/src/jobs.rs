@@ -14,6 +14,7 @@ use crate::checkpoint::{Checkpoint, CheckpointStore};
 use crate::data::{DataConfig, ShardSource};
 use crate::policy::{EvalError, evaluate_checkpoint};
 use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
+use pushgen_proto::LrSchedule;
 use pushgen_sim::CuboidSize;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
 use serde::{Deserialize, Serialize};
@@ -32,6 +33,8 @@ pub struct TrainJobSpec {
     pub batch_size: usize,
     /// Adam's learning rate.
     pub learning_rate: f64,
+    /// How the learning rate changes over the steps.
+    pub lr_schedule: LrSchedule,
     /// Steps between checkpoints.
     pub checkpoint_every: u64,
     /// Steps between validations.
@@ -53,6 +56,7 @@ impl Default for TrainJobSpec {
             steps: 3000,
             batch_size: data.batch_size,
             learning_rate: AdamConfig::default().lr,
+            lr_schedule: LrSchedule::Constant,
             checkpoint_every: 500,
             validate_every: 250,
             validation_fraction: data.validation_fraction,
@@ -83,6 +87,7 @@ impl TrainJobSpec {
                 ..DataConfig::default()
             },
             total_steps: self.steps,
+            lr_schedule: self.lr_schedule,
             checkpoint_every: self.checkpoint_every,
             validate_every: self.validate_every,
             init_seed: self.seed,

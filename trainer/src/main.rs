@@ -6,6 +6,7 @@
 use anyhow::{Context, bail, ensure};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pushgen_artifacts::keys::manifest_key;
+use pushgen_proto::LrSchedule;
 use pushgen_sim::CuboidSize;
 use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::mdp::StateSpace;
@@ -185,6 +186,9 @@ struct TrainArgs {
     /// Learning rate.
     #[arg(long, env = "PUSHGEN_LR")]
     lr: Option<f64>,
+    /// Learning-rate schedule: constant or cosine (from --lr down to 0 at the last step).
+    #[arg(long, env = "PUSHGEN_LR_SCHEDULE", value_parser = parse_lr_schedule)]
+    lr_schedule: Option<LrSchedule>,
     /// Seed.
     #[arg(long, env = "PUSHGEN_SEED")]
     seed: Option<u64>,
@@ -491,6 +495,10 @@ fn gen_data(a: GenDataArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn parse_lr_schedule(name: &str) -> Result<LrSchedule, String> {
+    LrSchedule::from_name(name).ok_or_else(|| format!("{name:?}: constant or cosine"))
+}
+
 fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
     let mut spec: TrainJobSpec = serde_json::from_str(&a.spec).context("--spec")?;
     if let Some(v) = a.arch {
@@ -505,6 +513,9 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
     if let Some(v) = a.lr {
         spec.learning_rate = v;
     }
+    if let Some(v) = a.lr_schedule {
+        spec.lr_schedule = v;
+    }
     if let Some(v) = a.seed {
         spec.seed = v;
     }
@@ -513,10 +524,11 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
     let mut store = DirCheckpointStore::new(&a.checkpoints);
     let t0 = std::time::Instant::now();
     let outcome = run_train_job(&spec, source, &mut store, device, &mut |p| {
-        if let Some(v) = p.validation_loss {
+        if let Some(pt) = &p.loss_point {
+            let validation = pt.validation.map_or("-".into(), |v| format!("{v:.4}"));
             eprintln!(
-                "step {}/{} epoch {} loss {:.4} validation {v:.4} ({:.0} images/s)",
-                p.step, p.total_steps, p.epoch, p.loss, p.images_per_s
+                "step {}/{} epoch {} loss {:.4} validation {validation} ({:.0} images/s)",
+                p.step, p.total_steps, p.epoch, pt.train, p.images_per_s
             );
         }
         Control::Continue

@@ -5,7 +5,7 @@
 //! `evaluate(learned, size)` jobs (the same closed-loop harness and trials as the baseline's
 //! and the expert's).
 
-use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointStore};
+use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointStore, LossPoint};
 use crate::data::{DataError, ShardInfo, ShardSource};
 use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
 use crate::train::Control;
@@ -66,6 +66,7 @@ pub fn train_job_spec(spec: &pushgen_proto::CampaignSpec) -> Result<TrainJobSpec
         learning_rate: t.learning_rate,
         checkpoint_every: t.checkpoint_every,
         validation_fraction: t.validation_fraction,
+        lr_schedule: t.lr_schedule,
         seed: derive_seed(spec.seed, &JobParams::Train.key_stem()),
         ..TrainJobSpec::default()
     })
@@ -230,11 +231,24 @@ async fn train_job(ctx: &JobContext, device: Device) -> Result<JobOutcome, JobEr
         published: ctx.published()?,
         written: Vec::new(),
     };
-    let report = ctx.progress_reporter();
+    let reporter = ctx.clone();
     let lost = ctx.lost_flag();
     let outcome = tokio::task::spawn_blocking(move || {
+        // The latest loss-curve point: what the coordinator shows until the next one.
+        let mut point: Option<LossPoint> = None;
         let r = run_train_job(&spec, source, &mut checkpoints, device, &mut |p| {
-            report(p.step as f64 / p.total_steps.max(1) as f64, p.step);
+            reporter.set_progress(p.step as f64 / p.total_steps.max(1) as f64, p.step);
+            if p.loss_point.is_some() {
+                point = p.loss_point;
+            }
+            reporter.set_training(v1::TrainingProgress {
+                step: p.step,
+                total_steps: p.total_steps,
+                images_per_s: p.images_per_s,
+                loss_step: point.as_ref().map_or(0, |pt| pt.step),
+                train_loss: point.as_ref().map_or(0.0, |pt| pt.train),
+                validation_loss: point.as_ref().and_then(|pt| pt.validation),
+            });
             if lost.load(Ordering::Relaxed) {
                 Control::Stop
             } else {

@@ -16,6 +16,7 @@ use crate::checkpoint::{
 };
 use crate::data::{BatchStream, DataConfig, DataError, DatasetScan, ShardSource, densify, scan};
 use crate::model::{ModelError, PushNet};
+use pushgen_proto::LrSchedule;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
@@ -68,6 +69,8 @@ pub struct TrainConfig {
     pub data: DataConfig,
     /// Optimiser steps in total (a resumed run stops at the same step).
     pub total_steps: u64,
+    /// How the learning rate changes over the steps (Adam's `lr` is the rate at step 1).
+    pub lr_schedule: LrSchedule,
     /// Steps between checkpoints (a final one is always taken).
     pub checkpoint_every: u64,
     /// Steps between validations (and loss-curve points).
@@ -104,6 +107,7 @@ impl TrainConfig {
             adam: self.adam,
             data: self.data,
             total_steps: self.total_steps,
+            lr_schedule: self.lr_schedule,
             checkpoint_every: self.checkpoint_every,
             validate_every: self.validate_every,
             init_seed: self.init_seed,
@@ -122,8 +126,9 @@ pub struct Progress {
     pub epoch: u64,
     /// This step's training loss.
     pub loss: f64,
-    /// Validation loss, when this step validated.
-    pub validation_loss: Option<f64>,
+    /// The loss-curve point taken after this step (mean training loss since the previous
+    /// point, validation loss), when this step validated.
+    pub loss_point: Option<LossPoint>,
     /// The step of the checkpoint taken after this step, if one was.
     pub checkpoint: Option<u64>,
     /// Training images per second since the run (or resume) started.
@@ -279,6 +284,8 @@ pub fn train(
     while meta.step < config.total_steps {
         let batch = stream.next_batch()?;
         let (x, y) = batch_tensors(&batch.images, &batch.actions, device);
+        // A pure function of the step, so a resumed run uses the same rates.
+        adam.set_lr(config.adam.lr * config.lr_schedule.factor(meta.step + 1, config.total_steps));
         let loss = train_step(&net, &mut adam, &x, &y);
         meta.step += 1;
         meta.epoch = batch.epoch;
@@ -298,7 +305,7 @@ pub fn train(
             total_steps: config.total_steps,
             epoch: batch.epoch,
             loss,
-            validation_loss: None,
+            loss_point: None,
             checkpoint: None,
             images_per_s: images as f64 / started.elapsed().as_secs_f64().max(1e-9),
         };
@@ -306,14 +313,15 @@ pub fn train(
             let v = (!scanned.validation.is_empty())
                 .then(|| validation_loss(&net, &scanned.validation, config.data.batch_size));
             let train = window_sum / window_n as f64;
-            meta.losses.push(LossPoint {
+            let point = LossPoint {
                 step: meta.step,
                 train,
                 validation: v,
-            });
+            };
+            meta.losses.push(point);
             meta.train_loss = Some(train);
             meta.validation_loss = v;
-            report.validation_loss = v;
+            report.loss_point = Some(point);
             (window_sum, window_n) = (0.0, 0);
             tracing::info!(step = meta.step, train, validation = ?v, "validation");
         }

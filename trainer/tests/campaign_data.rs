@@ -189,6 +189,7 @@ fn a_tampered_campaign_shard_is_refused_with_its_key() {
             ..DataConfig::default()
         },
         total_steps: 3,
+        lr_schedule: pushgen_proto::LrSchedule::Constant,
         checkpoint_every: 3,
         validate_every: 3,
         init_seed: 1,

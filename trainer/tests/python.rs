@@ -40,6 +40,7 @@ fn meta() -> CheckpointMeta {
         adam: Default::default(),
         data: DataConfig::default(),
         total_steps: 0,
+        lr_schedule: pushgen_proto::LrSchedule::Constant,
         checkpoint_every: 1,
         validate_every: 1,
         init_seed: 11,

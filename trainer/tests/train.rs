@@ -5,10 +5,13 @@
 mod common;
 
 use pushgen_artifacts::Error as ArtifactError;
+use pushgen_proto::LrSchedule;
 use pushgen_trainer::checkpoint::{Checkpoint, MemoryCheckpointStore};
 use pushgen_trainer::data::{DataError, DirShardSource, ShardSource, read_verified};
 use pushgen_trainer::model::IMAGE_LEN;
-use pushgen_trainer::{CheckpointStore, Control, DirCheckpointStore, TrainError, train};
+use pushgen_trainer::{
+    CheckpointStore, Control, DirCheckpointStore, TrainConfig, TrainError, train,
+};
 use std::sync::Arc;
 use tch::Device;
 
@@ -54,8 +57,21 @@ fn a_few_hundred_steps_drive_the_loss_down() {
 
 #[test]
 fn a_stopped_run_resumes_from_its_last_checkpoint_to_the_same_weights() {
+    let constant = stop_and_resume(LrSchedule::Constant);
+    // The cosine schedule's rates are a function of the step alone, so it resumes exactly
+    // too; and it is applied (its weights are not the constant rate's).
+    let cosine = stop_and_resume(LrSchedule::Cosine);
+    assert_ne!(constant, cosine);
+}
+
+/// Trains 40 steps without a stop and with a stop at step 25 and a resume, checks the two
+/// end bit-identical, and returns the final weights' sha256.
+fn stop_and_resume(schedule: LrSchedule) -> String {
     let data = common::dataset();
-    let config = common::config(40, 10);
+    let config = TrainConfig {
+        lr_schedule: schedule,
+        ..common::config(40, 10)
+    };
     // Uninterrupted reference.
     let mut reference = MemoryCheckpointStore::default();
     let full = train(
@@ -103,6 +119,7 @@ fn a_stopped_run_resumes_from_its_last_checkpoint_to_the_same_weights() {
     .unwrap();
     assert_eq!(again.step, 40);
     assert_eq!(again.checkpoint.unwrap().meta.step, 40);
+    a.meta.weights_sha256
 }
 
 #[test]
@@ -198,6 +215,18 @@ fn checkpoint_save_then_load_gives_identical_outputs() {
         a.iter().any(|p| p[0] != a[0][0] || p[1] != a[0][1]),
         "{a:?}"
     );
+    // A campaign's checkpoint (keys carry the weights' hash) is read from the artifact
+    // directory as it is: the weights file of the same stem.
+    let campaign = tempfile::tempdir().unwrap();
+    let stem = "step-00000020-0123456789abcdef";
+    std::fs::copy(&json, campaign.path().join(format!("{stem}.json"))).unwrap();
+    std::fs::copy(
+        dir.path().join("step-00000020.safetensors"),
+        campaign.path().join(format!("{stem}.safetensors")),
+    )
+    .unwrap();
+    let from_campaign = Checkpoint::read(&campaign.path().join(format!("{stem}.json"))).unwrap();
+    assert_eq!(from_campaign, ck);
     // The weights must match the metadata's sha256.
     let mut bad = back.weights.clone();
     bad[100] ^= 1;

@@ -8,7 +8,10 @@
 use crate::seeds;
 use anyhow::Context;
 use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
-use pushgen_artifacts::keys::{checkpoints_prefix, expert_key, transitions_key};
+use pushgen_artifacts::keys::{
+    checkpoints_prefix, expert_key, parse_checkpoint_key, transitions_key,
+};
+use pushgen_artifacts::report::{LossPoint, losses_of_checkpoint_meta};
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardWriter,
     Table1, example_strips,
@@ -334,7 +337,13 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
     let partial = Manifest::build(ctx.campaign_id(), spec_json.clone(), listed.clone())?;
     let dataset: DatasetCounts = partial.dataset_counts();
     let table = Table1::build(&records, dataset)?;
-    let rendered = RenderedReport::render(table, example_strips(&records)?)?;
+    let losses = final_loss_curve(ctx, &inputs).await?;
+    let batch_size = ctx.spec.train.map_or(0, |t| u64::from(t.batch_size));
+    let rendered = RenderedReport::render(
+        table,
+        example_strips(&records)?,
+        losses.as_deref().map(|l| (l, batch_size)),
+    )?;
     let report_refs = rendered.write(&ctx.store, ctx.campaign_id()).await?;
     listed.extend(
         report_refs
@@ -353,6 +362,22 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
         summary_json: json!({ "markdown": markdown, "json": table_json, "swept": swept })
             .to_string(),
     })
+}
+
+/// The loss curve of the campaign's last checkpoint (the highest step), if it trained.
+async fn final_loss_curve(
+    ctx: &JobContext,
+    inputs: &[ArtifactRef],
+) -> Result<Option<Vec<LossPoint>>, JobError> {
+    let Some(meta) = inputs
+        .iter()
+        .filter(|r| r.kind == ArtifactKind::CheckpointMeta)
+        .max_by_key(|r| parse_checkpoint_key(&r.key))
+    else {
+        return Ok(None);
+    };
+    let json = ctx.store.get_verified(meta).await?;
+    Ok(Some(losses_of_checkpoint_meta(&meta.key, &json)?))
 }
 
 /// Deletes every object under the campaign's `checkpoints/` that no registered artifact

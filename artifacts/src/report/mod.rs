@@ -1,7 +1,8 @@
 //! The campaign report: the paper's Table I from the campaign's [`EvalRecord`]s and dataset
 //! counts, as Markdown (`report/table1.md`), JSON (`report/table1.json`) and PNG plots
 //! (`report/success.png`, `report/travel.png`), plus top-down strips of rollouts
-//! ([`render_rollout_strip`]).
+//! ([`render_rollout_strip`]) and, when the campaign trained, the loss curve
+//! (`report/loss.png`, [`plot_loss_png`]).
 //!
 //! Rows are the sizes of both splits (training first, each split's sizes sorted by short then
 //! long side) followed by each split's "all" row; columns are the policies `baseline`,
@@ -14,9 +15,11 @@
 //! In JSON an "all" row has `"size_cm": null`.
 
 mod draw;
+mod loss;
 mod plot;
 mod strip;
 
+pub use loss::{LossPoint, losses_of_checkpoint_meta, plot_loss_png};
 pub use plot::{plot_success_png, plot_travel_png};
 pub use strip::{MAX_STRIP_FRAMES, example_strips, render_rollout_strip};
 
@@ -337,14 +340,22 @@ pub struct RenderedReport {
 
 impl RenderedReport {
     /// Renders the table (Markdown, JSON) and both plots; `strips` adds
-    /// `rollout-{name}.png` files, e.g. strips of the learned policy.
-    pub fn render(table: Table1, strips: Vec<(String, Vec<u8>)>) -> Result<Self> {
+    /// `rollout-{name}.png` files, e.g. strips of the learned policy; `losses` (the final
+    /// checkpoint's curve and the batch size) adds `loss.png`.
+    pub fn render(
+        table: Table1,
+        strips: Vec<(String, Vec<u8>)>,
+        losses: Option<(&[LossPoint], u64)>,
+    ) -> Result<Self> {
         let mut files = vec![
             ("table1.md".to_string(), table.to_markdown().into_bytes()),
             ("table1.json".to_string(), table.to_json_bytes()),
             ("success.png".to_string(), plot_success_png(&table)?),
             ("travel.png".to_string(), plot_travel_png(&table)?),
         ];
+        if let Some((points, batch_size)) = losses {
+            files.push(("loss.png".to_string(), plot_loss_png(points, batch_size)?));
+        }
         for (name, png) in strips {
             files.push((format!("rollout-{name}.png"), png));
         }

@@ -409,6 +409,7 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport, BenchError> {
                                 lease_token: job.lease_token.clone(),
                                 progress,
                                 samples: 0,
+                                training: None,
                             }],
                         })
                         .await

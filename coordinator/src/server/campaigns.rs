@@ -100,7 +100,9 @@ impl Campaigns for CampaignsService {
         r.validate()?;
         let store = self.0.store.as_ref();
         let row = campaign_or_404(store, &r.campaign_id).await?;
-        Ok(Response::new(campaign_message(store, row, true).await?))
+        Ok(Response::new(
+            campaign_message(store, &self.0.training, row, true).await?,
+        ))
     }
 
     async fn list_campaigns(
@@ -115,7 +117,7 @@ impl Campaigns for CampaignsService {
         };
         let store = self.0.store.as_ref();
         let rows = store.list_campaigns(limit).await.map_err(store_status)?;
-        let campaigns = campaign_messages(store, rows, true).await?;
+        let campaigns = campaign_messages(store, &self.0.training, rows, true).await?;
         Ok(Response::new(v1::ListCampaignsResponse { campaigns }))
     }
 
@@ -173,7 +175,10 @@ impl Campaigns for CampaignsService {
             .await
             .map_err(store_status)?;
         Ok(Response::new(v1::ListJobsResponse {
-            jobs: jobs.into_iter().map(job_info).collect(),
+            jobs: jobs
+                .into_iter()
+                .map(|j| job_info(j, &self.0.training))
+                .collect(),
         }))
     }
 

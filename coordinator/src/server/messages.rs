@@ -2,6 +2,7 @@
 //! info, an artifact record.
 
 use super::errors::store_status;
+use super::training::TrainingBoard;
 use crate::dag;
 use crate::store::{ArtifactRow, CampaignRow, JobRow, JobStore, StageRow};
 use prost::Message;
@@ -9,20 +10,23 @@ use pushgen_proto::v1;
 use tonic::Status;
 
 /// A campaign message: its stages in DAG order (then any other stage), each with job counts,
-/// mean progress and samples; `with_spec` adds the decoded spec.
+/// mean progress and samples, the train stage with the latest training progress on `board`;
+/// `with_spec` adds the decoded spec.
 pub(crate) async fn campaign_message(
     store: &dyn JobStore,
+    board: &TrainingBoard,
     row: CampaignRow,
     with_spec: bool,
 ) -> Result<v1::Campaign, Status> {
     let stages_rows = store.stage_counts(&row.id).await.map_err(store_status)?;
-    campaign_from_rows(row, &stages_rows, with_spec)
+    campaign_from_rows(row, &stages_rows, board, with_spec)
 }
 
 /// [`campaign_message`] of each of `rows`, in their order, with the stage counts of all of
 /// them read in one query (`ListCampaigns`, `/status`).
 pub(crate) async fn campaign_messages(
     store: &dyn JobStore,
+    board: &TrainingBoard,
     rows: Vec<CampaignRow>,
     with_spec: bool,
 ) -> Result<Vec<v1::Campaign>, Status> {
@@ -31,7 +35,7 @@ pub(crate) async fn campaign_messages(
     rows.into_iter()
         .map(|row| {
             let stages = counts.remove(&row.id).unwrap_or_default();
-            campaign_from_rows(row, &stages, with_spec)
+            campaign_from_rows(row, &stages, board, with_spec)
         })
         .collect()
 }
@@ -40,6 +44,7 @@ pub(crate) async fn campaign_messages(
 fn campaign_from_rows(
     row: CampaignRow,
     stages_rows: &[StageRow],
+    board: &TrainingBoard,
     with_spec: bool,
 ) -> Result<v1::Campaign, Status> {
     let mut stages: Vec<v1::StageStatus> = Vec::new();
@@ -63,7 +68,22 @@ fn campaign_from_rows(
             counts: Some(v1::JobCounts::default()),
             progress: 0.0,
             samples: 0,
+            training: if kind == v1::JobKind::Train {
+                board.of_campaign(&row.id)
+            } else {
+                None
+            },
+            started_at_ms: 0,
+            finished_at_ms: 0,
+            job_ms: 0,
         };
+        let started = rows
+            .iter()
+            .map(|r| r.first_started_ms)
+            .filter(|t| *t > 0)
+            .min();
+        st.started_at_ms = started.unwrap_or(0);
+        st.job_ms = rows.iter().map(|r| r.job_ms).sum();
         let counts = st.counts.get_or_insert_with(Default::default);
         let mut progress = 0.0;
         for r in &rows {
@@ -73,6 +93,10 @@ fn campaign_from_rows(
                 progress += r.progress;
                 st.samples += r.samples as u64;
             }
+        }
+        let unfinished = counts.blocked + counts.ready + counts.leased;
+        if unfinished == 0 {
+            st.finished_at_ms = rows.iter().map(|r| r.last_finished_ms).max().unwrap_or(0);
         }
         st.progress = if counts.total > 0 {
             (progress / counts.total as f64).clamp(0.0, 1.0)
@@ -142,9 +166,11 @@ fn stage_kind(stage: &str) -> (v1::JobKind, v1::EvalPolicy) {
     }
 }
 
-/// A job as `ListJobs` shows it (the worker only while it is leased).
-pub(crate) fn job_info(j: JobRow) -> v1::JobInfo {
+/// A job as `ListJobs` shows it (the worker only while it is leased), with its training
+/// progress on `board`.
+pub(crate) fn job_info(j: JobRow, board: &TrainingBoard) -> v1::JobInfo {
     v1::JobInfo {
+        training: board.of_job(j.id as u64),
         job_id: j.id as u64,
         campaign_id: j.campaign_id,
         kind: v1::JobKind::from_name(&j.kind).unwrap_or_default() as i32,

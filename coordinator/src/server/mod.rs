@@ -28,8 +28,10 @@ mod messages;
 mod reaper;
 mod registry;
 mod report;
+mod rpc_timing;
 mod shared;
 mod spec_cache;
+mod training;
 pub mod validation;
 mod watch;
 pub mod workers;
@@ -38,6 +40,7 @@ pub use auth::Auth;
 pub use campaigns::{CampaignsService, decode_params, new_campaign, new_campaign_id};
 pub(crate) use messages::campaign_messages;
 pub(crate) use shared::Core;
+pub(crate) use training::LiveTraining;
 pub use workers::WorkersService;
 
 use crate::store::{RetryPolicy, SharedStore};
@@ -213,6 +216,7 @@ where
         )?;
     }
     let result = builder
+        .layer(rpc_timing::RpcTimingLayer::new(core.metrics.clone()))
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(
             campaigns,
@@ -311,6 +315,7 @@ mod tests {
                             lease_token: job.lease_token.clone(),
                             progress: 0.5,
                             samples: 0,
+                            training: None,
                         }],
                     })
                     .await?;

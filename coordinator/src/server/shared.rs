@@ -5,9 +5,11 @@ use super::auth::Auth;
 use super::batching::BatchQueues;
 use super::registry::{MAX_WORKERS, WorkerRegistry, eviction_horizon};
 use super::spec_cache::SpecCache;
+use super::training::TrainingBoard;
 use super::watch::Watched;
 use crate::metrics::Metrics;
 use crate::store::SharedStore;
+use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::{Notify, watch};
 
@@ -17,9 +19,11 @@ pub(crate) struct Core {
     pub(crate) config: Config,
     /// The bearer-token check of every RPC and of `/status`.
     pub(crate) auth: Auth,
-    pub(crate) metrics: Metrics,
+    pub(crate) metrics: Arc<Metrics>,
     pub(crate) workers: WorkerRegistry,
     pub(crate) specs: SpecCache,
+    /// The latest training progress of each train job.
+    pub(crate) training: TrainingBoard,
     /// The queues to the lease and completion batchers.
     pub(crate) batches: BatchQueues,
     /// Jobs may have become ready (long-polling `LeaseJobs` calls wait on it).
@@ -36,10 +40,12 @@ impl Core {
     pub(crate) fn new(config: Config, batches: BatchQueues) -> Self {
         Self {
             store: config.store.clone(),
-            metrics: Metrics::new(),
+            metrics: Arc::new(Metrics::new()),
             auth: Auth::new(&config.token),
             workers: WorkerRegistry::new(eviction_horizon(config.heartbeat_interval), MAX_WORKERS),
             specs: SpecCache::default(),
+            // Live like a worker: heard from within three heartbeat intervals.
+            training: TrainingBoard::new(config.heartbeat_interval * 3),
             batches,
             ready: Notify::new(),
             changed: watch::channel(0).0,

@@ -7,6 +7,7 @@
 //! lookup). What a check needs the store for (a campaign that exists, a current lease token,
 //! an artifact key under its job's campaign) is the store's answer, after these checks.
 
+use pushgen_proto::spec::MAX_TRAIN_STEPS;
 use pushgen_proto::v1;
 use tonic::Status;
 
@@ -108,6 +109,42 @@ fn check_job_id(field: &str, id: u64) -> Result<(), Status> {
 fn check_stored_int(field: &str, n: u64) -> Result<(), Status> {
     if n > i64::MAX as u64 {
         return Err(invalid(field, format!("{n} is above {}", i64::MAX)));
+    }
+    Ok(())
+}
+
+/// A number that must be finite and at least 0.
+fn check_non_negative(field: &str, x: f64) -> Result<(), Status> {
+    if !(x.is_finite() && x >= 0.0) {
+        return Err(invalid(field, format!("{x}, a finite number >= 0 allowed")));
+    }
+    Ok(())
+}
+
+/// A train job's progress: steps within the spec's limit and in order, finite losses.
+fn check_training(field: &str, t: &v1::TrainingProgress) -> Result<(), Status> {
+    if t.total_steps > MAX_TRAIN_STEPS {
+        return Err(invalid(
+            &format!("{field}.total_steps"),
+            format!("{} is above {MAX_TRAIN_STEPS}", t.total_steps),
+        ));
+    }
+    if t.step > t.total_steps {
+        return Err(invalid(
+            &format!("{field}.step"),
+            format!("{} is above total_steps {}", t.step, t.total_steps),
+        ));
+    }
+    if t.loss_step > t.step {
+        return Err(invalid(
+            &format!("{field}.loss_step"),
+            format!("{} is above step {}", t.loss_step, t.step),
+        ));
+    }
+    check_non_negative(&format!("{field}.images_per_s"), t.images_per_s)?;
+    check_non_negative(&format!("{field}.train_loss"), t.train_loss)?;
+    if let Some(v) = t.validation_loss {
+        check_non_negative(&format!("{field}.validation_loss"), v)?;
     }
     Ok(())
 }
@@ -265,6 +302,9 @@ impl Validate for v1::HeartbeatRequest {
                 ));
             }
             check_stored_int(&format!("leases[{i}].samples"), l.samples)?;
+            if let Some(t) = &l.training {
+                check_training(&format!("leases[{i}].training"), t)?;
+            }
         }
         Ok(())
     }
@@ -454,6 +494,7 @@ mod tests {
                     lease_token: "t".repeat(MAX_LEASE_TOKEN_BYTES),
                     progress: 0.5,
                     samples: i64::MAX as u64,
+                    training: None,
                 };
                 MAX_HEARTBEAT_LEASES
             ],
@@ -585,6 +626,7 @@ mod tests {
                         lease_token: "t".into(),
                         progress,
                         samples: 0,
+                        training: None,
                     }],
                 }
                 .validate(),

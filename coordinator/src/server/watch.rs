@@ -145,7 +145,7 @@ async fn read_once(core: &Core, id: &str, last_artifact: &mut i64) -> Snapshot {
     let read = async {
         let row = campaign_or_404(store, id).await?;
         let (state, error) = (row.state, row.error.clone());
-        let msg = campaign_message(store, row, false).await?;
+        let msg = campaign_message(store, &core.training, row, false).await?;
         for a in store
             .list_artifacts(id, *last_artifact)
             .await

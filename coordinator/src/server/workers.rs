@@ -8,7 +8,7 @@ use super::shared::Core;
 use super::validation::{Validate, check_capabilities, kept_error, parse_kinds, parse_policies};
 use crate::dag;
 use crate::now_ms;
-use crate::store::{Beat, Completion, Lease, LeaseRequest};
+use crate::store::{Beat, Completion, Lease, LeaseRequest, LostLease};
 use prost::Message;
 use pushgen_proto::v1::workers_server::Workers;
 use pushgen_proto::{campaign_prefix, derive_seed, v1};
@@ -44,6 +44,41 @@ impl WorkersService {
             lease_expires_at_ms: l.job.lease_expires_ms,
             campaign_id: l.job.campaign_id,
         })
+    }
+
+    /// Puts the training progress of the renewed train leases of a heartbeat on the board
+    /// (a lost lease's is dropped: its job is no longer this trainer's).
+    async fn record_training(&self, leases: &[v1::LeaseProgress], lost: &[LostLease]) {
+        let mut recorded = false;
+        for l in leases {
+            let Some(training) = &l.training else {
+                continue;
+            };
+            if lost
+                .iter()
+                .any(|x| x.job_id as u64 == l.job_id && x.token == l.lease_token)
+            {
+                continue;
+            }
+            let board = &self.0.training;
+            let campaign_id = match board.campaign_of(l.job_id) {
+                Some(c) => c,
+                // First report of this job: learn its campaign, and that it is a train job.
+                None => match self.0.store.get_job(l.job_id as i64).await {
+                    Ok(Some(job)) if job.kind == v1::JobKind::Train.name() => job.campaign_id,
+                    Ok(_) => continue,
+                    Err(e) => {
+                        tracing::warn!(job_id = l.job_id, error = %e, "training progress not recorded");
+                        continue;
+                    }
+                },
+            };
+            board.record(l.job_id, &campaign_id, *training);
+            recorded = true;
+        }
+        if recorded {
+            self.0.bump();
+        }
     }
 }
 
@@ -150,6 +185,7 @@ impl Workers for WorkersService {
         } else {
             self.0.batches.heartbeat(beats).await?
         };
+        self.record_training(&r.leases, &lost).await;
         Ok(Response::new(v1::HeartbeatResponse {
             lost: lost
                 .into_iter()

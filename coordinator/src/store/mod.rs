@@ -205,6 +205,12 @@ pub struct StageRow {
     pub progress: f64,
     /// Sum of their samples.
     pub samples: i64,
+    /// The earliest lease grant among them (0: none was leased).
+    pub first_started_ms: i64,
+    /// The latest finish among them (0: none has finished).
+    pub last_finished_ms: i64,
+    /// Summed time from the last grant to the finish, of those that finished.
+    pub job_ms: i64,
 }
 
 /// A stored artifact.

@@ -43,12 +43,18 @@ pub(crate) const LIST_CAMPAIGNS: &str =
 
 /// The per-(stage, state) aggregates of jobs that [`STAGE_COUNTS`] and
 /// [`STAGE_COUNTS_OF_CAMPAIGNS`] select: `n` jobs, `p` their summed progress, `s` their
-/// summed samples (a macro so that statements can `concat!` it).
+/// summed samples, `t0` the first lease grant (0: none), `t1` the last finish (0: none), `busy`
+/// the summed time from last grant to finish of the finished ones (a macro so that statements
+/// can `concat!` it).
 macro_rules! stage_aggregates {
     () => {
         "stage, state, COUNT(*) AS n, \
          CAST(COALESCE(SUM(progress), 0.0) AS DOUBLE PRECISION) AS p, \
-         CAST(COALESCE(SUM(samples), 0) AS BIGINT) AS s"
+         CAST(COALESCE(SUM(samples), 0) AS BIGINT) AS s, \
+         CAST(COALESCE(MIN(CASE WHEN started_ms > 0 THEN started_ms END), 0) AS BIGINT) AS t0, \
+         CAST(COALESCE(MAX(finished_ms), 0) AS BIGINT) AS t1, \
+         CAST(COALESCE(SUM(CASE WHEN started_ms > 0 AND finished_ms >= started_ms \
+             THEN finished_ms - started_ms ELSE 0 END), 0) AS BIGINT) AS busy"
     };
 }
 

@@ -32,7 +32,7 @@
 
 mod sections;
 
-pub use sections::{EvalSpec, MdpSpec, RolloutSpec, TrainSpec};
+pub use sections::{EvalSpec, LrSchedule, MAX_TRAIN_STEPS, MdpSpec, RolloutSpec, TrainSpec};
 
 use crate::job::JobParams;
 use crate::v1;
@@ -149,6 +149,7 @@ impl CampaignSpec {
                 checkpoint_every: 50,
                 validation_fraction: 0.1,
                 threads: 0,
+                lr_schedule: LrSchedule::Constant,
             }),
         }
     }
@@ -171,15 +172,17 @@ impl CampaignSpec {
                 trials_per_size: 20,
                 push_budget: 50,
             },
-            // ~38k images: about 5 minutes at the ~130 images/s one trainer thread gives here
-            // (BENCHMARKS.md), so the whole campaign fits in 10 minutes on 2 cores.
+            // ~19k images of batch 32 (batches of 64 make libtorch's largest activations too
+            // big for glibc's heap, and every step pays their page faults: BENCHMARKS.md,
+            // "Training time"), the rate annealed by a cosine.
             train: Some(TrainSpec {
                 steps: 600,
-                batch_size: 64,
+                batch_size: 32,
                 learning_rate: 1e-3,
                 checkpoint_every: 200,
                 validation_fraction: 0.1,
                 threads: 0,
+                lr_schedule: LrSchedule::Cosine,
             }),
         }
     }
@@ -206,13 +209,18 @@ impl CampaignSpec {
                 trials_per_size: 50,
                 push_budget: 50,
             },
+            // 288k images (3.8 epochs) of batch 32 with a cosine-annealed rate, chosen from the
+            // learning curve of the paper's 25,000 steps of 64 at a constant rate, whose
+            // closed-loop success stopped rising after about 320k images (BENCHMARKS.md,
+            // "Training time"); the campaign evaluates the last checkpoint.
             train: Some(TrainSpec {
-                steps: 25_000,
-                batch_size: 64,
+                steps: 9_000,
+                batch_size: 32,
                 learning_rate: 1e-3,
-                checkpoint_every: 2_500,
+                checkpoint_every: 1_000,
                 validation_fraction: 0.1,
                 threads: 0,
+                lr_schedule: LrSchedule::Cosine,
             }),
         }
     }
@@ -373,6 +381,11 @@ impl CampaignSpec {
                 checkpoint_every: t.checkpoint_every,
                 validation_fraction: t.validation_fraction,
                 threads: t.threads,
+                lr_schedule: if t.lr_schedule.is_constant() {
+                    String::new()
+                } else {
+                    t.lr_schedule.name().to_string()
+                },
             }),
         }
     }
@@ -410,14 +423,29 @@ impl CampaignSpec {
                 trials_per_size: ev.trials_per_size,
                 push_budget: ev.push_budget,
             },
-            train: p.train.as_ref().map(|t| TrainSpec {
-                steps: t.steps,
-                batch_size: t.batch_size,
-                learning_rate: t.learning_rate,
-                checkpoint_every: t.checkpoint_every,
-                validation_fraction: t.validation_fraction,
-                threads: t.threads,
-            }),
+            train: p
+                .train
+                .as_ref()
+                .map(|t| {
+                    Ok::<_, SpecError>(TrainSpec {
+                        steps: t.steps,
+                        batch_size: t.batch_size,
+                        learning_rate: t.learning_rate,
+                        checkpoint_every: t.checkpoint_every,
+                        validation_fraction: t.validation_fraction,
+                        threads: t.threads,
+                        lr_schedule: LrSchedule::from_name(&t.lr_schedule).ok_or_else(|| {
+                            SpecError::new(
+                                "train.lr_schedule",
+                                format!(
+                                    "{:?} is not a schedule: constant or cosine",
+                                    t.lr_schedule
+                                ),
+                            )
+                        })?,
+                    })
+                })
+                .transpose()?,
         };
         spec.validate()?;
         Ok(spec)
@@ -751,6 +779,36 @@ mod tests {
             CampaignSpec::from_proto(&p).unwrap_err().field,
             "novel_sizes[0]"
         );
+    }
+
+    #[test]
+    fn the_learning_rate_schedule_goes_through_toml_and_the_wire() {
+        let mut s = CampaignSpec::smoke();
+        s.train.as_mut().unwrap().lr_schedule = LrSchedule::Cosine;
+        let text = s.to_toml();
+        assert!(text.contains("lr_schedule = \"cosine\""), "{text}");
+        assert_eq!(CampaignSpec::from_toml(&text).unwrap(), s);
+        assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        // Left out, it is constant, and a constant spec's TOML does not name it.
+        assert!(!CampaignSpec::smoke().to_toml().contains("lr_schedule"));
+        let e = CampaignSpec::from_toml(&text.replace("\"cosine\"", "\"linear\"")).unwrap_err();
+        assert!(e.to_string().contains("linear"), "{e}");
+        let mut p = s.to_proto();
+        p.train.as_mut().unwrap().lr_schedule = "linear".into();
+        assert_eq!(
+            CampaignSpec::from_proto(&p).unwrap_err().field,
+            "train.lr_schedule"
+        );
+    }
+
+    #[test]
+    fn a_cosine_schedule_starts_at_the_rate_and_ends_near_zero() {
+        let c = LrSchedule::Cosine;
+        assert_eq!(c.factor(1, 100), 1.0);
+        assert!((c.factor(51, 100) - 0.5).abs() < 1e-12);
+        assert!(c.factor(100, 100) < 1e-3 && c.factor(100, 100) > 0.0);
+        assert!((1..100).all(|k| c.factor(k + 1, 100) < c.factor(k, 100)));
+        assert_eq!(LrSchedule::Constant.factor(77, 100), 1.0);
     }
 
     /// The seeds are pinned to values computed outside Rust (sha256 of the little-endian seed

@@ -222,11 +222,14 @@ impl EvalSpec {
     }
 }
 
+/// The most optimiser steps a spec may ask for.
+pub const MAX_TRAIN_STEPS: u64 = 100_000_000;
+
 /// CNN training settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainSpec {
-    /// Optimiser steps, in [1, 100000000].
+    /// Optimiser steps, in [1, [`MAX_TRAIN_STEPS`]].
     pub steps: u64,
     /// Samples per step, in [1, 65536].
     pub batch_size: u32,
@@ -238,6 +241,56 @@ pub struct TrainSpec {
     pub validation_fraction: f64,
     /// Trainer threads, 0 = all cores, at most 1024.
     pub threads: u32,
+    /// How the learning rate changes over the steps (`constant` when left out).
+    #[serde(default, skip_serializing_if = "LrSchedule::is_constant")]
+    pub lr_schedule: LrSchedule,
+}
+
+/// How the learning rate changes over a run's steps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `learning_rate` at every step (the paper's).
+    #[default]
+    Constant,
+    /// Half a cosine from `learning_rate` at the first step down to 0 after the last: late
+    /// checkpoints move less, so the one a campaign evaluates is not a matter of luck.
+    Cosine,
+}
+
+impl LrSchedule {
+    /// Whether it is [`LrSchedule::Constant`].
+    pub fn is_constant(&self) -> bool {
+        *self == Self::Constant
+    }
+
+    /// Its name in a spec.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Constant => "constant",
+            Self::Cosine => "cosine",
+        }
+    }
+
+    /// The schedule named `name` (empty is `constant`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "" | "constant" => Some(Self::Constant),
+            "cosine" => Some(Self::Cosine),
+            _ => None,
+        }
+    }
+
+    /// The learning rate's multiplier for optimiser step `step` (1-based) of `total`.
+    pub fn factor(self, step: u64, total: u64) -> f64 {
+        match self {
+            Self::Constant => 1.0,
+            Self::Cosine => {
+                let done = step.saturating_sub(1) as f64 / total.max(1) as f64;
+                0.5 * (1.0 + (std::f64::consts::PI * done.min(1.0)).cos())
+            }
+        }
+    }
 }
 
 impl Default for TrainSpec {
@@ -249,6 +302,7 @@ impl Default for TrainSpec {
             checkpoint_every: 1_000,
             validation_fraction: 0.1,
             threads: 0,
+            lr_schedule: LrSchedule::Constant,
         }
     }
 }
@@ -256,10 +310,10 @@ impl Default for TrainSpec {
 impl TrainSpec {
     pub(super) fn validate(&self) -> Result<(), SpecError> {
         let s = self.steps;
-        if !(1..=100_000_000).contains(&s) {
+        if !(1..=MAX_TRAIN_STEPS).contains(&s) {
             return Err(SpecError::new(
                 "train.steps",
-                format!("{s} is outside [1, 100000000]"),
+                format!("{s} is outside [1, {MAX_TRAIN_STEPS}]"),
             ));
         }
         let b = self.batch_size;

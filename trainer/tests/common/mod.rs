@@ -62,6 +62,7 @@ pub fn config(steps: u64, checkpoint_every: u64) -> TrainConfig {
             seed: 5,
         },
         total_steps: steps,
+        lr_schedule: pushgen_proto::LrSchedule::Constant,
         checkpoint_every,
         validate_every: 25,
         init_seed: 3,

@@ -70,6 +70,9 @@ where
             count: r.try_get("n")?,
             progress: r.try_get("p")?,
             samples: r.try_get("s")?,
+            first_started_ms: r.try_get("t0")?,
+            last_finished_ms: r.try_get("t1")?,
+            job_ms: r.try_get("busy")?,
         })
     }
 

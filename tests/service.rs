@@ -3,7 +3,9 @@
 //! SIGKILL in the middle of a rollouts job losing and duplicating nothing, the smoke campaign
 //! with a trainer, and a trainer killed after its first checkpoint resuming from it.
 
-use pushgen_artifacts::{ArtifactKind, ArtifactStore, Manifest, ShardReader, verify_manifest};
+use pushgen_artifacts::{
+    ArtifactKind, ArtifactStore, Manifest, ShardReader, sha256_hex, verify_manifest,
+};
 use pushgen_e2e::cluster::{list_jobs, manifest_digests};
 use pushgen_e2e::{Proc, Up, assert_all_end, bin, http_get, json_of, pushgen, wait_for};
 use pushgen_proto::{CampaignSpec, v1};
@@ -116,6 +118,17 @@ fn smoke_campaign_end_to_end_with_two_workers() {
         .map(|s| s["job_time_share"].as_f64().unwrap())
         .sum();
     assert!((shares - 1.0).abs() < 1e-9, "{status:#}");
+    // CPU time measured by the runners: sampling transitions is real work, and the shares
+    // of the campaign's CPU time add up to the whole.
+    assert!(
+        stages["transitions"]["cpu_seconds"].as_f64().unwrap() > 0.0,
+        "{status:#}"
+    );
+    let cpu_shares: f64 = stages
+        .values()
+        .map(|s| s["cpu_share"].as_f64().unwrap())
+        .sum();
+    assert!((cpu_shares - 1.0).abs() < 1e-9, "{status:#}");
 
     // The manifest lists what the spec implies, and every checksum verifies.
     let artifacts = data.join("artifacts");
@@ -432,6 +445,50 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     for r in learned {
         assert_eq!(r["trials"], spec.eval.trials_per_size);
     }
+    // Table I names the exact bytes it came from: the spec written beside it, the dataset
+    // its checkpoints record, and the last checkpoint, which every learned cell evaluated.
+    let artifacts = data.join("artifacts");
+    let lineage = &report["lineage"];
+    assert_eq!(lineage["campaign_id"], id.as_str());
+    let spec_toml =
+        std::fs::read(artifacts.join(format!("campaigns/{id}/report/spec.toml"))).unwrap();
+    assert_eq!(lineage["spec_sha256"], sha256_hex(&spec_toml));
+    assert_eq!(
+        CampaignSpec::from_toml(std::str::from_utf8(&spec_toml).unwrap()).unwrap(),
+        spec
+    );
+    let last_meta = m.of_kind(ArtifactKind::CheckpointMeta).last().unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(artifacts.join(&last_meta.key)).unwrap()).unwrap();
+    assert_eq!(
+        lineage["dataset_sha256"],
+        meta["dataset"]["manifest_sha256"]
+    );
+    assert_eq!(lineage["dataset_sha256"], m.dataset_sha256().as_str());
+    let column = lineage["columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["policy"] == "learned")
+        .unwrap();
+    assert_eq!(column["variant"], pushgen_proto::PAPER_VARIANT);
+    let built_from: Vec<(&str, &str)> = column["built_from"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| (a["key"].as_str().unwrap(), a["sha256"].as_str().unwrap()))
+        .collect();
+    let last_weights = m
+        .of_kind(ArtifactKind::Checkpoint)
+        .find(|e| e.key == last_meta.key.replace(".json", ".safetensors"))
+        .unwrap();
+    assert_eq!(
+        built_from,
+        [
+            (last_meta.key.as_str(), last_meta.sha256.as_str()),
+            (last_weights.key.as_str(), last_weights.sha256.as_str())
+        ]
+    );
     // Rollout strips of the learned policy, stored with the report: two training sizes and
     // one novel size at most.
     // The final checkpoint's loss curve, drawn into the report.

@@ -351,6 +351,7 @@ impl<E: JobExecutor> Agent<E> {
         };
         tracing::info!(stage = %params.stage(), "job started");
         let started = Instant::now();
+        let cpu_before = process_cpu_ms();
         let ctx = JobContext::new(job, params, spec, self.store.clone(), self.client.clone());
         let watched = ctx.clone();
         let exec = self.executor.clone();
@@ -440,17 +441,26 @@ impl<E: JobExecutor> Agent<E> {
             Err(e) => return self.fail(job_id, &token, &e).await,
         };
         let seconds = started.elapsed().as_secs_f64();
+        // One job at a time per runner: the process's CPU time over the attempt is the job's
+        // (plus the heartbeats', which are noise).
+        let cpu_ms = process_cpu_ms().saturating_sub(cpu_before);
         let request = v1::CompleteJobRequest {
             job_id,
             lease_token: token.clone(),
             outputs: out.outputs.iter().map(to_proto_ref).collect(),
             summary_json: out.summary_json,
+            cpu_ms,
         };
         let mut retry_in = COMPLETE_RETRY_FIRST;
         loop {
             let refusal = match self.client.complete(request.clone()).await {
                 Ok(_) => {
-                    tracing::info!(seconds, outputs = out.outputs.len(), "job completed");
+                    tracing::info!(
+                        seconds,
+                        cpu_ms,
+                        outputs = out.outputs.len(),
+                        "job completed"
+                    );
                     return Finished::Completed;
                 }
                 Err(s) => s,
@@ -501,4 +511,14 @@ impl<E: JobExecutor> Agent<E> {
             }
         }
     }
+}
+
+/// User plus system CPU time of this process so far, all threads, ms (0 where the kernel does
+/// not say).
+pub fn process_cpu_ms() -> u64 {
+    use nix::sys::resource::{UsageWho, getrusage};
+    use nix::sys::time::TimeValLike;
+    getrusage(UsageWho::RUSAGE_SELF).map_or(0, |u| {
+        (u.user_time().num_milliseconds() + u.system_time().num_milliseconds()).max(0) as u64
+    })
 }

@@ -19,4 +19,6 @@ pub use client::{Connection, CoordinatorClient, GrpcCoordinator, Rpc};
 pub use job::{
     JobContext, JobError, JobExecutor, JobOutcome, from_proto_ref, split_of, to_proto_ref,
 };
-pub use lease_loop::{AgentConfig, AgentError, AgentStats, run_agent, run_agent_with};
+pub use lease_loop::{
+    AgentConfig, AgentError, AgentStats, process_cpu_ms, run_agent, run_agent_with,
+};

@@ -90,6 +90,8 @@ struct FakeCoordinator {
     script: Mutex<Script>,
     registrations: Mutex<u32>,
     calls: Mutex<Vec<(Duration, Call)>>,
+    /// The `cpu_ms` of every completion, in order (kept out of [`Call`]: it is measured).
+    completion_cpu_ms: Mutex<Vec<u64>>,
     started: Instant,
     shutdown: Arc<watch::Sender<bool>>,
 }
@@ -100,6 +102,7 @@ impl FakeCoordinator {
             script: Mutex::new(script),
             registrations: Mutex::default(),
             calls: Mutex::default(),
+            completion_cpu_ms: Mutex::default(),
             started: Instant::now(),
             shutdown,
         })
@@ -186,6 +189,7 @@ impl CoordinatorClient for FakeCoordinator {
 
     fn complete(&self, request: v1::CompleteJobRequest) -> Rpc<'_, v1::CompleteJobResponse> {
         let refusal = self.script.lock().unwrap().complete.take();
+        self.completion_cpu_ms.lock().unwrap().push(request.cpu_ms);
         self.reply(
             Call::Complete {
                 job_id: request.job_id,
@@ -773,6 +777,40 @@ async fn a_completed_job_reports_its_progress_and_outputs() {
             ),
         ]
     );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_completion_says_how_much_cpu_time_its_attempt_used() {
+    let h = Harness::new(Script {
+        leases: [Ok(vec![leased(4)])].into(),
+        ..Script::default()
+    });
+    const BURN_MS: u64 = 60;
+    let stats = h
+        .run(
+            config(secs(10.0), Some(1)),
+            Jobs(|_ctx: JobContext| async move {
+                // Work until the process has used BURN_MS more CPU time (the clock is paused:
+                // the job's wall time is zero, its CPU time is not).
+                let start = pushgen_agent::process_cpu_ms();
+                let mut x = 0u64;
+                while pushgen_agent::process_cpu_ms() < start + BURN_MS {
+                    for i in 0..10_000u64 {
+                        x = std::hint::black_box(x.wrapping_mul(31).wrapping_add(i));
+                    }
+                }
+                Ok(JobOutcome {
+                    outputs: vec![],
+                    summary_json: format!("{{\"x\":{}}}", x % 2),
+                })
+            }),
+        )
+        .await
+        .unwrap();
+    assert_eq!(stats, only_completed(1));
+    let cpu = h.coordinator.completion_cpu_ms.lock().unwrap().clone();
+    assert_eq!(cpu.len(), 1);
+    assert!(cpu[0] >= BURN_MS, "{cpu:?}");
 }
 
 #[tokio::test(start_paused = true)]

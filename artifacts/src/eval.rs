@@ -2,7 +2,9 @@
 //! harness's [`EvalSummary`] plus the split the size belongs to. Its JSON keeps the field names
 //! of `pushgen eval --json` at the top level (`policy`, `size_cm`, `trials`, `successes`,
 //! `success_rate`, `success_ci95`, `mean_travel_m`, `mean_pushes`), adds `split`, and keeps every
-//! trial under `results`.
+//! trial under `results`. A record of a policy built from artifacts names them
+//! (`policy_artifacts`: the expert's `expert.bin`, the learned policy's checkpoint) and, for the
+//! learned policy, its `variant` (how it was trained), so that a result traces to exact bytes.
 
 use crate::error::{Error, Result};
 use crate::keys::eval_key;
@@ -46,12 +48,40 @@ pub struct EvalRecord {
     pub summary: EvalSummary,
     /// The size's split.
     pub split: Split,
+    /// The artifacts the evaluated policy was built from, sorted by key (the expert's
+    /// `expert.bin`; the learned policy's checkpoint metadata and weights); empty for the
+    /// baseline, which is built from none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub policy_artifacts: Vec<ArtifactRef>,
+    /// How the policy was made, where there is more than one way (the learned policy's
+    /// training recipe, `pushgen_proto::TrainSpec::variant`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<String>,
 }
 
 impl EvalRecord {
-    /// A record of `summary` on a size of `split`.
+    /// A record of `summary` on a size of `split`, of a policy built from no artifact.
     pub fn new(split: Split, summary: EvalSummary) -> Self {
-        Self { summary, split }
+        Self {
+            summary,
+            split,
+            policy_artifacts: Vec::new(),
+            variant: None,
+        }
+    }
+
+    /// The record with the artifacts its policy was built from (kept sorted by key).
+    pub fn built_from(mut self, mut artifacts: Vec<ArtifactRef>) -> Self {
+        artifacts.sort_by(|a, b| a.key.cmp(&b.key));
+        artifacts.dedup();
+        self.policy_artifacts = artifacts;
+        self
+    }
+
+    /// The record with the variant of its policy.
+    pub fn with_variant(mut self, variant: impl Into<String>) -> Self {
+        self.variant = Some(variant.into());
+        self
     }
 
     /// The cuboid size evaluated.

@@ -15,9 +15,12 @@ pub mod store;
 
 pub use error::{Error, Result};
 pub use eval::{EvalRecord, Split};
-pub use manifest::{DatasetCounts, Manifest, ManifestEntry, VerifySummary, verify_manifest};
+pub use manifest::{
+    DatasetCounts, Manifest, ManifestEntry, VerifySummary, dataset_sha256, verify_manifest,
+};
 pub use report::{
-    LossPoint, RenderedReport, Table1, Table1Row, example_strips, render_rollout_strip,
+    ColumnLineage, Lineage, LossPoint, Provenance, RenderedReport, Table1, Table1Row,
+    example_strips, render_rollout_strip,
 };
 pub use shard::{Pixels, ShardMeta, ShardReader, ShardRecord, ShardWriter, SparseImage};
 pub use store::{ArtifactKind, ArtifactRef, ArtifactStore, ListedObject, S3Options, sha256_hex};

@@ -3,8 +3,8 @@
 //! [`verify_manifest`], which reads every one back and checks it.
 
 use crate::error::{Error, Result};
-use crate::keys::{campaign_prefix, manifest_key, parse_shard_key};
-use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore};
+use crate::keys::{campaign_prefix, campaign_relative_key, manifest_key, parse_shard_key};
+use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore, sha256_hex};
 use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 
@@ -130,6 +130,15 @@ impl Manifest {
         c
     }
 
+    /// The identity of the campaign's dataset: [`dataset_sha256`] of its shards.
+    pub fn dataset_sha256(&self) -> String {
+        let shards: Vec<ArtifactRef> = self
+            .of_kind(ArtifactKind::Shard)
+            .map(ManifestEntry::artifact_ref)
+            .collect();
+        dataset_sha256(&shards)
+    }
+
     /// The manifest as pretty JSON, ending in a newline (deterministic for a given manifest).
     pub fn to_json_bytes(&self) -> Vec<u8> {
         let mut out = serde_json::to_vec_pretty(self).expect("a manifest serialises");
@@ -177,6 +186,27 @@ impl Manifest {
         let bytes = store.get_unverified(&key).await?;
         Self::from_json(&key, &bytes)
     }
+}
+
+/// The identity of a dataset: the sha256 of the canonical JSON of its shard listing, sorted by
+/// key (`[{"key", "records", "sha256", "size_bytes"}, ...]`, compact, keys sorted, each artifact
+/// key below its campaign's prefix), so the same shards are the same dataset whatever campaign
+/// holds them. Checkpoints record it (`dataset.manifest_sha256`) and Table I names it.
+pub fn dataset_sha256(shards: &[ArtifactRef]) -> String {
+    let mut sorted: Vec<&ArtifactRef> = shards.iter().collect();
+    sorted.sort_by(|a, b| a.key.cmp(&b.key));
+    let listing: Vec<serde_json::Value> = sorted
+        .iter()
+        .map(|s| {
+            // The key below the campaign's prefix: the same data gives the same checkpoint
+            // metadata whatever the campaign id (docs/SERVICE-CONTRACT.md, "Determinism").
+            serde_json::json!({
+                "key": campaign_relative_key(&s.key), "records": s.records,
+                "sha256": s.sha256, "size_bytes": s.size_bytes
+            })
+        })
+        .collect();
+    sha256_hex(&serde_json::to_vec(&listing).expect("a listing serialises"))
 }
 
 /// What [`verify_manifest`] checked.

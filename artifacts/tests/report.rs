@@ -5,8 +5,8 @@
 
 use pushgen_artifacts::report::{POLICIES, plot_success_png, plot_travel_png};
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactStore, DatasetCounts, EvalRecord, LossPoint, RenderedReport, Split,
-    Table1, example_strips, render_rollout_strip,
+    ArtifactKind, ArtifactRef, ArtifactStore, DatasetCounts, EvalRecord, LossPoint, Provenance,
+    RenderedReport, Split, Table1, example_strips, render_rollout_strip, sha256_hex,
 };
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, TrialResult, evaluate, wilson_interval};
@@ -88,6 +88,104 @@ fn dataset() -> DatasetCounts {
     }
 }
 
+const SPEC_TOML: &str = "name = \"lineage\"\nseed = 7\n";
+
+fn provenance() -> Provenance {
+    Provenance {
+        campaign_id: "c5".into(),
+        spec_toml: SPEC_TOML.into(),
+        dataset_sha256: Some("d".repeat(64)),
+    }
+}
+
+fn artifact(key: &str, kind: ArtifactKind, byte: &str) -> ArtifactRef {
+    ArtifactRef {
+        key: key.into(),
+        kind,
+        size_bytes: 10,
+        records: 0,
+        sha256: byte.repeat(32),
+    }
+}
+
+#[test]
+fn the_table_names_the_spec_dataset_checkpoint_and_variant_it_came_from() {
+    let ckpt = artifact(
+        "campaigns/c5/checkpoints/step-00000500-0123456789abcdef.json",
+        ArtifactKind::CheckpointMeta,
+        "c1",
+    );
+    let weights = artifact(
+        "campaigns/c5/checkpoints/step-00000500-0123456789abcdef.safetensors",
+        ArtifactKind::Checkpoint,
+        "c2",
+    );
+    let records: Vec<EvalRecord> = campaign_records(true)
+        .into_iter()
+        .map(|r| match r.summary.policy.as_str() {
+            "learned" => r
+                .built_from(vec![weights.clone(), ckpt.clone()])
+                .with_variant("paper"),
+            "expert" => {
+                let key = pushgen_artifacts::keys::expert_key("c5", r.size().unwrap());
+                r.built_from(vec![artifact(&key, ArtifactKind::Expert, "e0")])
+            }
+            _ => r,
+        })
+        .collect();
+    let t = Table1::build(&records, dataset(), &provenance()).unwrap();
+    let l = &t.lineage;
+    assert_eq!(l.campaign_id, "c5");
+    assert_eq!(l.spec_sha256, sha256_hex(SPEC_TOML.as_bytes()));
+    assert_eq!(l.dataset_sha256.as_deref(), Some(&*"d".repeat(64)));
+    let policies: Vec<&str> = l.columns.iter().map(|c| c.policy.as_str()).collect();
+    assert_eq!(policies, ["baseline", "expert", "learned"]);
+    assert!(l.columns[0].built_from.is_empty() && l.columns[0].variant.is_none());
+    // Two expert files, one per training size; the one checkpoint of all learned cells, meta
+    // first (sorted by key).
+    assert_eq!(l.columns[1].built_from.len(), 2);
+    assert_eq!(l.columns[2].built_from, [ckpt.clone(), weights.clone()]);
+    assert_eq!(l.columns[2].variant.as_deref(), Some("paper"));
+
+    let md = t.to_markdown();
+    for want in [
+        format!("spec: sha256 `{}`", sha256_hex(SPEC_TOML.as_bytes())),
+        format!("dataset: sha256 `{}`", "d".repeat(64)),
+        "- baseline: built from no artifact".to_string(),
+        "- expert, built from:".to_string(),
+        "- learned, variant \"paper\", built from:".to_string(),
+        format!("`{}` sha256 `{}`", ckpt.key, ckpt.sha256),
+    ] {
+        assert!(md.contains(&want), "{want} is not in\n{md}");
+    }
+    let v: serde_json::Value = serde_json::from_slice(&t.to_json_bytes()).unwrap();
+    assert_eq!(
+        v["lineage"]["columns"][2]["built_from"][1]["sha256"],
+        "c2".repeat(32)
+    );
+    assert_eq!(Table1::from_json("t.json", &t.to_json_bytes()).unwrap(), t);
+
+    // The report writes the spec whose sha256 the table names, and no other.
+    let report = RenderedReport::render(t.clone(), &provenance(), vec![], None).unwrap();
+    let (_, spec) = report.files.iter().find(|(n, _)| n == "spec.toml").unwrap();
+    assert_eq!(sha256_hex(spec), l.spec_sha256);
+    let other = Provenance {
+        spec_toml: "name = \"other\"\n".into(),
+        ..provenance()
+    };
+    assert!(RenderedReport::render(t, &other, vec![], None).is_err());
+
+    // A column cannot mix two ways of making its policy.
+    let mut mixed = records.clone();
+    let i = mixed
+        .iter()
+        .position(|r| r.summary.policy == "learned")
+        .unwrap();
+    mixed[i] = mixed[i].clone().with_variant("dagger");
+    let e = Table1::build(&mixed, dataset(), &provenance()).unwrap_err();
+    assert!(e.to_string().contains("mixes variants"), "{e}");
+}
+
 fn keep(name: &str, bytes: &[u8]) {
     if let Ok(dir) = std::env::var("PUSHGEN_REPORT_OUT") {
         std::fs::create_dir_all(&dir).unwrap();
@@ -148,7 +246,7 @@ async fn eval_records_keep_the_cli_field_names_and_round_trip() {
 
 #[test]
 fn table_rows_cells_and_all_rows() {
-    let t = Table1::build(&campaign_records(true), dataset()).unwrap();
+    let t = Table1::build(&campaign_records(true), dataset(), &provenance()).unwrap();
     // Rows: training sizes sorted, then their "all" rows, then the novel ones.
     type Key<'a> = (Split, Option<(f64, f64)>, &'a str);
     let order: Vec<Key<'_>> = t
@@ -223,7 +321,7 @@ fn table_rows_cells_and_all_rows() {
 
 #[test]
 fn data_only_campaigns_have_no_learned_cells_and_conflicts_are_refused() {
-    let t = Table1::build(&campaign_records(false), dataset()).unwrap();
+    let t = Table1::build(&campaign_records(false), dataset(), &provenance()).unwrap();
     assert!(t.rows.iter().all(|r| r.policy != "learned"));
     let md = t.to_markdown();
     assert!(
@@ -239,7 +337,9 @@ fn data_only_campaigns_have_no_learned_cells_and_conflicts_are_refused() {
 
     let mut dup = campaign_records(false);
     dup.push(dup[0].clone());
-    let e = Table1::build(&dup, dataset()).unwrap_err().to_string();
+    let e = Table1::build(&dup, dataset(), &provenance())
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("two baseline results for training size 6x14"),
         "{e}"
@@ -249,7 +349,9 @@ fn data_only_campaigns_have_no_learned_cells_and_conflicts_are_refused() {
         Split::Novel,
         summary("baseline", (4.0, 10.0), 5, 5, 0.2, 3),
     ));
-    let e = Table1::build(&both, dataset()).unwrap_err().to_string();
+    let e = Table1::build(&both, dataset(), &provenance())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("4x10 is in both"), "{e}");
 }
 
@@ -269,8 +371,8 @@ const LEARNED_RGB: (u8, u8, u8) = (85, 168, 104);
 #[test]
 fn plots_show_every_policy_present_and_only_those() {
     assert_eq!(POLICIES, ["baseline", "expert", "learned"]);
-    let full = Table1::build(&campaign_records(true), dataset()).unwrap();
-    let data_only = Table1::build(&campaign_records(false), dataset()).unwrap();
+    let full = Table1::build(&campaign_records(true), dataset(), &provenance()).unwrap();
+    let data_only = Table1::build(&campaign_records(false), dataset(), &provenance()).unwrap();
     let s = plot_success_png(&full).unwrap();
     assert_eq!(s, plot_success_png(&full).unwrap(), "deterministic");
     let p = Pixmap::decode_png(&s).unwrap();
@@ -330,7 +432,7 @@ fn plots_show_every_policy_present_and_only_those() {
             ));
         }
     }
-    let paper = Table1::build(&paper, dataset()).unwrap();
+    let paper = Table1::build(&paper, dataset(), &provenance()).unwrap();
     assert_eq!(paper.rows.len(), 8 * 3 + 3 + 8 * 2 + 2);
     let ps = plot_success_png(&paper).unwrap();
     let pp = Pixmap::decode_png(&ps).unwrap();
@@ -388,7 +490,7 @@ async fn rollout_strips_and_the_whole_report() {
     assert!(render_rollout_strip("baseline policy, trial 2", size, &vec![frames[0]; 65]).is_err());
 
     // Everything the report job writes, stored under report/.
-    let t = Table1::build(&campaign_records(true), dataset()).unwrap();
+    let t = Table1::build(&campaign_records(true), dataset(), &provenance()).unwrap();
     let losses = [
         LossPoint {
             step: 250,
@@ -403,6 +505,7 @@ async fn rollout_strips_and_the_whole_report() {
     ];
     let report = RenderedReport::render(
         t,
+        &provenance(),
         vec![("learned-6x14".into(), png)],
         Some((&losses[..], 64)),
     )
@@ -419,6 +522,7 @@ async fn rollout_strips_and_the_whole_report() {
     assert_eq!(
         keys,
         [
+            "campaigns/c5/report/spec.toml",
             "campaigns/c5/report/table1.md",
             "campaigns/c5/report/table1.json",
             "campaigns/c5/report/success.png",
@@ -428,7 +532,7 @@ async fn rollout_strips_and_the_whole_report() {
         ]
     );
     assert!(refs.iter().all(|r| r.kind == ArtifactKind::Report));
-    assert_eq!(refs[1].records, report.table.rows.len() as u64);
+    assert_eq!(refs[2].records, report.table.rows.len() as u64);
     for r in &refs {
         store.get_verified(r).await.unwrap();
     }

@@ -291,6 +291,7 @@ fn counts_json(c: Option<&v1::JobCounts>) -> serde_json::Value {
 /// The JSON `status --json` prints for one campaign.
 pub fn campaign_json(c: &v1::Campaign) -> serde_json::Value {
     let all_job_ms: i64 = c.stages.iter().map(|s| s.job_ms).sum();
+    let all_cpu_ms: i64 = c.stages.iter().map(|s| s.cpu_ms).sum();
     let ms = |t: i64| (t > 0).then_some(t);
     let stages: BTreeMap<String, serde_json::Value> = c
         .stages
@@ -310,6 +311,11 @@ pub fn campaign_json(c: &v1::Campaign) -> serde_json::Value {
                         .then(|| (s.finished_at_ms - s.started_at_ms) as f64 / 1000.0),
                     "job_seconds": s.job_ms as f64 / 1000.0,
                     "job_time_share": (all_job_ms > 0).then(|| s.job_ms as f64 / all_job_ms as f64),
+                    // CPU time its runners' processes used on its jobs, that time's share of
+                    // the campaign's, and how many cores its jobs kept busy on average.
+                    "cpu_seconds": s.cpu_ms as f64 / 1000.0,
+                    "cpu_share": (all_cpu_ms > 0).then(|| s.cpu_ms as f64 / all_cpu_ms as f64),
+                    "cores_busy": (s.job_ms > 0).then(|| s.cpu_ms as f64 / s.job_ms as f64),
                     "training": s.training.map(|t| json!({
                         "step": t.step,
                         "total_steps": t.total_steps,

@@ -210,6 +210,7 @@ pub async fn run(cfg: BenchConfig) -> Result<BenchReport, BenchError> {
                             lease_token: j.lease_token,
                             outputs: vec![],
                             summary_json: String::new(),
+                            cpu_ms: 0,
                         })
                         .await?;
                         complete_us.push(t.elapsed().as_micros() as u32);

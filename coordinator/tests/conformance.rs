@@ -237,6 +237,9 @@ fn output(campaign: &str, l: &Lease, records: u64) -> v1::ArtifactRef {
     }
 }
 
+/// The CPU time every completion of [`complete`] says its attempt used, ms.
+const COMPLETION_CPU_MS: i64 = 10;
+
 async fn complete(
     s: &TestStore,
     l: &Lease,
@@ -249,6 +252,7 @@ async fn complete(
             token: l.token.clone(),
             outputs,
             summary_json: String::new(),
+            cpu_ms: COMPLETION_CPU_MS,
         }],
         now,
     )
@@ -381,6 +385,8 @@ async fn gating_inputs_and_success(s: &TestStore) {
     let stages = s.stage_counts(&id).await.unwrap();
     let rollouts = stages.iter().find(|r| r.stage == "rollouts").unwrap();
     assert_eq!((rollouts.count, rollouts.samples), (2, 20));
+    // A stage's CPU time is the sum of its completions' (with outputs: one statement each).
+    assert_eq!(rollouts.cpu_ms, 2 * COMPLETION_CPU_MS);
 }
 
 /// Lease TTL, a fresh token per grant, heartbeat renewal, expired leases requeued, and
@@ -505,18 +511,21 @@ async fn double_complete_and_batches(s: &TestStore) {
             token: ls[1].token.clone(),
             outputs: vec![output(&id, &ls[1], 0)],
             summary_json: "{\"a\":1}".into(),
+            cpu_ms: 0,
         },
         Completion {
             job_id: ls[0].job.id,
             token: ls[0].token.clone(),
             outputs: vec![],
             summary_json: String::new(),
+            cpu_ms: 0,
         },
         Completion {
             job_id: ls[2].job.id,
             token: ls[2].token.clone(),
             outputs: vec![output(&id, &ls[0], 0)], // ls[0]'s key: owned by another job
             summary_json: String::new(),
+            cpu_ms: 0,
         },
     ];
     let r = s.complete(&batch, 2_003).await.unwrap();
@@ -754,9 +763,20 @@ async fn reopening_keeps_the_data(s: &TestStore) {
 async fn claim_query_uses_the_ready_index(s: &TestStore) {
     // 3,000 noop jobs of which 2,900 finish, beside a campaign with jobs of other stages.
     let bench = bench_campaign(3_000);
+    let bench_id = bench.id.clone();
     s.create_campaign(bench, 1_000).await.unwrap();
     submit(s, &small(), 1_000).await;
     finish_noop_jobs(s, 2_900).await;
+    // Completions without outputs are one statement for the batch; each keeps its CPU time.
+    let noop_cpu: i64 = s
+        .stage_counts(&bench_id)
+        .await
+        .unwrap()
+        .iter()
+        .filter(|r| r.stage == "noop")
+        .map(|r| r.cpu_ms)
+        .sum();
+    assert_eq!(noop_cpu, 2_900 * 3);
     s.analyze().await;
     // Asked of a store opened afterwards: a SQLite connection explains with the schema and
     // statistics it read when it opened.
@@ -861,6 +881,7 @@ async fn finish_noop_jobs(s: &TestStore, n: usize) {
                 token: l.token.clone(),
                 outputs: vec![],
                 summary_json: String::new(),
+                cpu_ms: 3,
             })
             .collect();
         for r in s.complete(&batch, 2_001).await.unwrap() {

@@ -302,6 +302,7 @@ async fn end_to_end() {
             lease_token: j.lease_token.clone(),
             outputs: vec![out.clone()],
             summary_json: summary,
+            cpu_ms: 25,
         })
         .await
         .unwrap();
@@ -312,6 +313,7 @@ async fn end_to_end() {
                 lease_token: j.lease_token.clone(),
                 outputs: vec![],
                 summary_json: String::new(),
+                cpu_ms: 0,
             })
             .await
             .unwrap_err();
@@ -350,6 +352,9 @@ async fn end_to_end() {
         assert_eq!(s.progress, 1.0);
     }
     assert_eq!(last_stage["rollouts"].samples, 80);
+    // Each completion claimed 25 ms of CPU: a stage's status sums its jobs'.
+    let rollouts = last_stage["rollouts"].counts.as_ref().unwrap().total as i64;
+    assert_eq!(last_stage["rollouts"].cpu_ms, 25 * rollouts);
 
     let camp = c
         .get_campaign(v1::GetCampaignRequest {
@@ -509,6 +514,7 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
             lease_token: j.lease_token.clone(),
             outputs: vec![output_of(&j)],
             summary_json: String::new(),
+            cpu_ms: 0,
         })
         .await
         .unwrap();
@@ -538,6 +544,7 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
             lease_token: ja.lease_token.clone(),
             outputs: vec![output_of(&ja)],
             summary_json: String::new(),
+            cpu_ms: 0,
         })
         .await
         .unwrap_err();
@@ -557,6 +564,7 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
         lease_token: jb.lease_token.clone(),
         outputs: vec![output_of(&jb)],
         summary_json: String::new(),
+        cpu_ms: 0,
     })
     .await
     .unwrap();
@@ -583,6 +591,7 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
             lease_token: j.lease_token.clone(),
             outputs: vec![bad],
             summary_json: String::new(),
+            cpu_ms: 0,
         })
         .await
         .unwrap_err();

@@ -16,9 +16,9 @@
 use bytes::{Buf, BufMut};
 use prost::Message;
 use pushgen_coordinator::server::validation::{
-    MAX_ARTIFACT_KEY_BYTES, MAX_CAPABILITIES, MAX_HEARTBEAT_LEASES, MAX_ID_BYTES, MAX_LEASE_JOBS,
-    MAX_LEASE_TOKEN_BYTES, MAX_LIST_CAMPAIGNS, MAX_OUTPUTS, MAX_REQUEST_BYTES, MAX_SUMMARY_BYTES,
-    MAX_WAIT_MS, MAX_WORKER_NAME_CHARS,
+    MAX_ARTIFACT_KEY_BYTES, MAX_CAPABILITIES, MAX_HEARTBEAT_LEASES, MAX_ID_BYTES, MAX_JOB_CPU_MS,
+    MAX_LEASE_JOBS, MAX_LEASE_TOKEN_BYTES, MAX_LIST_CAMPAIGNS, MAX_OUTPUTS, MAX_REQUEST_BYTES,
+    MAX_SUMMARY_BYTES, MAX_WAIT_MS, MAX_WORKER_NAME_CHARS,
 };
 use pushgen_proto::{CampaignSpec, v1};
 use std::collections::{BTreeMap, BTreeSet};
@@ -233,6 +233,7 @@ fn completion() -> v1::CompleteJobRequest {
         lease_token: "t".into(),
         outputs: vec![artifact()],
         summary_json: String::new(),
+        cpu_ms: 0,
     }
 }
 
@@ -650,6 +651,14 @@ fn bad_requests() -> BTreeMap<&'static str, Vec<Case>> {
                     ..completion()
                 },
                 "lease_token",
+            ),
+            invalid(
+                "an impossible CPU time",
+                v1::CompleteJobRequest {
+                    cpu_ms: MAX_JOB_CPU_MS + 1,
+                    ..completion()
+                },
+                "cpu_ms",
             ),
             invalid(
                 "too many outputs",

@@ -33,6 +33,6 @@ pub use client::{
 };
 pub use job::{JobParams, campaign_prefix, derive_seed};
 pub use spec::{
-    CampaignSpec, EvalSpec, LrSchedule, MdpSpec, PRESETS, RolloutSpec, SpecError, SpecReadError,
-    TrainSpec,
+    CampaignSpec, EvalSpec, LrSchedule, MdpSpec, PAPER_VARIANT, PRESETS, RolloutSpec, SpecError,
+    SpecReadError, TrainSpec,
 };

@@ -9,6 +9,7 @@ pub mod actions;
 pub mod baseline;
 pub mod camera;
 pub mod evaluation;
+pub mod failure;
 pub mod geometry;
 pub mod mdp;
 pub mod navigation;

@@ -18,11 +18,9 @@
 //! resumed run can skip to (epoch, batch) and see exactly the batches it would have seen.
 
 use crate::model::{IMAGE_LEN, Normalisation};
-use pushgen_artifacts::keys::{
-    CAMPAIGNS_DIR, MANIFEST_FILE, campaign_relative_key, manifest_key, parse_shard_key,
-};
+use pushgen_artifacts::keys::{CAMPAIGNS_DIR, MANIFEST_FILE, manifest_key, parse_shard_key};
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, SparseImage, sha256_hex,
+    ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, SparseImage,
 };
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -115,24 +113,10 @@ pub trait ShardSource: Send + Sync {
     }
 }
 
-/// sha256 of the canonical JSON of the shard listing sorted by key (`[{"key", "records",
-/// "sha256", "size_bytes"}, ...]`, each key below its campaign's prefix): the identity of a
-/// dataset, the same whatever campaign holds it.
+/// The dataset's identity: [`pushgen_artifacts::dataset_sha256`] of the shards' references.
 pub fn dataset_sha256(shards: &[ShardInfo]) -> String {
-    let mut sorted = shards.to_vec();
-    sorted.sort_by(|a, b| a.key.cmp(&b.key));
-    let v: Vec<serde_json::Value> = sorted
-        .iter()
-        .map(|s| {
-            // The key below the campaign's prefix: the same data gives the same checkpoint
-            // metadata whatever the campaign id (docs/SERVICE-CONTRACT.md, "Determinism").
-            serde_json::json!({
-                "key": campaign_relative_key(&s.key), "records": s.records,
-                "sha256": s.sha256, "size_bytes": s.size_bytes
-            })
-        })
-        .collect();
-    sha256_hex(&serde_json::to_vec(&v).unwrap_or_default())
+    let refs: Vec<ArtifactRef> = shards.iter().map(ShardInfo::artifact_ref).collect();
+    pushgen_artifacts::dataset_sha256(&refs)
 }
 
 /// What `pushgen-trainer train --data PATH` accepts, for error messages.

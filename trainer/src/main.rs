@@ -9,10 +9,12 @@ use pushgen_artifacts::keys::manifest_key;
 use pushgen_proto::LrSchedule;
 use pushgen_sim::CuboidSize;
 use pushgen_sim::evaluation::EvalProtocol;
-use pushgen_sim::mdp::StateSpace;
+use pushgen_sim::failure::FailureMode;
+use pushgen_sim::mdp::{ExpertPolicy, Solution, StateSpace};
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
 use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
+use pushgen_trainer::policy::diagnose_checkpoint;
 use pushgen_trainer::rollouts::{GenerateSpec, coarse_space, generate};
 use pushgen_trainer::{Checkpoint, Control, DirCheckpointStore, DirShardSource};
 use serde_json::json;
@@ -67,6 +69,9 @@ enum Command {
     Serve(ServeArgs),
     /// Closed-loop evaluation of a checkpoint's learned policy (same JSON as `pushgen eval`).
     Eval(EvalArgs),
+    /// Why a checkpoint's learned policy fails: every failed trial of a seeded evaluation, how
+    /// it ended and where the policy first departed from the MDP expert.
+    Failures(FailuresArgs),
     /// Training throughput (Adam, MSE) and batch-1 inference latency of the model.
     Bench(BenchArgs),
     /// Build MDP experts and write expert rollouts into an artifact directory, laid out like a
@@ -97,6 +102,16 @@ struct EvalArgs {
     /// Print one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
+}
+
+#[derive(Args)]
+struct FailuresArgs {
+    #[command(flatten)]
+    eval: EvalArgs,
+    /// The MDP expert of the size (`expert.bin` of `pushgen expert build`, or a campaign's
+    /// `experts/SIZE/expert.pge`): finds where the policy departed from it.
+    #[arg(long, env = "PUSHGEN_EXPERT")]
+    expert: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -224,6 +239,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => serve(a, device),
         Command::Eval(a) => eval(a),
+        Command::Failures(a) => failures(a),
         Command::Bench(a) => bench_cmd(a, device),
         Command::GenData(a) => gen_data(a),
         Command::Train(a) => train_cmd(a, device),
@@ -313,7 +329,8 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
     })
 }
 
-fn eval(a: EvalArgs) -> anyhow::Result<()> {
+/// The checkpoint, size and protocol of `pushgen-trainer eval`-style arguments.
+fn eval_inputs(a: &EvalArgs) -> anyhow::Result<(Checkpoint, CuboidSize, EvalProtocol)> {
     let size = CuboidSize::parse_cm(&a.size)?;
     ensure!(
         (1..=100_000).contains(&a.trials),
@@ -332,11 +349,76 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         push_budget: a.push_budget,
         ..EvalProtocol::default()
     };
+    Ok((ck, size, protocol))
+}
+
+fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    let (ck, size, protocol) = eval_inputs(&a)?;
     let s = run_learned_eval_job(&ck, size, &protocol)?;
     if a.json {
         println!("{}", s.to_json());
     } else {
         println!("{}", s.table_row());
+    }
+    Ok(())
+}
+
+fn failures(a: FailuresArgs) -> anyhow::Result<()> {
+    let (ck, size, protocol) = eval_inputs(&a.eval)?;
+    let expert = match &a.expert {
+        Some(path) => {
+            let bytes =
+                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            let solution = Solution::from_bytes(&bytes)
+                .with_context(|| format!("reading the expert {}", path.display()))?;
+            let built = solution.params.cuboid.size;
+            ensure!(
+                (built.long - size.long).abs() < 1e-9 && (built.short - size.short).abs() < 1e-9,
+                "{} is the expert of a {built} cm cuboid, not {size} cm",
+                path.display()
+            );
+            Some(ExpertPolicy::new(Arc::new(solution)))
+        }
+        None => None,
+    };
+    let before = tch::get_num_threads();
+    tch::set_num_threads(1);
+    let diagnoses = diagnose_checkpoint(&ck, size, expert.as_ref(), &protocol);
+    tch::set_num_threads(before);
+    let diagnoses = diagnoses?;
+    let mut by_mode = serde_json::Map::new();
+    for mode in FailureMode::ALL {
+        let n = diagnoses.iter().filter(|d| d.mode == mode).count();
+        by_mode.insert(mode.name().to_string(), n.into());
+    }
+    if a.eval.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "size_cm": size.cm(), "trials": protocol.trials, "seed": protocol.seed,
+                "push_budget": protocol.push_budget, "failures": diagnoses.len(),
+                "by_mode": by_mode, "expert": a.expert, "diagnoses": diagnoses,
+            })
+        );
+    } else {
+        println!(
+            "{size} cm: {} of {} trials failed; {}",
+            diagnoses.len(),
+            protocol.trials,
+            serde_json::Value::Object(by_mode)
+        );
+        for d in &diagnoses {
+            let departed = d.departure.as_ref().map_or("-".to_string(), |p| {
+                format!(
+                    "push {} ({} for the expert's {}, q gap {:.3})",
+                    p.step, p.nearest_action, p.expert_action, p.q_gap
+                )
+            });
+            println!(
+                "  trial {:>4}: {:<13} {:>3} pushes, final {:>5.1} deg, first departure {departed}",
+                d.index, d.mode, d.pushes, d.final_ori_deg
+            );
+        }
     }
     Ok(())
 }

@@ -1,10 +1,13 @@
 //! The learned policy: the CNN maps the observation to the push, behind the same
-//! [`Policy`] trait as the expert and the baseline, and its closed-loop evaluation with
-//! `pushgen_sim::evaluation::evaluate`.
+//! [`Policy`] trait as the expert and the baseline; its closed-loop evaluation with
+//! `pushgen_sim::evaluation::evaluate` and the diagnosis of its failed trials with
+//! `pushgen_sim::failure`.
 
 use crate::checkpoint::{Checkpoint, CheckpointError};
 use crate::model::PushNet;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate};
+use pushgen_sim::failure::{TrialDiagnosis, diagnose_failures};
+use pushgen_sim::mdp::ExpertPolicy;
 use pushgen_sim::{
     CuboidParams, CuboidSize, Observation, PhysicsParams, Policy, PolicyError, PolicyStep,
     PushWorld, SceneState, SimError, Vec2,
@@ -76,6 +79,22 @@ pub enum EvalError {
     Sim(#[from] SimError),
 }
 
+/// The world of `size` and a maker of the checkpoint's policy, one per trial (each trial gets
+/// its own copy of the network on the CPU). The model is built once here, so that a bad
+/// checkpoint fails here rather than inside a trial.
+fn world_and_policies(
+    checkpoint: &Checkpoint,
+    size: CuboidSize,
+) -> Result<(PushWorld, impl Fn() -> LearnedPolicy + Sync), EvalError> {
+    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default())?;
+    LearnedPolicy::from_checkpoint(checkpoint)?;
+    let shared = Arc::new(checkpoint.clone());
+    let make = move || {
+        LearnedPolicy::from_checkpoint(&shared).expect("the checkpoint built a model a moment ago")
+    };
+    Ok((world, make))
+}
+
 /// Evaluates the checkpoint's policy on `size` with the closed-loop harness: trials run in
 /// parallel on rayon's pool, each with its own copy of the network on the CPU. Set
 /// libtorch's intra-op threads to 1 first (`tch::set_num_threads(1)`) so the two pools do
@@ -85,16 +104,20 @@ pub fn evaluate_checkpoint(
     size: CuboidSize,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
-    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default())?;
-    // Build once to surface errors here rather than inside a trial.
-    LearnedPolicy::from_checkpoint(checkpoint)?;
-    let shared = Arc::new(checkpoint.clone());
-    Ok(evaluate(
-        &world,
-        || {
-            LearnedPolicy::from_checkpoint(&shared)
-                .expect("the checkpoint built a model a moment ago")
-        },
-        protocol,
-    ))
+    let (world, make) = world_and_policies(checkpoint, size)?;
+    Ok(evaluate(&world, make, protocol))
+}
+
+/// Every failed trial of `protocol` on `size`, diagnosed
+/// ([`pushgen_sim::failure::diagnose_failures`]): how it ended and, with the expert of that
+/// size, where the checkpoint's policy first departed from it. Set libtorch's intra-op threads
+/// to 1 first, as for [`evaluate_checkpoint`].
+pub fn diagnose_checkpoint(
+    checkpoint: &Checkpoint,
+    size: CuboidSize,
+    expert: Option<&ExpertPolicy>,
+    protocol: &EvalProtocol,
+) -> Result<Vec<TrialDiagnosis>, EvalError> {
+    let (world, make) = world_and_policies(checkpoint, size)?;
+    Ok(diagnose_failures(&world, make, expert, protocol))
 }

@@ -305,6 +305,10 @@ async fn learned_eval_job(
     let weights_bytes = ctx.store.get_verified(&w).await?;
     let meta_bytes = ctx.store.get_verified(&meta).await?;
     let protocol = ctx.spec.evaluation_protocol(size);
+    let variant = ctx.spec.train.map(|t| t.variant()).ok_or_else(|| {
+        JobError::permanent("evaluate(learned) in a campaign that does not train")
+    })?;
+    let built_from = vec![meta.clone(), w.clone()];
     let summary = tokio::task::spawn_blocking(move || {
         let c = Checkpoint::from_parts(&meta_bytes, weights_bytes.to_vec(), &meta.key)
             .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))?;
@@ -313,7 +317,9 @@ async fn learned_eval_job(
     })
     .await
     .map_err(|e| JobError::permanent(format!("evaluation panicked: {e}")))??;
-    let record = EvalRecord::new(split, summary);
+    let record = EvalRecord::new(split, summary)
+        .built_from(built_from)
+        .with_variant(variant);
     let out = record.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         outputs: vec![out],

@@ -13,8 +13,8 @@ use pushgen_artifacts::keys::{
 };
 use pushgen_artifacts::report::{LossPoint, losses_of_checkpoint_meta};
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, RenderedReport, ShardWriter,
-    Table1, example_strips,
+    ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, Provenance, RenderedReport,
+    ShardWriter, Table1, example_strips,
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
@@ -309,9 +309,13 @@ async fn evaluate_job(
         v1::EvalPolicy::Expert => Some(Arc::new(load_expert(ctx, size).await?)),
         _ => None,
     };
+    let built_from = match policy {
+        v1::EvalPolicy::Expert => ctx.inputs(ArtifactKind::Expert)?,
+        _ => Vec::new(),
+    };
     let spec = ctx.spec.clone();
     let summary = blocking(move || evaluate_sim_policy(&spec, size, expert)).await?;
-    let record = EvalRecord::new(split, summary);
+    let record = EvalRecord::new(split, summary).built_from(built_from);
     let out = record.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         outputs: vec![out],
@@ -336,11 +340,17 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
         .collect();
     let partial = Manifest::build(ctx.campaign_id(), spec_json.clone(), listed.clone())?;
     let dataset: DatasetCounts = partial.dataset_counts();
-    let table = Table1::build(&records, dataset)?;
+    let provenance = Provenance {
+        campaign_id: ctx.campaign_id().to_string(),
+        spec_toml: ctx.spec.to_toml(),
+        dataset_sha256: (dataset.shards > 0).then(|| partial.dataset_sha256()),
+    };
+    let table = Table1::build(&records, dataset, &provenance)?;
     let losses = final_loss_curve(ctx, &inputs).await?;
     let batch_size = ctx.spec.train.map_or(0, |t| u64::from(t.batch_size));
     let rendered = RenderedReport::render(
         table,
+        &provenance,
         example_strips(&records)?,
         losses.as_deref().map(|l| (l, batch_size)),
     )?;

@@ -13,6 +13,12 @@
 //! with its own Wilson interval, and averages travel and pushes over all its successful trials.
 //!
 //! In JSON an "all" row has `"size_cm": null`.
+//!
+//! Every table carries its [`Lineage`]: the sha256 of the campaign spec (of the canonical TOML
+//! the report writes beside it as `report/spec.toml`), the dataset's identity
+//! ([`crate::dataset_sha256`], the value checkpoints record) and, per column, the variant and
+//! the artifacts (checkpoints, experts) its policy was built from, so that a Table I traces to
+//! the exact bytes that made it.
 
 mod draw;
 mod loss;
@@ -27,7 +33,7 @@ use crate::error::{Error, Result};
 use crate::eval::{EvalRecord, Split};
 use crate::keys::{report_key, size_label};
 use crate::manifest::DatasetCounts;
-use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore};
+use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore, sha256_hex};
 use pushgen_sim::evaluation::wilson_interval;
 use pushgen_sim::geometry::CuboidSize;
 use serde::{Deserialize, Serialize};
@@ -59,6 +65,43 @@ pub struct Table1Row {
     pub mean_pushes: Option<f64>,
 }
 
+/// Where a campaign's Table I came from, as its report job knows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Provenance {
+    /// The campaign.
+    pub campaign_id: String,
+    /// The campaign spec as canonical TOML (`CampaignSpec::to_toml`).
+    pub spec_toml: String,
+    /// The dataset's identity ([`crate::dataset_sha256`] of the campaign's shards); `None`
+    /// when it made no shards.
+    pub dataset_sha256: Option<String>,
+}
+
+/// What one column of Table I was computed from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ColumnLineage {
+    /// The column's policy.
+    pub policy: String,
+    /// How the policy was made (the learned policy's training recipe), if there is more than
+    /// one way.
+    pub variant: Option<String>,
+    /// Every artifact the column's evaluations name as their policy's source, sorted by key.
+    pub built_from: Vec<ArtifactRef>,
+}
+
+/// The exact inputs of a Table I.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Lineage {
+    /// The campaign.
+    pub campaign_id: String,
+    /// sha256 of the spec's canonical TOML (`report/spec.toml`).
+    pub spec_sha256: String,
+    /// The dataset's identity, as checkpoints record it (`dataset.manifest_sha256`).
+    pub dataset_sha256: Option<String>,
+    /// One entry per policy column, in column order.
+    pub columns: Vec<ColumnLineage>,
+}
+
 /// Table I with the dataset it came from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Table1 {
@@ -66,6 +109,8 @@ pub struct Table1 {
     pub rows: Vec<Table1Row>,
     /// How much training data the campaign produced.
     pub dataset: DatasetCounts,
+    /// What made it.
+    pub lineage: Lineage,
 }
 
 fn cmp_size(a: (f64, f64), b: (f64, f64)) -> Ordering {
@@ -95,8 +140,14 @@ fn fail(reason: String) -> Error {
 
 impl Table1 {
     /// Builds the table from a campaign's evaluation records. Refuses two records of the same
-    /// (split, size, policy) and a size that appears in both splits.
-    pub fn build(records: &[EvalRecord], dataset: DatasetCounts) -> Result<Self> {
+    /// (split, size, policy), a size that appears in both splits and two variants in one
+    /// column.
+    pub fn build(
+        records: &[EvalRecord],
+        dataset: DatasetCounts,
+        provenance: &Provenance,
+    ) -> Result<Self> {
+        let lineage = lineage(records, provenance)?;
         let mut cells: Vec<Table1Row> = records
             .iter()
             .map(|r| {
@@ -156,7 +207,11 @@ impl Table1 {
                 rows.push(aggregate(split, p, &mine));
             }
         }
-        Ok(Self { rows, dataset })
+        Ok(Self {
+            rows,
+            dataset,
+            lineage,
+        })
     }
 
     /// The policies with at least one row, in column order.
@@ -272,6 +327,7 @@ impl Table1 {
                 trials.join(", ")
             ));
         }
+        md.push_str(&self.lineage.to_markdown());
         md
     }
 
@@ -289,6 +345,88 @@ impl Table1 {
             reason: e.to_string(),
         })
     }
+}
+
+impl Lineage {
+    /// The "Lineage" section of `table1.md`: spec, dataset, and each column's variant and
+    /// sources (checkpoints by key and sha256; many sources by count, as `table1.json` lists
+    /// them all).
+    pub fn to_markdown(&self) -> String {
+        let mut md = String::from("\n## Lineage\n\n");
+        md.push_str(&format!("- campaign: `{}`\n", self.campaign_id));
+        md.push_str(&format!(
+            "- spec: sha256 `{}` (`report/spec.toml`)\n",
+            self.spec_sha256
+        ));
+        match &self.dataset_sha256 {
+            Some(d) => md.push_str(&format!(
+                "- dataset: sha256 `{d}` (of the shard listing; checkpoints record it as \
+                 `dataset.manifest_sha256`)\n"
+            )),
+            None => md.push_str("- dataset: none (the campaign made no shards)\n"),
+        }
+        for c in &self.columns {
+            let variant = c
+                .variant
+                .as_ref()
+                .map_or(String::new(), |v| format!(", variant \"{v}\""));
+            md.push_str(&format!("- {}{variant}", c.policy));
+            match c.built_from.len() {
+                0 => md.push_str(": built from no artifact\n"),
+                1..=2 => {
+                    md.push_str(", built from:\n");
+                    for a in &c.built_from {
+                        md.push_str(&format!("  - `{}` sha256 `{}`\n", a.key, a.sha256));
+                    }
+                }
+                n => md.push_str(&format!(
+                    ": built from {n} artifacts (listed in `table1.json`)\n"
+                )),
+            }
+        }
+        md
+    }
+}
+
+/// The lineage of the table of `records`: one column per policy, its variant (one at most)
+/// and the union of its records' sources.
+fn lineage(records: &[EvalRecord], provenance: &Provenance) -> Result<Lineage> {
+    let mut policies: Vec<&str> = records.iter().map(|r| r.summary.policy.as_str()).collect();
+    policies.sort_by_key(|p| policy_rank(p));
+    policies.dedup();
+    let mut columns = Vec::new();
+    for policy in policies {
+        let mine: Vec<&EvalRecord> = records
+            .iter()
+            .filter(|r| r.summary.policy == policy)
+            .collect();
+        let mut variants: Vec<&Option<String>> = mine.iter().map(|r| &r.variant).collect();
+        variants.sort();
+        variants.dedup();
+        let [variant] = variants[..] else {
+            return Err(fail(format!(
+                "the {policy} column mixes variants {variants:?}: one campaign evaluates one \
+                 variant per policy"
+            )));
+        };
+        let mut built_from: Vec<ArtifactRef> = mine
+            .iter()
+            .flat_map(|r| r.policy_artifacts.iter().cloned())
+            .collect();
+        built_from.sort_by(|a, b| a.key.cmp(&b.key));
+        built_from.dedup();
+        columns.push(ColumnLineage {
+            policy: policy.to_string(),
+            variant: variant.clone(),
+            built_from,
+        });
+    }
+    Ok(Lineage {
+        campaign_id: provenance.campaign_id.clone(),
+        spec_sha256: sha256_hex(provenance.spec_toml.as_bytes()),
+        dataset_sha256: provenance.dataset_sha256.clone(),
+        columns,
+    })
 }
 
 /// `0.96 [0.87, 0.99] / 0.18 m`, or `... / —` without any successful trial.
@@ -339,15 +477,26 @@ pub struct RenderedReport {
 }
 
 impl RenderedReport {
-    /// Renders the table (Markdown, JSON) and both plots; `strips` adds
+    /// Renders the spec the table names (`spec.toml`), the table (Markdown, JSON) and both
+    /// plots; `strips` adds
     /// `rollout-{name}.png` files, e.g. strips of the learned policy; `losses` (the final
     /// checkpoint's curve and the batch size) adds `loss.png`.
     pub fn render(
         table: Table1,
+        provenance: &Provenance,
         strips: Vec<(String, Vec<u8>)>,
         losses: Option<(&[LossPoint], u64)>,
     ) -> Result<Self> {
+        if sha256_hex(provenance.spec_toml.as_bytes()) != table.lineage.spec_sha256 {
+            return Err(fail(
+                "the spec to write is not the spec the table's lineage names".into(),
+            ));
+        }
         let mut files = vec![
+            (
+                "spec.toml".to_string(),
+                provenance.spec_toml.clone().into_bytes(),
+            ),
             ("table1.md".to_string(), table.to_markdown().into_bytes()),
             ("table1.json".to_string(), table.to_json_bytes()),
             ("success.png".to_string(), plot_success_png(&table)?),

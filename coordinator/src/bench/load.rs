@@ -435,6 +435,7 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport, BenchError> {
                         lease_token: job.lease_token,
                         outputs: vec![],
                         summary_json: String::new(),
+                        cpu_ms: 0,
                     })
                     .await
                 {

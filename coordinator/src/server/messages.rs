@@ -76,6 +76,7 @@ fn campaign_from_rows(
             started_at_ms: 0,
             finished_at_ms: 0,
             job_ms: 0,
+            cpu_ms: 0,
         };
         let started = rows
             .iter()
@@ -84,6 +85,7 @@ fn campaign_from_rows(
             .min();
         st.started_at_ms = started.unwrap_or(0);
         st.job_ms = rows.iter().map(|r| r.job_ms).sum();
+        st.cpu_ms = rows.iter().map(|r| r.cpu_ms).sum();
         let counts = st.counts.get_or_insert_with(Default::default);
         let mut progress = 0.0;
         for r in &rows {

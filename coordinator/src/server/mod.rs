@@ -324,6 +324,7 @@ mod tests {
                         lease_token: job.lease_token,
                         outputs: vec![],
                         summary_json: String::new(),
+                        cpu_ms: 0,
                     })
                     .await?;
                     anyhow::Ok(())

@@ -43,6 +43,9 @@ pub const MAX_ARTIFACT_KEY_BYTES: usize = 1_024;
 pub const MAX_ARTIFACT_KIND_BYTES: usize = 64;
 /// Largest `summary_json` of a `CompleteJob`, in bytes.
 pub const MAX_SUMMARY_BYTES: usize = 256 * 1024;
+/// The most CPU time a completion may claim, ms: 1,000 cores busy for 11 days. Bounded so
+/// that a stage's sum cannot overflow.
+pub const MAX_JOB_CPU_MS: u64 = 1_000_000_000_000;
 /// Longest `FailJob.error` kept, in characters. A longer error is cut to this length, not
 /// refused: a failure report must get through whatever the failure said.
 pub const MAX_ERROR_CHARS: usize = 16 * 1024;
@@ -318,6 +321,12 @@ impl Validate for v1::CompleteJobRequest {
         for (i, a) in self.outputs.iter().enumerate() {
             check_artifact(a, &format!("outputs[{i}]"))?;
         }
+        if self.cpu_ms > MAX_JOB_CPU_MS {
+            return Err(invalid(
+                "cpu_ms",
+                format!("{} ms is more than {MAX_JOB_CPU_MS}", self.cpu_ms),
+            ));
+        }
         check_summary(&self.summary_json)
     }
 }
@@ -483,6 +492,7 @@ mod tests {
             lease_token: "t".repeat(MAX_LEASE_TOKEN_BYTES),
             outputs: vec![longest_artifact(); MAX_OUTPUTS],
             summary_json: format!("\"{}\"", "s".repeat(MAX_SUMMARY_BYTES - 2)),
+            cpu_ms: 0,
         };
         complete.validate().unwrap();
         assert!(complete.encoded_len() < MAX_REQUEST_BYTES);
@@ -598,6 +608,7 @@ mod tests {
             lease_token: "t".into(),
             outputs,
             summary_json: String::new(),
+            cpu_ms: 0,
         };
         refused(
             complete(vec![longest_artifact(); MAX_OUTPUTS + 1]).validate(),

@@ -213,6 +213,7 @@ impl Workers for WorkersService {
                 token: r.lease_token,
                 outputs: r.outputs,
                 summary_json: r.summary_json,
+                cpu_ms: r.cpu_ms as i64,
             })
             .await?;
         Ok(Response::new(v1::CompleteJobResponse {

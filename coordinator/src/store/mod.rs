@@ -211,6 +211,8 @@ pub struct StageRow {
     pub last_finished_ms: i64,
     /// Summed time from the last grant to the finish, of those that finished.
     pub job_ms: i64,
+    /// Summed CPU time of those that finished (their completions' `cpu_ms`).
+    pub cpu_ms: i64,
 }
 
 /// A stored artifact.
@@ -295,6 +297,8 @@ pub struct Completion {
     pub outputs: Vec<v1::ArtifactRef>,
     /// Summary JSON ('' for none).
     pub summary_json: String,
+    /// CPU time the runner spent on the attempt, ms (0: not measured).
+    pub cpu_ms: i64,
 }
 
 /// What a completion did.

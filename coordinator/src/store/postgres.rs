@@ -45,12 +45,12 @@ macro_rules! batch_ids {
     };
 }
 
-/// Completes the jobs of a JSON array of `{jid, tok, summ}` (PostgreSQL:
+/// Completes the jobs of a JSON array of `{jid, tok, summ, cpu}` (PostgreSQL:
 /// `json_to_recordset`).
 const COMPLETE_MANY: &str = concat!(
     "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
-     summary_json = v.summ, progress = 1.0, samples = 0, error = '' \
-     FROM json_to_recordset($2::json) AS v(jid BIGINT, tok TEXT, summ TEXT) \
+     summary_json = v.summ, progress = 1.0, samples = 0, error = '', cpu_ms = v.cpu \
+     FROM json_to_recordset($2::json) AS v(jid BIGINT, tok TEXT, summ TEXT, cpu BIGINT) \
      WHERE jobs.id = v.jid AND ",
     batch_ids!(),
     " AND jobs.state = 'leased' AND jobs.lease_token = v.tok \

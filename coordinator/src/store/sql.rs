@@ -44,8 +44,8 @@ pub(crate) const LIST_CAMPAIGNS: &str =
 /// The per-(stage, state) aggregates of jobs that [`STAGE_COUNTS`] and
 /// [`STAGE_COUNTS_OF_CAMPAIGNS`] select: `n` jobs, `p` their summed progress, `s` their
 /// summed samples, `t0` the first lease grant (0: none), `t1` the last finish (0: none), `busy`
-/// the summed time from last grant to finish of the finished ones (a macro so that statements
-/// can `concat!` it).
+/// the summed time from last grant to finish of the finished ones, `cpu` their summed CPU time
+/// (a macro so that statements can `concat!` it).
 macro_rules! stage_aggregates {
     () => {
         "stage, state, COUNT(*) AS n, \
@@ -54,7 +54,8 @@ macro_rules! stage_aggregates {
          CAST(COALESCE(MIN(CASE WHEN started_ms > 0 THEN started_ms END), 0) AS BIGINT) AS t0, \
          CAST(COALESCE(MAX(finished_ms), 0) AS BIGINT) AS t1, \
          CAST(COALESCE(SUM(CASE WHEN started_ms > 0 AND finished_ms >= started_ms \
-             THEN finished_ms - started_ms ELSE 0 END), 0) AS BIGINT) AS busy"
+             THEN finished_ms - started_ms ELSE 0 END), 0) AS BIGINT) AS busy, \
+         CAST(COALESCE(SUM(cpu_ms), 0) AS BIGINT) AS cpu"
     };
 }
 
@@ -146,9 +147,9 @@ pub(crate) const MARK_CAMPAIGN_RUNNING: &str = "UPDATE campaigns SET state = 'ru
 // ---- Completion -----------------------------------------------------------------------------
 
 /// Completes one job under its current lease: `$1` now, `$2` summary, `$3` samples, `$4` job,
-/// `$5` token.
+/// `$5` token, `$6` CPU time.
 pub(crate) const COMPLETE_JOB: &str = "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
-     summary_json = $2, progress = 1.0, samples = $3, error = '' \
+     summary_json = $2, progress = 1.0, samples = $3, error = '', cpu_ms = $6 \
      WHERE id = $4 AND state = 'leased' AND lease_token = $5 \
      RETURNING campaign_id, stage, started_ms, n_dependants";
 

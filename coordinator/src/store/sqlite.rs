@@ -50,12 +50,12 @@ macro_rules! batch_ids {
     };
 }
 
-/// Completes the jobs of a JSON array of `{jid, tok, summ}` (SQLite: `json_each`).
+/// Completes the jobs of a JSON array of `{jid, tok, summ, cpu}` (SQLite: `json_each`).
 const COMPLETE_MANY: &str = concat!(
     "UPDATE jobs SET state = 'succeeded', finished_ms = $1, \
-     summary_json = v.summ, progress = 1.0, samples = 0, error = '' \
-     FROM (SELECT value ->> 'jid' AS jid, value ->> 'tok' AS tok, value ->> 'summ' AS summ \
-           FROM json_each($2)) AS v \
+     summary_json = v.summ, progress = 1.0, samples = 0, error = '', cpu_ms = v.cpu \
+     FROM (SELECT value ->> 'jid' AS jid, value ->> 'tok' AS tok, value ->> 'summ' AS summ, \
+           value ->> 'cpu' AS cpu FROM json_each($2)) AS v \
      WHERE jobs.id = v.jid AND ",
     batch_ids!(),
     " AND +jobs.state = 'leased' AND jobs.lease_token = v.tok \

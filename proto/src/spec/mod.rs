@@ -32,7 +32,9 @@
 
 mod sections;
 
-pub use sections::{EvalSpec, LrSchedule, MAX_TRAIN_STEPS, MdpSpec, RolloutSpec, TrainSpec};
+pub use sections::{
+    EvalSpec, LrSchedule, MAX_TRAIN_STEPS, MdpSpec, PAPER_VARIANT, RolloutSpec, TrainSpec,
+};
 
 use crate::job::JobParams;
 use crate::v1;

@@ -307,7 +307,18 @@ impl Default for TrainSpec {
     }
 }
 
+/// The learned policy as the paper trains it: the CNN regresses the 2-D push with a mean
+/// squared error, on the expert's rollouts only.
+pub const PAPER_VARIANT: &str = "paper: 2-D push regression (MSE) on expert rollouts";
+
 impl TrainSpec {
+    /// Which learned policy these settings train, as reports name its column. Every campaign
+    /// trains the paper's variant today; settings that change the recipe (not just its
+    /// hyper-parameters) get their own name here.
+    pub fn variant(&self) -> &'static str {
+        PAPER_VARIANT
+    }
+
     pub(super) fn validate(&self) -> Result<(), SpecError> {
         let s = self.steps;
         if !(1..=MAX_TRAIN_STEPS).contains(&s) {

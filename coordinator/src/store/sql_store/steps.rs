@@ -73,6 +73,7 @@ where
             first_started_ms: r.try_get("t0")?,
             last_finished_ms: r.try_get("t1")?,
             job_ms: r.try_get("busy")?,
+            cpu_ms: r.try_get("cpu")?,
         })
     }
 
@@ -235,6 +236,7 @@ where
             .bind(records)
             .bind(c.job_id)
             .bind(c.token.as_str())
+            .bind(c.cpu_ms)
             .fetch_optional(&mut *conn)
             .await?;
         let Some(r) = r else {
@@ -278,6 +280,7 @@ where
                         "jid": c.job_id,
                         "tok": c.token,
                         "summ": c.summary_json,
+                        "cpu": c.cpu_ms,
                     })
                 })
                 .collect(),

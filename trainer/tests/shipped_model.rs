@@ -1,0 +1,102 @@
+//! The checkpoint shipped in `models/paper/`: its files are the bytes its provenance names
+//! (the campaign's spec, dataset and checkpoint sha256s), it loads, and evaluated here it
+//! reproduces the Table I rows recorded beside it within their Wilson intervals.
+
+use pushgen_artifacts::sha256_hex;
+use pushgen_sim::CuboidSize;
+use pushgen_sim::evaluation::EvalProtocol;
+use pushgen_trainer::Checkpoint;
+use pushgen_trainer::jobs::run_learned_eval_job;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+fn model_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/paper")
+}
+
+fn read(name: &str) -> Vec<u8> {
+    let path = model_dir().join(name);
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn provenance() -> Value {
+    serde_json::from_slice(&read("provenance.json")).unwrap()
+}
+
+#[test]
+fn the_shipped_files_are_the_bytes_their_provenance_names() {
+    let p = provenance();
+    assert_eq!(
+        sha256_hex(&read("spec.toml")),
+        p["spec_sha256"].as_str().unwrap()
+    );
+    assert_eq!(
+        sha256_hex(&read("checkpoint.json")),
+        p["checkpoint"]["meta_sha256"].as_str().unwrap()
+    );
+    assert_eq!(
+        sha256_hex(&read("checkpoint.safetensors")),
+        p["checkpoint"]["weights_sha256"].as_str().unwrap()
+    );
+    // The campaign's own Table I names the same spec, dataset and checkpoint.
+    let table: Value = serde_json::from_slice(&read("table1.json")).unwrap();
+    let lineage = &table["lineage"];
+    assert_eq!(lineage["campaign_id"], p["campaign_id"]);
+    assert_eq!(lineage["spec_sha256"], p["spec_sha256"]);
+    assert_eq!(lineage["dataset_sha256"], p["dataset_sha256"]);
+    let learned = lineage["columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["policy"] == "learned")
+        .unwrap();
+    let shas: Vec<&str> = learned["built_from"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["sha256"].as_str().unwrap())
+        .collect();
+    assert!(shas.contains(&p["checkpoint"]["meta_sha256"].as_str().unwrap()));
+    assert!(shas.contains(&p["checkpoint"]["weights_sha256"].as_str().unwrap()));
+
+    let ck = Checkpoint::read(&model_dir().join("checkpoint.json")).unwrap();
+    assert_eq!(
+        ck.meta.dataset.manifest_sha256,
+        p["dataset_sha256"].as_str().unwrap()
+    );
+    assert_eq!(ck.meta.step, p["checkpoint"]["step"].as_u64().unwrap());
+}
+
+#[test]
+fn the_shipped_checkpoint_reproduces_its_table_rows() {
+    let ck = Checkpoint::read(&model_dir().join("checkpoint.json")).unwrap();
+    let p = provenance();
+    let rows = p["reproduce"]["rows"].as_array().unwrap();
+    assert!(!rows.is_empty());
+    let trials = p["reproduce"]["trials"].as_u64().unwrap() as usize;
+    let seed = p["reproduce"]["seed"].as_u64().unwrap();
+    // Two rows (one training size, one novel) keep the test short; `models/README.md` has
+    // the command for all sixteen.
+    for row in rows.iter().filter(|r| r["checked_by_test"] == true) {
+        let size = CuboidSize::parse_cm(row["size"].as_str().unwrap()).unwrap();
+        let protocol = EvalProtocol {
+            trials,
+            seed,
+            ..EvalProtocol::default()
+        };
+        let s = run_learned_eval_job(&ck, size, &protocol).unwrap();
+        let lo = row["success_ci95"][0].as_f64().unwrap();
+        let hi = row["success_ci95"][1].as_f64().unwrap();
+        assert!(
+            (lo..=hi).contains(&s.success_rate),
+            "{size}: success {} is outside the recorded [{lo}, {hi}]",
+            s.success_rate
+        );
+        let travel = row["mean_travel_m"].as_f64().unwrap();
+        let got = s.mean_travel_m.unwrap();
+        assert!(
+            (got - travel).abs() <= 0.1 * travel,
+            "{size}: mean travel {got} m, recorded {travel} m"
+        );
+    }
+}

@@ -13,11 +13,13 @@
 set -euo pipefail
 bin=$1 campaign=$2 experts=$3 out=$4 trials=${5:-500} seed=${6:-11}
 root=$(dirname "$(dirname "$campaign")")
-ckpt=$(python3 - "$campaign/report/table1.json" "$root" <<'PY'
+ckpt=$(python3 - "$campaign/report/table1.json" "$root" "$campaign" <<'PY'
 import json, sys
 t = json.load(open(sys.argv[1]))
 c = [c for c in t["lineage"]["columns"] if c["policy"] == "learned"][0]
-print(sys.argv[2] + "/" + [a["key"] for a in c["built_from"] if a["kind"] == "checkpoint_meta"][0])
+key = [a["key"] for a in c["built_from"] if a["kind"] == "checkpoint_meta"][0]
+# Keys are below the campaign's prefix (reports before 2026-12-17 gave them whole).
+print((sys.argv[2] if key.startswith("campaigns/") else sys.argv[3]) + "/" + key)
 PY
 )
 python3 - "$campaign/report/table1.json" <<'PY' | while read -r split size; do

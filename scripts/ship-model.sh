@@ -25,8 +25,10 @@ learned = [c for c in table["lineage"]["columns"] if c["policy"] == "learned"]
 if not learned:
     sys.exit(f"{campaign}: its Table I has no learned column (did the campaign train?)")
 files = {a["kind"]: a for a in learned[0]["built_from"]}
-shutil.copyfile(root / files["checkpoint_meta"]["key"], out / "checkpoint.json")
-shutil.copyfile(root / files["checkpoint"]["key"], out / "checkpoint.safetensors")
+# Keys are below the campaign's prefix (reports before 2026-12-17 gave them whole).
+path = lambda key: root / key if key.startswith("campaigns/") else campaign / key
+shutil.copyfile(path(files["checkpoint_meta"]["key"]), out / "checkpoint.json")
+shutil.copyfile(path(files["checkpoint"]["key"]), out / "checkpoint.safetensors")
 for name in ["spec.toml", "table1.json", "table1.md"]:
     shutil.copyfile(campaign / "report" / name, out / name)
 PY
@@ -45,9 +47,9 @@ PY
     echo "$split $size $r" >>"$rows"
     echo "$split $size: $(echo "$r" | python3 -c 'import json,sys; r=json.load(sys.stdin); print(r["successes"], "/", r["trials"], r["mean_travel_m"])')" >&2
 done
-python3 - "$out" "$rows" <<'PY'
+python3 - "$out" "$rows" "$(basename "$campaign")" <<'PY'
 import hashlib, json, sys, pathlib
-out, rows = pathlib.Path(sys.argv[1]), sys.argv[2]
+out, rows, campaign_id = pathlib.Path(sys.argv[1]), sys.argv[2], sys.argv[3]
 sha = lambda p: hashlib.sha256((out / p).read_bytes()).hexdigest()
 table = json.loads((out / "table1.json").read_text())
 lineage = table["lineage"]
@@ -68,7 +70,7 @@ for line in open(rows):
         "mean_travel_m": r["mean_travel_m"], "checked_by_test": check,
     })
 provenance = {
-    "campaign_id": lineage["campaign_id"],
+    "campaign_id": campaign_id,
     "variant": learned["variant"],
     "spec_sha256": lineage["spec_sha256"],
     "dataset_sha256": lineage["dataset_sha256"],
@@ -91,5 +93,5 @@ assert provenance["checkpoint"]["meta_sha256"] == files["checkpoint_meta"]["sha2
 assert provenance["checkpoint"]["weights_sha256"] == files["checkpoint"]["sha256"]
 assert sha("spec.toml") == lineage["spec_sha256"]
 (out / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
-print(f"shipped step {meta['step']} of campaign {lineage['campaign_id']} in {out}")
+print(f"shipped step {meta['step']} of campaign {campaign_id} in {out}")
 PY

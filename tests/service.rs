@@ -449,7 +449,6 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     // its checkpoints record, and the last checkpoint, which every learned cell evaluated.
     let artifacts = data.join("artifacts");
     let lineage = &report["lineage"];
-    assert_eq!(lineage["campaign_id"], id.as_str());
     let spec_toml =
         std::fs::read(artifacts.join(format!("campaigns/{id}/report/spec.toml"))).unwrap();
     assert_eq!(lineage["spec_sha256"], sha256_hex(&spec_toml));
@@ -482,11 +481,12 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
         .of_kind(ArtifactKind::Checkpoint)
         .find(|e| e.key == last_meta.key.replace(".json", ".safetensors"))
         .unwrap();
+    let relative = pushgen_artifacts::keys::campaign_relative_key;
     assert_eq!(
         built_from,
         [
-            (last_meta.key.as_str(), last_meta.sha256.as_str()),
-            (last_weights.key.as_str(), last_weights.sha256.as_str())
+            (relative(&last_meta.key), last_meta.sha256.as_str()),
+            (relative(&last_weights.key), last_weights.sha256.as_str())
         ]
     );
     // Rollout strips of the learned policy, stored with the report: two training sizes and

@@ -71,7 +71,12 @@ impl EvalRecord {
     }
 
     /// The record with the artifacts its policy was built from (kept sorted by key).
+    /// Keys are kept below their campaign's prefix, so that the same policy gives the same
+    /// record in any campaign (docs/SERVICE-CONTRACT.md, "Determinism").
     pub fn built_from(mut self, mut artifacts: Vec<ArtifactRef>) -> Self {
+        for a in &mut artifacts {
+            a.key = crate::keys::campaign_relative_key(&a.key).to_string();
+        }
         artifacts.sort_by(|a, b| a.key.cmp(&b.key));
         artifacts.dedup();
         self.policy_artifacts = artifacts;

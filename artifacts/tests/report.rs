@@ -92,7 +92,6 @@ const SPEC_TOML: &str = "name = \"lineage\"\nseed = 7\n";
 
 fn provenance() -> Provenance {
     Provenance {
-        campaign_id: "c5".into(),
         spec_toml: SPEC_TOML.into(),
         dataset_sha256: Some("d".repeat(64)),
     }
@@ -135,7 +134,6 @@ fn the_table_names_the_spec_dataset_checkpoint_and_variant_it_came_from() {
         .collect();
     let t = Table1::build(&records, dataset(), &provenance()).unwrap();
     let l = &t.lineage;
-    assert_eq!(l.campaign_id, "c5");
     assert_eq!(l.spec_sha256, sha256_hex(SPEC_TOML.as_bytes()));
     assert_eq!(l.dataset_sha256.as_deref(), Some(&*"d".repeat(64)));
     let policies: Vec<&str> = l.columns.iter().map(|c| c.policy.as_str()).collect();
@@ -144,7 +142,15 @@ fn the_table_names_the_spec_dataset_checkpoint_and_variant_it_came_from() {
     // Two expert files, one per training size; the one checkpoint of all learned cells, meta
     // first (sorted by key).
     assert_eq!(l.columns[1].built_from.len(), 2);
-    assert_eq!(l.columns[2].built_from, [ckpt.clone(), weights.clone()]);
+    // Keys below the campaign's prefix: the same policy gives the same table in any campaign.
+    let relative = |a: &ArtifactRef| ArtifactRef {
+        key: pushgen_artifacts::keys::campaign_relative_key(&a.key).to_string(),
+        ..a.clone()
+    };
+    assert_eq!(
+        l.columns[2].built_from,
+        [relative(&ckpt), relative(&weights)]
+    );
     assert_eq!(l.columns[2].variant.as_deref(), Some("paper"));
 
     let md = t.to_markdown();
@@ -154,7 +160,7 @@ fn the_table_names_the_spec_dataset_checkpoint_and_variant_it_came_from() {
         "- baseline: built from no artifact".to_string(),
         "- expert, built from:".to_string(),
         "- learned, variant \"paper\", built from:".to_string(),
-        format!("`{}` sha256 `{}`", ckpt.key, ckpt.sha256),
+        format!("`{}` sha256 `{}`", relative(&ckpt).key, ckpt.sha256),
     ] {
         assert!(md.contains(&want), "{want} is not in\n{md}");
     }

@@ -41,7 +41,6 @@ fn the_shipped_files_are_the_bytes_their_provenance_names() {
     // The campaign's own Table I names the same spec, dataset and checkpoint.
     let table: Value = serde_json::from_slice(&read("table1.json")).unwrap();
     let lineage = &table["lineage"];
-    assert_eq!(lineage["campaign_id"], p["campaign_id"]);
     assert_eq!(lineage["spec_sha256"], p["spec_sha256"]);
     assert_eq!(lineage["dataset_sha256"], p["dataset_sha256"]);
     let learned = lineage["columns"]

@@ -341,7 +341,6 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
     let partial = Manifest::build(ctx.campaign_id(), spec_json.clone(), listed.clone())?;
     let dataset: DatasetCounts = partial.dataset_counts();
     let provenance = Provenance {
-        campaign_id: ctx.campaign_id().to_string(),
         spec_toml: ctx.spec.to_toml(),
         dataset_sha256: (dataset.shards > 0).then(|| partial.dataset_sha256()),
     };

@@ -68,8 +68,6 @@ pub struct Table1Row {
 /// Where a campaign's Table I came from, as its report job knows it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Provenance {
-    /// The campaign.
-    pub campaign_id: String,
     /// The campaign spec as canonical TOML (`CampaignSpec::to_toml`).
     pub spec_toml: String,
     /// The dataset's identity ([`crate::dataset_sha256`] of the campaign's shards); `None`
@@ -92,8 +90,6 @@ pub struct ColumnLineage {
 /// The exact inputs of a Table I.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Lineage {
-    /// The campaign.
-    pub campaign_id: String,
     /// sha256 of the spec's canonical TOML (`report/spec.toml`).
     pub spec_sha256: String,
     /// The dataset's identity, as checkpoints record it (`dataset.manifest_sha256`).
@@ -353,7 +349,6 @@ impl Lineage {
     /// them all).
     pub fn to_markdown(&self) -> String {
         let mut md = String::from("\n## Lineage\n\n");
-        md.push_str(&format!("- campaign: `{}`\n", self.campaign_id));
         md.push_str(&format!(
             "- spec: sha256 `{}` (`report/spec.toml`)\n",
             self.spec_sha256
@@ -422,7 +417,6 @@ fn lineage(records: &[EvalRecord], provenance: &Provenance) -> Result<Lineage> {
         });
     }
     Ok(Lineage {
-        campaign_id: provenance.campaign_id.clone(),
         spec_sha256: sha256_hex(provenance.spec_toml.as_bytes()),
         dataset_sha256: provenance.dataset_sha256.clone(),
         columns,

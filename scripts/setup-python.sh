@@ -2,7 +2,8 @@
 # Idempotent set-up of the project-local Python that the artifacts tests use.
 #
 # Creates the virtual environment `.venv` (ignored by git) with `python3 -m venv` when it is
-# missing, and pip-installs numpy, safetensors and moto[server] into it when any is missing.
+# missing, and pip-installs numpy, safetensors, moto[server], grpcio and grpcio-tools (the policy
+# server's Python client) into it when any is missing.
 # Another script (scripts/setup-torch.sh) adds torch to the same `.venv`; this one never
 # installs torch. Prints what it did on stderr; exits non-zero when the set-up failed.
 #
@@ -18,18 +19,19 @@ if [[ ! -x "$py" ]]; then
     python3 -m venv "$venv"
 fi
 
-# Succeeds when numpy, safetensors and moto (with its server) are importable.
+# Succeeds when numpy, safetensors, moto (with its server) and grpc (with its tools) are
+# importable.
 have() {
     "$py" - <<'PY' 2>/dev/null
 import importlib
-for m in ("numpy", "safetensors.numpy", "moto", "moto.server", "flask"):
+for m in ("numpy", "safetensors.numpy", "moto", "moto.server", "flask", "grpc", "grpc_tools.protoc"):
     importlib.import_module(m)
 PY
 }
 
 if ! have; then
-    echo "setup-python: installing numpy safetensors moto[server] into $venv" >&2
-    "$py" -m pip install --quiet --disable-pip-version-check --no-cache-dir numpy safetensors "moto[server]"
+    echo "setup-python: installing numpy safetensors moto[server] grpcio grpcio-tools into $venv" >&2
+    "$py" -m pip install --quiet --disable-pip-version-check --no-cache-dir numpy safetensors "moto[server]" grpcio grpcio-tools
     have || { echo "setup-python: packages still not importable after pip install" >&2; exit 1; }
 fi
-echo "setup-python: $py has numpy, safetensors and moto[server]" >&2
+echo "setup-python: $py has numpy, safetensors, moto[server], grpcio and grpcio-tools" >&2

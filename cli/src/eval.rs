@@ -7,7 +7,7 @@ use clap::{Args, ValueEnum};
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, evaluate};
 use pushgen_sim::mdp::ExpertPolicy;
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld};
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PhysicsScale, PushWorld};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -39,6 +39,15 @@ pub struct EvalArgs {
     /// Directory of the expert (from `pushgen expert build`).
     #[arg(long, env = "PUSHGEN_EXPERT")]
     expert: Option<PathBuf>,
+    /// Multiplies the table-cuboid friction coefficient (robustness: off the training world).
+    #[arg(long, env = "PUSHGEN_MU_TABLE_SCALE", default_value_t = 1.0)]
+    mu_table_scale: f64,
+    /// Multiplies the fingertip-cuboid friction coefficient.
+    #[arg(long, env = "PUSHGEN_MU_FINGER_SCALE", default_value_t = 1.0)]
+    mu_finger_scale: f64,
+    /// Multiplies the cuboid's mass.
+    #[arg(long, env = "PUSHGEN_MASS_SCALE", default_value_t = 1.0)]
+    mass_scale: f64,
     /// Print one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
@@ -55,7 +64,15 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         (1..=1000).contains(&a.push_budget),
         "--push-budget must be between 1 and 1000"
     );
-    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default())?;
+    let scale = PhysicsScale {
+        mu_table: a.mu_table_scale,
+        mu_finger: a.mu_finger_scale,
+        mass: a.mass_scale,
+    };
+    let world = PushWorld::new(
+        CuboidParams::new(size).scaled(&scale)?,
+        PhysicsParams::default(),
+    )?;
     let protocol = EvalProtocol {
         trials: a.trials,
         seed: a.seed,
@@ -74,7 +91,11 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         }
     };
     if a.json {
-        println!("{}", summary.to_json());
+        let mut json = summary.to_json();
+        if !scale.is_none() {
+            json["physics_scale"] = serde_json::to_value(scale)?;
+        }
+        println!("{json}");
     } else {
         println!("{}", summary.table_row());
     }

@@ -1,10 +1,13 @@
 //! `pushgen render`: PNG pictures of a seeded scene. A top view (table grid, cuboid, fingertip,
 //! the goal orientations), the two observation channels, and with `--pushes N` a strip of the
-//! scene after each of N random pushes.
+//! scene after each of N random pushes. Also the depth sensor's whole point cloud of the scene
+//! (`point_cloud.f32`, with the fingertip and the frame in `point_cloud.json`), what a robot
+//! would send the policy server (`trainer/python/act_client.py`).
 
 use anyhow::Context;
 use clap::Args;
 use pushgen_sim::geometry::{GOAL_MAX_DEG, GOAL_MIN_DEG};
+use pushgen_sim::point_cloud::{OpticalPose, optical_point_cloud};
 use pushgen_sim::world::FINGERTIP_RADIUS;
 use pushgen_sim::{
     CuboidParams, CuboidSize, DepthCamera, Footprint, Observation, PhysicsParams, Pose2,
@@ -32,6 +35,36 @@ pub struct RenderArgs {
     pushes: usize,
 }
 
+/// Writes the sensor's point cloud of `scene` as raw little-endian f32 (x, y, z a point,
+/// optical frame of the camera) and what it is in a JSON file beside it.
+fn write_point_cloud(
+    renderer: &mut Renderer,
+    scene: &SceneState,
+    size: CuboidSize,
+    out: &Path,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let camera = *renderer.camera();
+    let pose = OpticalPose::of_camera(&camera)?;
+    let cloud = optical_point_cloud(&pose, renderer.cast_all(scene, None));
+    let bytes: Vec<u8> = cloud.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let data = out.join("point_cloud.f32");
+    std::fs::write(&data, bytes).with_context(|| format!("writing {}", data.display()))?;
+    let about = serde_json::json!({
+        "data": "point_cloud.f32",
+        "format": "little-endian float32, x y z a point, m",
+        "frame": "optical frame of the camera (x right in its image, y down, z along its axis)",
+        "points": cloud.len() / 3,
+        "camera": camera,
+        "fingertip": [scene.fingertip.x, scene.fingertip.y],
+        "cuboid": {"x": scene.cuboid.x, "y": scene.cuboid.y, "ori_deg": scene.cuboid.ori_deg()},
+        "size_cm": size.cm(),
+    });
+    let meta = out.join("point_cloud.json");
+    std::fs::write(&meta, serde_json::to_vec_pretty(&about)?)
+        .with_context(|| format!("writing {}", meta.display()))?;
+    Ok(vec![data, meta])
+}
+
 /// Side of a top-view picture, pixels, and the table span it shows, m.
 const VIEW_PX: u32 = 480;
 const VIEW_SPAN_M: f64 = 0.5;
@@ -56,6 +89,7 @@ pub fn run(a: RenderArgs) -> anyhow::Result<()> {
     let (x, y) = observation_channels(&obs)?;
     written.push(save(&x, &a.out.join("observation_x.png"))?);
     written.push(save(&y, &a.out.join("observation_y.png"))?);
+    written.extend(write_point_cloud(&mut renderer, &scene, size, &a.out)?);
 
     if a.pushes > 0 {
         let mut frames = vec![top];

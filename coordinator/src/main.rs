@@ -150,20 +150,9 @@ fn secs(name: &str, v: f64) -> anyhow::Result<Duration> {
 }
 
 async fn serve(a: ServeArgs) -> anyhow::Result<()> {
-    let token = std::fs::read_to_string(&a.token_file)
-        .with_context(|| format!("reading the token file {}", a.token_file.display()))?
-        .trim()
-        .to_string();
-    anyhow::ensure!(
-        !token.is_empty(),
-        "the token file {} is empty: put the bearer token in it",
-        a.token_file.display()
-    );
+    let token = pushgen_proto::token_from(None, Some(&a.token_file))?;
     let tls = match (&a.tls_cert, &a.tls_key) {
-        (Some(c), Some(k)) => Some(TlsFiles {
-            cert_pem: std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
-            key_pem: std::fs::read(k).with_context(|| format!("reading {}", k.display()))?,
-        }),
+        (Some(c), Some(k)) => Some(TlsFiles::read(c, k).map_err(anyhow::Error::msg)?),
         _ => None,
     };
     let store = store::open(&a.db)

@@ -1,5 +1,6 @@
-//! Connecting to the coordinator: a channel (plain or TLS), and the two service clients with
-//! a bearer-token interceptor that adds `authorization: Bearer <token>` to every call.
+//! Connecting to the coordinator or the policy server: a channel (plain or TLS), and the
+//! service clients (`Campaigns`, `Workers`, `PushPolicy`) with a bearer-token interceptor
+//! that adds `authorization: Bearer <token>` to every call.
 //!
 //! ```no_run
 //! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
@@ -13,6 +14,7 @@
 //! # let _ = id; Ok(()) }
 //! ```
 
+use crate::policy_v1::push_policy_client::PushPolicyClient;
 use crate::v1::campaigns_client::CampaignsClient;
 use crate::v1::workers_client::WorkersClient;
 use tonic::metadata::{Ascii, MetadataValue};
@@ -147,6 +149,18 @@ pub fn workers_client(
 ) -> Result<WorkersClient<AuthChannel>, ClientError> {
     Ok(
         WorkersClient::with_interceptor(channel, BearerToken::new(token)?)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES),
+    )
+}
+
+/// A `PushPolicy` client (the policy server's) on `channel` with the token.
+pub fn policy_client(
+    channel: Channel,
+    token: &str,
+) -> Result<PushPolicyClient<AuthChannel>, ClientError> {
+    Ok(
+        PushPolicyClient::with_interceptor(channel, BearerToken::new(token)?)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
     )

@@ -57,7 +57,7 @@ impl Default for DepthCamera {
 }
 
 impl DepthCamera {
-    fn frame(&self) -> CameraFrame {
+    pub(crate) fn frame(&self) -> CameraFrame {
         let eye = Vector::new(self.eye[0] as f32, self.eye[1] as f32, self.eye[2] as f32);
         let target = Vector::new(
             self.target[0] as f32,
@@ -85,7 +85,9 @@ impl DepthCamera {
         [d.x, d.y, d.z]
     }
 
-    /// Where a world point lands in the image, as fractional (row, col), or None behind the camera.
+    /// Where a world point lands in the image, as fractional (row, col) with pixel centres at
+    /// whole numbers, or None behind the camera. The same arithmetic (f32) as the renderer's
+    /// rays, so the point a pixel's ray met projects back onto that pixel.
     pub fn project(&self, p: [f64; 3]) -> Option<(f64, f64)> {
         self.frame()
             .project(Vector::new(p[0] as f32, p[1] as f32, p[2] as f32))
@@ -93,8 +95,9 @@ impl DepthCamera {
     }
 }
 
+/// The camera's basis and intrinsics in f32, the arithmetic every ray and projection uses.
 #[derive(Clone, Copy)]
-struct CameraFrame {
+pub(crate) struct CameraFrame {
     eye: Vector,
     forward: Vector,
     right: Vector,
@@ -111,7 +114,7 @@ impl CameraFrame {
         (self.forward + self.right * u - self.up * v).normalize()
     }
 
-    fn project(&self, p: Vector) -> Option<(f32, f32)> {
+    pub(crate) fn project(&self, p: Vector) -> Option<(f32, f32)> {
         let rel = p - self.eye;
         let z = rel.dot(self.forward);
         if z <= 1e-6 {
@@ -238,9 +241,34 @@ impl Renderer {
     pub fn cast(&mut self, scene: &SceneState, rng: Option<&mut dyn rand::RngCore>) -> &[PixelHit] {
         self.place(scene);
         self.hits.clear();
-        let Some((r0, r1, c0, c1)) = self.cuboid_pixel_window(scene) else {
+        let Some(window) = self.cuboid_pixel_window(scene) else {
             return &self.hits;
         };
+        self.cast_window(window, rng);
+        &self.hits
+    }
+
+    /// Casts every pixel's ray in `scene`, as a real depth sensor does: table, fingertip and
+    /// cuboid returns (a ray that meets nothing within range gives none). This is what
+    /// [`crate::point_cloud`] turns back into the observation.
+    pub fn cast_all(
+        &mut self,
+        scene: &SceneState,
+        rng: Option<&mut dyn rand::RngCore>,
+    ) -> &[PixelHit] {
+        self.place(scene);
+        self.hits.clear();
+        let window = (0, self.camera.height - 1, 0, self.camera.width - 1);
+        self.cast_window(window, rng);
+        &self.hits
+    }
+
+    /// Casts the rays of the inclusive pixel window (rows, cols) into `self.hits`.
+    fn cast_window(
+        &mut self,
+        (r0, r1, c0, c1): (usize, usize, usize, usize),
+        rng: Option<&mut dyn rand::RngCore>,
+    ) {
         let mut noise = NoiseSource::new(self.camera.depth_noise_at_1m, rng);
         let qp = self.world.query_pipeline();
         let max = self.camera.max_range as f32;
@@ -270,7 +298,6 @@ impl Renderer {
                 });
             }
         }
-        &self.hits
     }
 
     /// Renders the observation of `scene` into `out` (resized and cleared as needed).

@@ -1,6 +1,7 @@
 //! The pushing world of pushgen: a fingertip pushing a cuboid on a table (rapier3d), the
-//! paper's push actions, collision-free fingertip navigation, a simulated depth camera, and a
-//! quasi-static reference model to check the physics against.
+//! paper's push actions, collision-free fingertip navigation, a simulated depth camera (and the
+//! way back from a real sensor's point cloud to its image), and a quasi-static reference model
+//! to check the physics against.
 //!
 //! A pure library: no async, no files, no network. Every result is a deterministic function of
 //! its inputs (and of an explicit seed where randomness is involved).
@@ -13,6 +14,7 @@ pub mod failure;
 pub mod geometry;
 pub mod mdp;
 pub mod navigation;
+pub mod point_cloud;
 pub mod policy;
 pub mod quasi_static;
 pub mod rollout;
@@ -24,4 +26,6 @@ pub use camera::{DepthCamera, Observation, Renderer};
 pub use geometry::{CuboidSize, Footprint, Pose2, Vec2};
 pub use navigation::{Navigator, Path};
 pub use policy::{Policy, PolicyError, PolicyStep};
-pub use world::{CuboidParams, PhysicsParams, PushOutcome, PushWorld, SceneState, SimError};
+pub use world::{
+    CuboidParams, PhysicsParams, PhysicsScale, PushOutcome, PushWorld, SceneState, SimError,
+};

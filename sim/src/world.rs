@@ -74,6 +74,60 @@ impl CuboidParams {
     }
 }
 
+/// Multipliers of a cuboid's physical properties, to evaluate a policy off the world it was
+/// trained in (robustness tables); [`PhysicsScale::NONE`] is the training world.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PhysicsScale {
+    /// Multiplies the table-cuboid friction coefficient.
+    pub mu_table: f64,
+    /// Multiplies the fingertip-cuboid friction coefficient.
+    pub mu_finger: f64,
+    /// Multiplies the mass.
+    pub mass: f64,
+}
+
+impl PhysicsScale {
+    /// No change.
+    pub const NONE: PhysicsScale = PhysicsScale {
+        mu_table: 1.0,
+        mu_finger: 1.0,
+        mass: 1.0,
+    };
+
+    /// Whether this changes nothing.
+    pub fn is_none(&self) -> bool {
+        *self == Self::NONE
+    }
+}
+
+impl Default for PhysicsScale {
+    fn default() -> Self {
+        Self::NONE
+    }
+}
+
+impl CuboidParams {
+    /// These parameters with the friction coefficients and the mass multiplied by `scale`,
+    /// checked against the supported ranges.
+    pub fn scaled(self, scale: &PhysicsScale) -> Result<Self, SimError> {
+        for (name, v) in [
+            ("mu_table scale", scale.mu_table),
+            ("mu_finger scale", scale.mu_finger),
+            ("mass scale", scale.mass),
+        ] {
+            check_range(name, v, 0.01, 100.0)?;
+        }
+        let scaled = Self {
+            mu_table: self.mu_table * scale.mu_table,
+            mu_finger: self.mu_finger * scale.mu_finger,
+            mass: self.mass * scale.mass,
+            ..self
+        };
+        scaled.validate()?;
+        Ok(scaled)
+    }
+}
+
 /// How the physics is stepped and when a push counts as finished.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PhysicsParams {

@@ -200,3 +200,51 @@ pub fn random_touching_scene(w: &PushWorld, rng: &mut ChaCha8Rng) -> SceneState 
         }
     }
 }
+
+#[test]
+fn a_scaled_world_has_the_scaled_physics_and_refuses_what_it_cannot_simulate() {
+    use pushgen_sim::PhysicsScale;
+    let nominal = CuboidParams::new(size_6x14());
+    let scale = PhysicsScale {
+        mu_table: 0.7,
+        mu_finger: 1.3,
+        mass: 2.0,
+    };
+    let scaled = nominal.scaled(&scale).unwrap();
+    assert!((scaled.mu_table - 0.7 * nominal.mu_table).abs() < 1e-12);
+    assert!((scaled.mu_finger - 1.3 * nominal.mu_finger).abs() < 1e-12);
+    assert!((scaled.mass - 2.0 * nominal.mass).abs() < 1e-12);
+    assert_eq!(nominal.scaled(&PhysicsScale::NONE).unwrap(), nominal);
+    // A friction the simulator does not support is refused by name, as are silly scales.
+    let e = nominal
+        .scaled(&PhysicsScale {
+            mu_table: 10.0,
+            ..PhysicsScale::NONE
+        })
+        .unwrap_err();
+    assert!(e.to_string().contains("mu_table"), "{e}");
+    for bad in [0.0, -1.0, f64::NAN] {
+        let e = nominal
+            .scaled(&PhysicsScale {
+                mass: bad,
+                ..PhysicsScale::NONE
+            })
+            .unwrap_err();
+        assert!(e.to_string().contains("mass scale"), "{e}");
+    }
+    // The scaled world pushes differently: fingertip friction changes how an off-centre
+    // push turns the cuboid.
+    let physics = PhysicsParams::default();
+    let turn = |params: CuboidParams| {
+        let w = PushWorld::new(params, physics).unwrap();
+        push_along_long_side(&w, 0.85).theta
+    };
+    let grippy = nominal
+        .scaled(&PhysicsScale {
+            mu_finger: 2.0,
+            ..PhysicsScale::NONE
+        })
+        .unwrap();
+    let (a, b) = (turn(nominal), turn(grippy));
+    assert!((a - b).abs() > 1e-3, "nominal {a} rad, grippy {b} rad");
+}

@@ -15,7 +15,7 @@ use crate::data::{DataConfig, ShardSource};
 use crate::policy::{EvalError, evaluate_checkpoint};
 use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
 use pushgen_proto::LrSchedule;
-use pushgen_sim::CuboidSize;
+use pushgen_sim::CuboidParams;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -112,15 +112,15 @@ pub fn run_train_job(
 }
 
 /// Runs an `evaluate(learned, size)` job: `trials` seeded trials of the checkpoint's policy
-/// (libtorch single-threaded per trial; trials in parallel on rayon's pool).
+/// on `cuboid` (libtorch single-threaded per trial; trials in parallel on rayon's pool).
 pub fn run_learned_eval_job(
     checkpoint: &Checkpoint,
-    size: CuboidSize,
+    cuboid: CuboidParams,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
     let before = tch::get_num_threads();
     tch::set_num_threads(1);
-    let out = evaluate_checkpoint(checkpoint, size, protocol);
+    let out = evaluate_checkpoint(checkpoint, cuboid, protocol);
     tch::set_num_threads(before);
     out
 }

@@ -5,7 +5,8 @@
 //! This is the only crate of the workspace that links libtorch (`scripts/setup-torch.sh`
 //! installs it). Entry points for the service: [`jobs::run_train_job`] and
 //! [`jobs::run_learned_eval_job`]; for tools: [`train::train`], [`policy::evaluate_checkpoint`],
-//! [`bench::bench`].
+//! [`bench::bench`]; for a robot: [`serve::run`] (the policy server, `pushgen-trainer
+//! serve-policy`) and [`remote::RemotePolicy`] (its client as a policy of the harness).
 
 pub mod adam;
 pub mod arch;
@@ -15,7 +16,9 @@ pub mod data;
 pub mod jobs;
 pub mod model;
 pub mod policy;
+pub mod remote;
 pub mod rollouts;
+pub mod serve;
 pub mod service;
 pub mod train;
 

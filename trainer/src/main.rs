@@ -7,15 +7,18 @@ use anyhow::{Context, bail, ensure};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pushgen_artifacts::keys::manifest_key;
 use pushgen_proto::LrSchedule;
-use pushgen_sim::CuboidSize;
 use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::failure::FailureMode;
 use pushgen_sim::mdp::{ExpertPolicy, Solution, StateSpace};
+use pushgen_sim::point_cloud::Segmentation;
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsScale};
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
 use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
 use pushgen_trainer::policy::diagnose_checkpoint;
+use pushgen_trainer::remote::{RemoteInput, evaluate_remote};
 use pushgen_trainer::rollouts::{GenerateSpec, coarse_space, generate};
+use pushgen_trainer::serve::ServePolicyConfig;
 use pushgen_trainer::{Checkpoint, Control, DirCheckpointStore, DirShardSource};
 use serde_json::json;
 use std::io::IsTerminal;
@@ -74,6 +77,12 @@ enum Command {
     Failures(FailuresArgs),
     /// Training throughput (Adam, MSE) and batch-1 inference latency of the model.
     Bench(BenchArgs),
+    /// Serve a checkpoint's learned policy over gRPC (`Act`: an image, or a point cloud and
+    /// the fingertip, in; the push out) for a robot or `eval --policy-endpoint`.
+    ServePolicy(ServePolicyArgs),
+    /// Latency and throughput of a policy server's `Act`: p50/p99 per call and calls/s for
+    /// each number of concurrent clients.
+    BenchPolicy(BenchPolicyArgs),
     /// Build MDP experts and write expert rollouts into an artifact directory, laid out like a
     /// campaign's (shards + manifest.json under campaigns/ID/).
     GenData(GenDataArgs),
@@ -84,9 +93,56 @@ enum Command {
 
 #[derive(Args)]
 struct EvalArgs {
-    /// The checkpoint's JSON metadata (its .safetensors beside it).
-    #[arg(long, env = "PUSHGEN_CHECKPOINT")]
-    checkpoint: PathBuf,
+    /// The checkpoint's JSON metadata (its .safetensors beside it); or --policy-endpoint.
+    #[arg(
+        long,
+        env = "PUSHGEN_CHECKPOINT",
+        required_unless_present = "policy_endpoint"
+    )]
+    checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    trials: TrialArgs,
+    /// Drive every push through a policy server (`serve-policy`) at this gRPC endpoint
+    /// instead of a checkpoint in this process.
+    #[arg(long, env = "PUSHGEN_POLICY_ENDPOINT", conflicts_with = "checkpoint")]
+    policy_endpoint: Option<String>,
+    /// What each call sends the policy server: the rendered image, or the simulated
+    /// sensor's whole point cloud for the server to segment.
+    #[arg(long, env = "PUSHGEN_POLICY_INPUT", value_enum, default_value_t = RemoteInput::Image)]
+    policy_input: RemoteInput,
+    #[command(flatten)]
+    client: ClientArgs,
+    #[command(flatten)]
+    physics: PhysicsScaleArgs,
+}
+
+/// The cuboid's physics off its training world (robustness evaluations).
+#[derive(Args)]
+struct PhysicsScaleArgs {
+    /// Multiplies the table-cuboid friction coefficient.
+    #[arg(long, env = "PUSHGEN_MU_TABLE_SCALE", default_value_t = 1.0)]
+    mu_table_scale: f64,
+    /// Multiplies the fingertip-cuboid friction coefficient.
+    #[arg(long, env = "PUSHGEN_MU_FINGER_SCALE", default_value_t = 1.0)]
+    mu_finger_scale: f64,
+    /// Multiplies the cuboid's mass.
+    #[arg(long, env = "PUSHGEN_MASS_SCALE", default_value_t = 1.0)]
+    mass_scale: f64,
+}
+
+impl PhysicsScaleArgs {
+    fn scale(&self) -> PhysicsScale {
+        PhysicsScale {
+            mu_table: self.mu_table_scale,
+            mu_finger: self.mu_finger_scale,
+            mass: self.mass_scale,
+        }
+    }
+}
+
+/// The seeded trials of an evaluation.
+#[derive(Args)]
+struct TrialArgs {
     /// Footprint in cm, e.g. 6x14.
     #[arg(long, env = "PUSHGEN_SIZE")]
     size: String,
@@ -104,14 +160,111 @@ struct EvalArgs {
     json: bool,
 }
 
+/// The bearer token and TLS trust of the server a command calls (the coordinator or a policy
+/// server).
+#[derive(Args)]
+struct ClientArgs {
+    /// The server's bearer token (or use --token-file).
+    #[arg(long, env = "PUSHGEN_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// A file holding the server's bearer token.
+    #[arg(long, env = "PUSHGEN_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
+    /// PEM of a CA to trust for an https:// endpoint (a server serving TLS).
+    #[arg(long, env = "PUSHGEN_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+}
+
+impl ClientArgs {
+    fn token_and_tls(&self) -> anyhow::Result<(String, Option<pushgen_proto::ClientTls>)> {
+        let token = pushgen_proto::token_from(self.token.clone(), self.token_file.as_deref())?;
+        let tls = match &self.tls_ca {
+            Some(p) => Some(pushgen_proto::ClientTls {
+                ca_pem: Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+                domain: None,
+            }),
+            None => None,
+        };
+        Ok((token, tls))
+    }
+}
+
 #[derive(Args)]
 struct FailuresArgs {
+    /// The checkpoint's JSON metadata (its .safetensors beside it).
+    #[arg(long, env = "PUSHGEN_CHECKPOINT")]
+    checkpoint: PathBuf,
     #[command(flatten)]
-    eval: EvalArgs,
+    trials: TrialArgs,
     /// The MDP expert of the size (`expert.bin` of `pushgen expert build`, or a campaign's
     /// `experts/SIZE/expert.pge`): finds where the policy departed from it.
     #[arg(long, env = "PUSHGEN_EXPERT")]
     expert: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ServePolicyArgs {
+    /// The checkpoint's JSON metadata (its .safetensors beside it), e.g.
+    /// models/paper/checkpoint.json.
+    #[arg(long, env = "PUSHGEN_CHECKPOINT")]
+    checkpoint: PathBuf,
+    /// gRPC address to listen on (port 0: a free port). The bound addresses are printed on
+    /// stdout as one JSON line, {"grpc": ..., "metrics": ...}.
+    #[arg(long, env = "PUSHGEN_POLICY_LISTEN", default_value = "127.0.0.1:7090")]
+    listen: String,
+    /// Address of the `/metrics` HTTP server (none if not given).
+    #[arg(long, env = "PUSHGEN_POLICY_METRICS_LISTEN")]
+    metrics_listen: Option<String>,
+    /// The bearer token every call must carry (or use --token-file).
+    #[arg(long, env = "PUSHGEN_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// A file holding the bearer token.
+    #[arg(long, env = "PUSHGEN_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
+    /// TLS certificate chain (PEM); with --tls-key, serve TLS.
+    #[arg(long, env = "PUSHGEN_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, env = "PUSHGEN_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Most concurrent requests one network call runs.
+    #[arg(long, env = "PUSHGEN_POLICY_MAX_BATCH", default_value_t = 32)]
+    max_batch: usize,
+    /// Point clouds: a point at most this high above the table is table, m (the default
+    /// reproduces the simulator's segmentation; a real sensor needs more than its noise).
+    #[arg(long, env = "PUSHGEN_TABLE_MARGIN_M", default_value_t = Segmentation::SIMULATOR.table_margin)]
+    table_margin_m: f64,
+    /// Point clouds: a point within the fingertip's radius plus this of its centre is
+    /// fingertip, m.
+    #[arg(long, env = "PUSHGEN_FINGERTIP_MARGIN_M", default_value_t = Segmentation::SIMULATOR.fingertip_margin)]
+    fingertip_margin_m: f64,
+}
+
+#[derive(Args)]
+struct BenchPolicyArgs {
+    /// The policy server's gRPC endpoint.
+    #[arg(
+        long,
+        env = "PUSHGEN_POLICY_ENDPOINT",
+        default_value = "http://127.0.0.1:7090"
+    )]
+    endpoint: String,
+    #[command(flatten)]
+    client: ClientArgs,
+    /// What each call sends.
+    #[arg(long, env = "PUSHGEN_POLICY_INPUT", value_enum, default_value_t = RemoteInput::Image)]
+    input: RemoteInput,
+    /// Concurrent clients of each round, e.g. 1,8 (each on its own connection).
+    #[arg(
+        long,
+        env = "PUSHGEN_BENCH_CLIENTS",
+        value_delimiter = ',',
+        default_value = "1,8"
+    )]
+    clients: Vec<usize>,
+    /// Seconds each round calls for (after one warm-up call per client).
+    #[arg(long, env = "PUSHGEN_BENCH_SECONDS", default_value_t = 10.0)]
+    seconds: f64,
 }
 
 #[derive(Args)]
@@ -216,7 +369,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     // A service logs what it does; the one-shot commands only their warnings.
     let default_level = match cli.command {
-        Command::Serve(_) => "info",
+        Command::Serve(_) | Command::ServePolicy(_) => "info",
         _ => "warn",
     };
     tracing_subscriber::fmt()
@@ -241,6 +394,8 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(a) => eval(a),
         Command::Failures(a) => failures(a),
         Command::Bench(a) => bench_cmd(a, device),
+        Command::ServePolicy(a) => serve_policy(a, device),
+        Command::BenchPolicy(a) => bench_policy(a),
         Command::GenData(a) => gen_data(a),
         Command::Train(a) => train_cmd(a, device),
     }
@@ -255,15 +410,8 @@ struct ServeArgs {
         default_value = "http://127.0.0.1:7070"
     )]
     endpoint: String,
-    /// The bearer token (or use --token-file).
-    #[arg(long, env = "PUSHGEN_TOKEN", hide_env_values = true)]
-    token: Option<String>,
-    /// A file holding the bearer token.
-    #[arg(long, env = "PUSHGEN_TOKEN_FILE")]
-    token_file: Option<PathBuf>,
-    /// PEM of a CA to trust for an https:// endpoint (a coordinator serving TLS).
-    #[arg(long, env = "PUSHGEN_TLS_CA")]
-    tls_ca: Option<PathBuf>,
+    #[command(flatten)]
+    client: ClientArgs,
     /// Name shown in logs and by the coordinator.
     #[arg(long, env = "PUSHGEN_TRAINER_NAME")]
     name: Option<String>,
@@ -273,23 +421,7 @@ struct ServeArgs {
 }
 
 fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
-    let token = match (a.token, a.token_file) {
-        (Some(t), _) => t,
-        (None, Some(f)) => std::fs::read_to_string(&f)
-            .with_context(|| format!("reading the token file {}", f.display()))?
-            .trim()
-            .to_string(),
-        (None, None) => anyhow::bail!(
-            "no token: pass --token or --token-file (or set PUSHGEN_TOKEN); `pushgen up` writes one under its --data directory"
-        ),
-    };
-    let tls = match &a.tls_ca {
-        Some(p) => Some(pushgen_proto::ClientTls {
-            ca_pem: Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
-            domain: None,
-        }),
-        None => None,
-    };
+    let (token, tls) = a.client.token_and_tls()?;
     let (kinds, eval_policies) = pushgen_trainer::service::trainer_job_kinds();
     let connection = pushgen_agent::Connection {
         endpoint: a.endpoint,
@@ -330,7 +462,7 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
 }
 
 /// The checkpoint, size and protocol of `pushgen-trainer eval`-style arguments.
-fn eval_inputs(a: &EvalArgs) -> anyhow::Result<(Checkpoint, CuboidSize, EvalProtocol)> {
+fn trial_inputs(a: &TrialArgs) -> anyhow::Result<(CuboidSize, EvalProtocol)> {
     let size = CuboidSize::parse_cm(&a.size)?;
     ensure!(
         (1..=100_000).contains(&a.trials),
@@ -341,22 +473,51 @@ fn eval_inputs(a: &EvalArgs) -> anyhow::Result<(Checkpoint, CuboidSize, EvalProt
         (1..=1000).contains(&a.push_budget),
         "--push-budget must be between 1 and 1000"
     );
-    let ck = Checkpoint::read(&a.checkpoint)
-        .with_context(|| format!("loading the checkpoint {}", a.checkpoint.display()))?;
     let protocol = EvalProtocol {
         trials: a.trials,
         seed: a.seed,
         push_budget: a.push_budget,
         ..EvalProtocol::default()
     };
-    Ok((ck, size, protocol))
+    Ok((size, protocol))
+}
+
+fn read_checkpoint(path: &Path) -> anyhow::Result<Checkpoint> {
+    Checkpoint::read(path).with_context(|| format!("loading the checkpoint {}", path.display()))
 }
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
-    let (ck, size, protocol) = eval_inputs(&a)?;
-    let s = run_learned_eval_job(&ck, size, &protocol)?;
-    if a.json {
-        println!("{}", s.to_json());
+    let (size, protocol) = trial_inputs(&a.trials)?;
+    let scale = a.physics.scale();
+    let cuboid = CuboidParams::new(size).scaled(&scale)?;
+    let s = match (&a.checkpoint, &a.policy_endpoint) {
+        (Some(path), _) => run_learned_eval_job(&read_checkpoint(path)?, cuboid, &protocol)?,
+        (None, Some(endpoint)) => {
+            let (token, tls) = a.client.token_and_tls()?;
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .enable_all()
+                .build()?;
+            let channel = rt
+                .block_on(pushgen_proto::connect(endpoint, tls))
+                .with_context(|| format!("connecting to the policy server at {endpoint}"))?;
+            let client = pushgen_proto::policy_client(channel, &token)?;
+            evaluate_remote(
+                client,
+                rt.handle().clone(),
+                a.policy_input,
+                cuboid,
+                &protocol,
+            )?
+        }
+        (None, None) => bail!("give --checkpoint or --policy-endpoint"),
+    };
+    if a.trials.json {
+        let mut json = s.to_json();
+        if !scale.is_none() {
+            json["physics_scale"] = serde_json::to_value(scale)?;
+        }
+        println!("{json}");
     } else {
         println!("{}", s.table_row());
     }
@@ -364,7 +525,8 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
 }
 
 fn failures(a: FailuresArgs) -> anyhow::Result<()> {
-    let (ck, size, protocol) = eval_inputs(&a.eval)?;
+    let (size, protocol) = trial_inputs(&a.trials)?;
+    let ck = read_checkpoint(&a.checkpoint)?;
     let expert = match &a.expert {
         Some(path) => {
             let bytes =
@@ -391,7 +553,7 @@ fn failures(a: FailuresArgs) -> anyhow::Result<()> {
         let n = diagnoses.iter().filter(|d| d.mode == mode).count();
         by_mode.insert(mode.name().to_string(), n.into());
     }
-    if a.eval.json {
+    if a.trials.json {
         println!(
             "{}",
             serde_json::json!({
@@ -420,6 +582,103 @@ fn failures(a: FailuresArgs) -> anyhow::Result<()> {
             );
         }
     }
+    Ok(())
+}
+
+/// Resolves when SIGTERM or Ctrl-C arrives.
+async fn terminated() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .expect("installing the SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+}
+
+fn serve_policy(a: ServePolicyArgs, device: Device) -> anyhow::Result<()> {
+    let token = pushgen_proto::token_from(a.token, a.token_file.as_deref())?;
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => {
+            Some(pushgen_proto::TlsFiles::read(c, k).map_err(anyhow::Error::msg)?)
+        }
+        _ => None,
+    };
+    let segmentation = Segmentation {
+        table_margin: a.table_margin_m,
+        fingertip_margin: a.fingertip_margin_m,
+    };
+    segmentation.validate()?;
+    let checkpoint = read_checkpoint(&a.checkpoint)?;
+    let config = ServePolicyConfig {
+        checkpoint,
+        token,
+        tls,
+        device,
+        max_batch: a.max_batch,
+        camera: pushgen_sim::DepthCamera::default(),
+        segmentation,
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let grpc = tokio::net::TcpListener::bind(&a.listen)
+            .await
+            .with_context(|| format!("listening on {}", a.listen))?;
+        let metrics = match &a.metrics_listen {
+            Some(addr) => Some(
+                tokio::net::TcpListener::bind(addr)
+                    .await
+                    .with_context(|| format!("listening on {addr}"))?,
+            ),
+            None => None,
+        };
+        let bound = json!({
+            "grpc": grpc.local_addr()?.to_string(),
+            "metrics": metrics.as_ref().map(|m| m.local_addr().map(|a| a.to_string())).transpose()?,
+        });
+        println!("{bound}");
+        tracing::info!(%bound, checkpoint = %a.checkpoint.display(), "serving the policy");
+        pushgen_trainer::serve::run(grpc, metrics, config, terminated()).await?;
+        tracing::info!("policy server stopped");
+        Ok(())
+    })
+}
+
+fn bench_policy(a: BenchPolicyArgs) -> anyhow::Result<()> {
+    ensure!(
+        a.seconds > 0.0 && a.seconds <= 3600.0,
+        "--seconds must be in (0, 3600]"
+    );
+    ensure!(
+        a.clients.iter().all(|&c| (1..=1024).contains(&c)),
+        "--clients must be 1 to 1024 each"
+    );
+    let (token, tls) = a.client.token_and_tls()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let requests = pushgen_trainer::remote::bench_requests(a.input, 64);
+    let mut rounds = Vec::new();
+    for &clients in &a.clients {
+        let report = rt.block_on(pushgen_trainer::remote::measure_load(
+            &a.endpoint,
+            &token,
+            tls.clone(),
+            clients,
+            std::time::Duration::from_secs_f64(a.seconds),
+            &requests,
+        ))?;
+        eprintln!(
+            "{clients} clients: {:.0} calls/s, p50 {:.2} ms, p99 {:.2} ms, mean batch {:.1}",
+            report.calls_per_s, report.p50_ms, report.p99_ms, report.mean_batch
+        );
+        rounds.push(report);
+    }
+    println!(
+        "{}",
+        json!({"endpoint": a.endpoint, "input": format!("{:?}", a.input), "rounds": rounds})
+    );
     Ok(())
 }
 

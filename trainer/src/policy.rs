@@ -79,14 +79,14 @@ pub enum EvalError {
     Sim(#[from] SimError),
 }
 
-/// The world of `size` and a maker of the checkpoint's policy, one per trial (each trial gets
-/// its own copy of the network on the CPU). The model is built once here, so that a bad
+/// The world of `cuboid` and a maker of the checkpoint's policy, one per trial (each trial
+/// gets its own copy of the network on the CPU). The model is built once here, so that a bad
 /// checkpoint fails here rather than inside a trial.
 fn world_and_policies(
     checkpoint: &Checkpoint,
-    size: CuboidSize,
+    cuboid: CuboidParams,
 ) -> Result<(PushWorld, impl Fn() -> LearnedPolicy + Sync), EvalError> {
-    let world = PushWorld::new(CuboidParams::new(size), PhysicsParams::default())?;
+    let world = PushWorld::new(cuboid, PhysicsParams::default())?;
     LearnedPolicy::from_checkpoint(checkpoint)?;
     let shared = Arc::new(checkpoint.clone());
     let make = move || {
@@ -95,16 +95,16 @@ fn world_and_policies(
     Ok((world, make))
 }
 
-/// Evaluates the checkpoint's policy on `size` with the closed-loop harness: trials run in
-/// parallel on rayon's pool, each with its own copy of the network on the CPU. Set
-/// libtorch's intra-op threads to 1 first (`tch::set_num_threads(1)`) so the two pools do
-/// not oversubscribe the cores.
+/// Evaluates the checkpoint's policy on `cuboid` (`CuboidParams::new(size)` for the training
+/// world) with the closed-loop harness: trials run in parallel on rayon's pool, each with
+/// its own copy of the network on the CPU. Set libtorch's intra-op threads to 1 first
+/// (`tch::set_num_threads(1)`) so the two pools do not oversubscribe the cores.
 pub fn evaluate_checkpoint(
     checkpoint: &Checkpoint,
-    size: CuboidSize,
+    cuboid: CuboidParams,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
-    let (world, make) = world_and_policies(checkpoint, size)?;
+    let (world, make) = world_and_policies(checkpoint, cuboid)?;
     Ok(evaluate(&world, make, protocol))
 }
 
@@ -118,6 +118,6 @@ pub fn diagnose_checkpoint(
     expert: Option<&ExpertPolicy>,
     protocol: &EvalProtocol,
 ) -> Result<Vec<TrialDiagnosis>, EvalError> {
-    let (world, make) = world_and_policies(checkpoint, size)?;
+    let (world, make) = world_and_policies(checkpoint, CuboidParams::new(size))?;
     Ok(diagnose_failures(&world, make, expert, protocol))
 }

@@ -5,6 +5,8 @@
 //! that Python cannot import torch the test is skipped with a notice, and fails instead under
 //! `PUSHGEN_REQUIRE_PYTHON=1`.
 
+mod common;
+
 use pushgen_trainer::adam::{Adam, AdamConfig, EXP_AVG_PREFIX, EXP_AVG_SQ_PREFIX};
 use serde::Deserialize;
 use std::collections::HashMap;
@@ -117,33 +119,9 @@ struct Reference {
     steps: Vec<HashMap<String, ParamState>>,
 }
 
-fn python() -> PathBuf {
-    std::env::var_os("PUSHGEN_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"))
-}
-
 /// Whether the Python can import torch; panics under `PUSHGEN_REQUIRE_PYTHON=1` when not.
 fn torch_available() -> bool {
-    let py = python();
-    let ok = py.exists()
-        && Command::new(&py)
-            .args(["-c", "import torch"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success());
-    if !ok {
-        let msg = format!(
-            "{} cannot import torch; run scripts/setup-torch.sh",
-            py.display()
-        );
-        if std::env::var("PUSHGEN_REQUIRE_PYTHON").as_deref() == Ok("1") {
-            panic!("PUSHGEN_REQUIRE_PYTHON=1 but {msg}");
-        }
-        eprintln!("SKIPPED adam_matches_torch: {msg}");
-    }
-    ok
+    common::python_can_import("torch", "adam_matches_torch", "run scripts/setup-torch.sh")
 }
 
 /// Runs `adam_reference.py` on the cases and gradients.
@@ -161,7 +139,7 @@ fn run_torch(grads: &[Vec<Vec<f32>>]) -> Reference {
         "grads": grads,
     });
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/adam_reference.py");
-    let mut child = Command::new(python())
+    let mut child = Command::new(common::python())
         .arg(&script)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())

@@ -46,20 +46,6 @@ struct Args {
     max_jobs: Option<u64>,
 }
 
-/// Reads the token from `--token` or `--token-file`.
-fn token(token: Option<String>, file: Option<PathBuf>) -> anyhow::Result<String> {
-    match (token, file) {
-        (Some(t), _) => Ok(t),
-        (None, Some(f)) => Ok(std::fs::read_to_string(&f)
-            .with_context(|| format!("reading the token file {}", f.display()))?
-            .trim()
-            .to_string()),
-        (None, None) => anyhow::bail!(
-            "no token: pass --token or --token-file (or set PUSHGEN_TOKEN); `pushgen up` writes one under its --data directory"
-        ),
-    }
-}
-
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -86,7 +72,7 @@ async fn main() -> anyhow::Result<()> {
     let (kinds, eval_policies) = sim_job_kinds();
     let connection = Connection {
         endpoint: a.endpoint,
-        token: token(a.token, a.token_file)?,
+        token: pushgen_proto::token_from(a.token, a.token_file.as_deref())?,
         tls,
     };
     let config = AgentConfig {

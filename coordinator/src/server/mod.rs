@@ -3,7 +3,7 @@
 //! reaper, and the metrics HTTP server beside it. [`run`] is the entry point; this module holds
 //! it and its configuration, and each concern has its own module:
 //!
-//! - [`auth`]: the bearer-token interceptor;
+//! - `pushgen_proto::Auth`: the bearer-token interceptor (shared with the policy server);
 //! - `shared`: the state the services, batchers, reaper and metrics share; `registry`: the
 //!   registered workers; `spec_cache`: decoded campaign specs;
 //! - `batching`: group commit of `LeaseJobs` and `CompleteJob` calls (up to [`MAX_BATCH`]
@@ -20,7 +20,6 @@
 //!
 //! [`JobStore`]: crate::store::JobStore
 
-pub mod auth;
 mod batching;
 pub mod campaigns;
 mod errors;
@@ -36,9 +35,9 @@ pub mod validation;
 mod watch;
 pub mod workers;
 
-pub use auth::Auth;
 pub use campaigns::{CampaignsService, decode_params, new_campaign, new_campaign_id};
 pub(crate) use messages::campaign_messages;
+pub use pushgen_proto::{Auth, TlsFiles};
 pub(crate) use shared::Core;
 pub(crate) use training::LiveTraining;
 pub use workers::WorkersService;
@@ -50,21 +49,12 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::net::TcpListener;
-use tonic::transport::{Identity, Server, ServerTlsConfig};
+use tonic::transport::Server;
 
 pub use validation::{MAX_LEASE_JOBS, MAX_REQUEST_BYTES, MAX_SUMMARY_BYTES, MAX_WAIT_MS};
 
 /// Most calls one batch transaction serves.
 pub const MAX_BATCH: usize = 128;
-
-/// PEM files of the server's TLS identity.
-#[derive(Debug, Clone)]
-pub struct TlsFiles {
-    /// Certificate chain, PEM.
-    pub cert_pem: Vec<u8>,
-    /// Private key, PEM.
-    pub key_pem: Vec<u8>,
-}
 
 /// What the coordinator runs with.
 #[derive(Clone)]
@@ -210,10 +200,7 @@ where
         .max_encoding_message_size(answer_limit);
     let mut builder = Server::builder().tcp_nodelay(true);
     if let Some(tls) = &config.tls {
-        pushgen_proto::client::install_crypto_provider();
-        builder = builder.tls_config(
-            ServerTlsConfig::new().identity(Identity::from_pem(&tls.cert_pem, &tls.key_pem)),
-        )?;
+        builder = builder.tls_config(tls.server_config())?;
     }
     let result = builder
         .layer(rpc_timing::RpcTimingLayer::new(core.metrics.clone()))

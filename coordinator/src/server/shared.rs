@@ -1,7 +1,6 @@
 //! The state that the services, the batchers, the reaper and the metrics server share.
 
 use super::Config;
-use super::auth::Auth;
 use super::batching::BatchQueues;
 use super::registry::{MAX_WORKERS, WorkerRegistry, eviction_horizon};
 use super::spec_cache::SpecCache;
@@ -9,6 +8,7 @@ use super::training::TrainingBoard;
 use super::watch::Watched;
 use crate::metrics::Metrics;
 use crate::store::SharedStore;
+use pushgen_proto::Auth;
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::{Notify, watch};

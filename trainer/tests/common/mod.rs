@@ -8,7 +8,37 @@ use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::rollouts::{GenerateSpec, coarse_space, generate};
 use pushgen_trainer::{Architecture, DataConfig, TrainConfig};
 use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::sync::OnceLock;
+
+/// The project's Python (`.venv`, or `PUSHGEN_PYTHON`).
+pub fn python() -> PathBuf {
+    std::env::var_os("PUSHGEN_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"))
+}
+
+/// Whether the project's Python can import `module`. When it cannot, `test` is skipped with
+/// a visible `SKIPPED` line saying what to do (`fix`), or fails under
+/// `PUSHGEN_REQUIRE_PYTHON=1` (CI).
+pub fn python_can_import(module: &str, test: &str, fix: &str) -> bool {
+    let py = python();
+    let ok = py.exists()
+        && Command::new(&py)
+            .args(["-c", &format!("import {module}")])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+    if !ok {
+        let msg = format!("{} cannot import {module}; {fix}", py.display());
+        if std::env::var("PUSHGEN_REQUIRE_PYTHON").as_deref() == Ok("1") {
+            panic!("PUSHGEN_REQUIRE_PYTHON=1 but {msg}");
+        }
+        eprintln!("SKIPPED {test}: {msg}");
+    }
+    ok
+}
 
 /// The dataset's artifact directory (`campaigns/local/manifest.json` and the shards under
 /// `campaigns/local/shards/`), generated on first use. Also sets

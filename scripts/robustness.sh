@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# How the shipped learned policy and the baseline hold up off their training world, as
+# BENCHMARKS.md ("Robustness") measured it: table friction, fingertip friction and mass scaled
+# one at a time (0.7x / 1.3x, 0.7x / 1.3x, 0.5x / 2x) and the nominal world, on 4 training
+# and 4 novel sizes of the paper preset, 50 trials each with the paper's seed. One JSON object
+# per (policy, condition, size) is appended to OUT.jsonl; rows already there are skipped, so
+# an interrupted run resumes. Summarise with scripts/summarise-robustness.py OUT.jsonl.
+#
+#   scripts/robustness.sh BIN_DIR CHECKPOINT.json OUT.jsonl [TRIALS [SEED]]
+set -euo pipefail
+bin=$1 ckpt=$2 out=$3 trials=${4:-50} seed=${5:-1}
+touch "$out"
+conditions=(
+    "nominal:1:1:1"
+    "mu_table_0.7:0.7:1:1" "mu_table_1.3:1.3:1:1"
+    "mu_finger_0.7:1:0.7:1" "mu_finger_1.3:1:1.3:1"
+    "mass_0.5:1:1:0.5" "mass_2:1:1:2"
+)
+sizes=("training:4x10" "training:6x14" "training:8x14" "training:8x18"
+       "novel:4x13" "novel:5x19" "novel:6x22" "novel:7x20")
+for c in "${conditions[@]}"; do
+    IFS=: read -r name mt mf ms <<<"$c"
+    for s in "${sizes[@]}"; do
+        split=${s%%:*} size=${s#*:}
+        for policy in learned baseline; do
+            if grep -q "\"condition\": \"$name\", \"policy\": \"$policy\", \"size\": \"$size\"" "$out"; then
+                continue
+            fi
+            flags=(--size "$size" --trials "$trials" --seed "$seed" --json
+                   --mu-table-scale "$mt" --mu-finger-scale "$mf" --mass-scale "$ms")
+            if [[ $policy == learned ]]; then
+                row=$("$bin/pushgen-trainer" --device cpu eval --checkpoint "$ckpt" "${flags[@]}")
+            else
+                row=$("$bin/pushgen" eval --policy baseline "${flags[@]}")
+            fi
+            python3 -c '
+import json, sys
+r = json.loads(sys.argv[1])
+print(json.dumps({"condition": sys.argv[2], "policy": sys.argv[3], "size": sys.argv[4],
+                  "split": sys.argv[5], "successes": r["successes"], "trials": r["trials"],
+                  "success_ci95": r["success_ci95"], "mean_travel_m": r["mean_travel_m"]}))
+' "$row" "$name" "$policy" "$size" "$split" >>"$out"
+            echo "robustness: $name $policy $size: $(tail -1 "$out")" >&2
+        done
+    done
+done

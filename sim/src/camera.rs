@@ -10,6 +10,11 @@
 //!
 //! Only the pixels inside the projection of the cuboid's bounding box can see it, so only those
 //! rays are cast: every other pixel is empty (zero) by construction.
+//!
+//! [`DepthNoise`] is the sensor's error model after a Kinect's (off by default): depth noise
+//! growing with the square of the depth, depth quantised in disparity steps, no return where a
+//! ray meets a surface too obliquely, and returns dropped at depth edges. It is drawn from the
+//! generator the caller passes, in pixel order, so a seed gives the same image everywhere.
 
 use crate::world::{CuboidParams, FINGERTIP_RADIUS, FINGERTIP_TABLE_GAP, SceneState, yaw_rotation};
 use rand::Rng;
@@ -32,9 +37,8 @@ pub struct DepthCamera {
     pub eye: [f64; 3],
     /// Point the optical axis passes through.
     pub target: [f64; 3],
-    /// Standard deviation of the depth noise 1 m from the camera, m; it grows with the square
-    /// of the depth, as a Kinect's does. 0 turns noise off (the default).
-    pub depth_noise_at_1m: f64,
+    /// The sensor's errors ([`DepthNoise::NONE`], the default, is a perfect sensor).
+    pub noise: DepthNoise,
     /// Rays longer than this see nothing, m.
     pub max_range: f64,
 }
@@ -50,9 +54,82 @@ impl Default for DepthCamera {
             fov_x_deg: 45.0,
             eye: [0.0, -0.45, 0.75],
             target: [0.0, 0.05, 0.0],
-            depth_noise_at_1m: 0.0,
+            noise: DepthNoise::NONE,
             max_range: 4.0,
         }
+    }
+}
+
+/// A depth sensor's errors, after the Kinect's (Khoshelham and Elberink, "Accuracy and
+/// resolution of Kinect depth data", 2012: random error and depth resolution both grow with
+/// the square of the depth; no return from grazing surfaces and at depth edges).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DepthNoise {
+    /// Standard deviation of the depth error 1 m from the sensor, m; `sigma(z) = k z^2`.
+    pub sigma_at_1m: f64,
+    /// Depth step 1 m from the sensor, m: depth is quantised in disparity (`1/z` in steps of
+    /// this), so the step grows as `z^2`. 0: not quantised.
+    pub quantisation_at_1m: f64,
+    /// A ray meeting a surface at more than this angle from its normal returns nothing,
+    /// degrees. 90: every surface returns.
+    pub max_incidence_deg: f64,
+    /// Probability that a return at a depth edge (a 4-neighbour more than
+    /// [`DepthNoise::edge_jump`] nearer or farther) is dropped.
+    pub edge_dropout: f64,
+    /// The depth difference that makes an edge, m.
+    pub edge_jump: f64,
+}
+
+impl DepthNoise {
+    /// A perfect sensor.
+    pub const NONE: DepthNoise = DepthNoise {
+        sigma_at_1m: 0.0,
+        quantisation_at_1m: 0.0,
+        max_incidence_deg: 90.0,
+        edge_dropout: 0.0,
+        edge_jump: 0.02,
+    };
+
+    /// A Kinect v1 at its published figures: about 1.4 mm of depth noise and a 2.9 mm depth
+    /// step at 1 m (1/8 pixel of disparity at a 580 px focal length and 7.5 cm baseline), no
+    /// return beyond 75 degrees of incidence, half the returns dropped at 2 cm depth edges.
+    pub const KINECT: DepthNoise = DepthNoise {
+        sigma_at_1m: 1.4e-3,
+        quantisation_at_1m: 2.9e-3,
+        max_incidence_deg: 75.0,
+        edge_dropout: 0.5,
+        edge_jump: 0.02,
+    };
+
+    /// Whether this is a perfect sensor (no generator needed).
+    pub fn is_none(&self) -> bool {
+        self.sigma_at_1m == 0.0
+            && self.quantisation_at_1m == 0.0
+            && self.max_incidence_deg >= 90.0
+            && self.edge_dropout == 0.0
+    }
+
+    /// Checks every field against its supported range.
+    pub fn validate(&self) -> Result<(), String> {
+        let checks = [
+            ("sigma_at_1m", self.sigma_at_1m, 0.0, 0.05),
+            ("quantisation_at_1m", self.quantisation_at_1m, 0.0, 0.05),
+            ("max_incidence_deg", self.max_incidence_deg, 10.0, 90.0),
+            ("edge_dropout", self.edge_dropout, 0.0, 1.0),
+            ("edge_jump", self.edge_jump, 1e-3, 1.0),
+        ];
+        for (name, v, lo, hi) in checks {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(format!("depth noise {name} = {v} is outside [{lo}, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Default for DepthNoise {
+    fn default() -> Self {
+        Self::NONE
     }
 }
 
@@ -263,20 +340,43 @@ impl Renderer {
         &self.hits
     }
 
-    /// Casts the rays of the inclusive pixel window (rows, cols) into `self.hits`.
+    /// Casts the rays of the inclusive pixel window (rows, cols) into `self.hits`, with the
+    /// camera's noise drawn from `rng` in pixel order (depth noise and quantisation per
+    /// return, then edge dropout per return at an edge).
     fn cast_window(
         &mut self,
         (r0, r1, c0, c1): (usize, usize, usize, usize),
         rng: Option<&mut dyn rand::RngCore>,
     ) {
-        let mut noise = NoiseSource::new(self.camera.depth_noise_at_1m, rng);
+        let noise = self.camera.noise;
+        let mut rng = rng;
+        assert!(
+            noise.is_none() || rng.is_some(),
+            "depth noise is on: pass a seeded generator to draw it"
+        );
         let qp = self.world.query_pipeline();
         let max = self.camera.max_range as f32;
+        let cos_max_incidence = libm::cos(noise.max_incidence_deg.to_radians()) as f32;
+        let grazing_matters = noise.max_incidence_deg < 90.0;
+        // Depth along the optical axis of every pixel of the window that returned (for edges).
+        let width = c1 + 1 - c0;
+        let mut depths = vec![f32::NAN; width * (r1 + 1 - r0)];
         for row in r0..=r1 {
             for col in c0..=c1 {
                 let dir = self.frame.ray(row, col);
                 let ray = Ray::new(self.frame.eye, dir);
-                let Some((handle, toi)) = qp.cast_ray(&ray, max, true) else {
+                // Without the incidence rule the plain cast is used, so that a perfect
+                // sensor's returns stay the ones the golden digests pin.
+                let hit = if grazing_matters {
+                    qp.cast_ray_and_get_normal(&ray, max, true)
+                        .and_then(|(h, i)| {
+                            (i.normal.dot(dir).abs() >= cos_max_incidence)
+                                .then_some((h, i.time_of_impact))
+                        })
+                } else {
+                    qp.cast_ray(&ray, max, true)
+                };
+                let Some((handle, toi)) = hit else {
                     continue;
                 };
                 let kind = if handle == self.cuboid_collider {
@@ -287,8 +387,15 @@ impl Renderer {
                     debug_assert_eq!(handle, self.table);
                     SurfaceKind::Table
                 };
-                let depth = toi * dir.dot(self.frame.forward);
-                let toi = toi + noise.sample(depth);
+                let along = dir.dot(self.frame.forward);
+                let (toi, depth) = match rng.as_deref_mut() {
+                    Some(rng) if noise.sigma_at_1m > 0.0 || noise.quantisation_at_1m > 0.0 => {
+                        let z = noisy_depth(&noise, (toi * along) as f64, rng);
+                        ((z / along as f64) as f32, z as f32)
+                    }
+                    _ => (toi, toi * along),
+                };
+                depths[(row - r0) * width + (col - c0)] = depth;
                 let p = ray.point_at(toi);
                 self.hits.push(PixelHit {
                     row,
@@ -297,6 +404,26 @@ impl Renderer {
                     point: [p.x, p.y, p.z],
                 });
             }
+        }
+        if noise.edge_dropout > 0.0
+            && let Some(rng) = rng
+        {
+            let depth_at = |r: usize, c: usize| depths[(r - r0) * width + (c - c0)];
+            let jump = noise.edge_jump as f32;
+            self.hits.retain(|h| {
+                let d = depth_at(h.row, h.col);
+                let neighbours = [
+                    (h.row > r0).then(|| depth_at(h.row - 1, h.col)),
+                    (h.row < r1).then(|| depth_at(h.row + 1, h.col)),
+                    (h.col > c0).then(|| depth_at(h.row, h.col - 1)),
+                    (h.col < c1).then(|| depth_at(h.row, h.col + 1)),
+                ];
+                let at_edge = neighbours
+                    .iter()
+                    .flatten()
+                    .any(|n| n.is_nan() || (n - d).abs() > jump);
+                !(at_edge && rng.random::<f64>() < noise.edge_dropout)
+            });
         }
     }
 
@@ -386,31 +513,21 @@ impl Renderer {
     }
 }
 
-/// Gaussian depth noise (Box-Muller over the given generator), sigma = k * depth^2.
-struct NoiseSource<'a> {
-    k: f64,
-    rng: Option<&'a mut dyn rand::RngCore>,
-}
-
-impl<'a> NoiseSource<'a> {
-    fn new(k: f64, rng: Option<&'a mut dyn rand::RngCore>) -> Self {
-        assert!(
-            k == 0.0 || rng.is_some(),
-            "depth noise is on: pass a seeded generator to draw it"
-        );
-        Self { k, rng }
-    }
-
-    fn sample(&mut self, depth: f32) -> f32 {
-        let (k, Some(rng)) = (self.k, self.rng.as_deref_mut()) else {
-            return 0.0;
-        };
-        if k == 0.0 {
-            return 0.0;
-        }
+/// A return's depth with the sensor's noise: Gaussian (Box-Muller over the generator) with
+/// sigma = k * depth^2, then quantised in disparity steps.
+fn noisy_depth(noise: &DepthNoise, depth: f64, rng: &mut dyn rand::RngCore) -> f64 {
+    let mut z = depth;
+    if noise.sigma_at_1m > 0.0 {
         let u1: f64 = 1.0 - rng.random::<f64>();
         let u2: f64 = rng.random::<f64>();
         let g = (-2.0 * libm::log(u1)).sqrt() * libm::cos(2.0 * std::f64::consts::PI * u2);
-        (g * k * (depth as f64) * (depth as f64)) as f32
+        z += g * noise.sigma_at_1m * depth * depth;
     }
+    if noise.quantisation_at_1m > 0.0 && z > 0.0 {
+        // Disparity is proportional to 1/z; one step of it is a depth step of q z^2.
+        let q = noise.quantisation_at_1m;
+        let steps = (1.0 / (z * q)).round().max(1.0);
+        z = 1.0 / (steps * q);
+    }
+    z
 }

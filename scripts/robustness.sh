@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # How the shipped learned policy and the baseline hold up off their training world, as
 # BENCHMARKS.md ("Robustness") measured it: table friction, fingertip friction and mass scaled
-# one at a time (0.7x / 1.3x, 0.7x / 1.3x, 0.5x / 2x) and the nominal world, on 4 training
+# one at a time (0.7x / 1.3x, 0.7x / 1.3x, 0.5x / 2x), a Kinect-like depth sensor (the learned
+# policy only: the baseline does not look), and the nominal world, on 4 training
 # and 4 novel sizes of the paper preset, 50 trials each with the paper's seed. One JSON object
 # per (policy, condition, size) is appended to OUT.jsonl; rows already there are skipped, so
 # an interrupted run resumes. Summarise with scripts/summarise-robustness.py OUT.jsonl.
@@ -11,25 +12,30 @@ set -euo pipefail
 bin=$1 ckpt=$2 out=$3 trials=${4:-50} seed=${5:-1}
 touch "$out"
 conditions=(
-    "nominal:1:1:1"
-    "mu_table_0.7:0.7:1:1" "mu_table_1.3:1.3:1:1"
-    "mu_finger_0.7:1:0.7:1" "mu_finger_1.3:1:1.3:1"
-    "mass_0.5:1:1:0.5" "mass_2:1:1:2"
+    "nominal:1:1:1:none"
+    "mu_table_0.7:0.7:1:1:none" "mu_table_1.3:1.3:1:1:none"
+    "mu_finger_0.7:1:0.7:1:none" "mu_finger_1.3:1:1.3:1:none"
+    "mass_0.5:1:1:0.5:none" "mass_2:1:1:2:none"
+    "kinect_noise:1:1:1:kinect"
 )
 sizes=("training:4x10" "training:6x14" "training:8x14" "training:8x18"
        "novel:4x13" "novel:5x19" "novel:6x22" "novel:7x20")
 for c in "${conditions[@]}"; do
-    IFS=: read -r name mt mf ms <<<"$c"
+    IFS=: read -r name mt mf ms noise <<<"$c"
     for s in "${sizes[@]}"; do
         split=${s%%:*} size=${s#*:}
         for policy in learned baseline; do
+            if [[ $policy == baseline && $noise != none ]]; then
+                continue
+            fi
             if grep -q "\"condition\": \"$name\", \"policy\": \"$policy\", \"size\": \"$size\"" "$out"; then
                 continue
             fi
             flags=(--size "$size" --trials "$trials" --seed "$seed" --json
                    --mu-table-scale "$mt" --mu-finger-scale "$mf" --mass-scale "$ms")
             if [[ $policy == learned ]]; then
-                row=$("$bin/pushgen-trainer" --device cpu eval --checkpoint "$ckpt" "${flags[@]}")
+                row=$("$bin/pushgen-trainer" --device cpu eval --checkpoint "$ckpt" "${flags[@]}" \
+                    --sensor-noise "$noise")
             else
                 row=$("$bin/pushgen" eval --policy baseline "${flags[@]}")
             fi

@@ -28,11 +28,13 @@ for r in rows:
         c[2] += r["mean_travel_m"] * r["successes"]
         c[3] += r["successes"]
 order = ["nominal", "mu_table_0.7", "mu_table_1.3", "mu_finger_0.7", "mu_finger_1.3",
-         "mass_0.5", "mass_2"]
+         "mass_0.5", "mass_2", "kinect_noise"]
 print("| condition | policy | training sizes | novel sizes | change vs nominal (points) |")
 print("| --- | --- | --- | --- | --- |")
 for cond in order:
     for policy in ["learned", "baseline"]:
+        if not any(cells[(cond, policy, sp)][1] for sp in ["training", "novel"]):
+            continue
         out = []
         change = []
         for split in ["training", "novel"]:

@@ -204,17 +204,37 @@ pub fn run_recorded_trial<P: Policy>(
     protocol: &EvalProtocol,
     index: usize,
 ) -> (TrialResult, Vec<SceneState>) {
+    run_recorded_trial_seen_by(world, &DepthCamera::default(), policy, protocol, index)
+}
+
+/// [`run_recorded_trial`] with the policy's observations rendered by `camera` (its noise, if
+/// any, drawn from stream `2^63 + index` of the protocol's seed, apart from the initial
+/// scenes' streams, so a trial's noise depends only on (seed, index)).
+pub fn run_recorded_trial_seen_by<P: Policy>(
+    world: &PushWorld,
+    camera: &DepthCamera,
+    policy: &mut P,
+    protocol: &EvalProtocol,
+    index: usize,
+) -> (TrialResult, Vec<SceneState>) {
     let mut scene = initial_scene(world, protocol, index);
     let mut frames = vec![scene];
     let mut renderer = policy
         .needs_observation()
-        .then(|| Renderer::new(DepthCamera::default(), *world.cuboid()));
+        .then(|| Renderer::new(*camera, *world.cuboid()));
+    let mut noise = (!camera.noise.is_none()).then(|| {
+        let mut rng = ChaCha8Rng::seed_from_u64(protocol.seed);
+        rng.set_stream((1 << 63) | index as u64);
+        rng
+    });
     let mut pushes = 0;
     let mut travel_m = 0.0;
     let mut success = false;
     let mut error = None;
     while pushes < protocol.push_budget {
-        let observation = renderer.as_mut().map(|r| r.observe(&scene, None));
+        let observation = renderer
+            .as_mut()
+            .map(|r| r.observe(&scene, noise.as_mut().map(|g| g as &mut dyn rand::RngCore)));
         let step = match policy.act(observation.as_ref(), &scene) {
             Ok(step) => step,
             Err(e) => {
@@ -276,9 +296,20 @@ pub fn evaluate<P: Policy, F: Fn() -> P + Sync>(
     make_policy: F,
     protocol: &EvalProtocol,
 ) -> EvalSummary {
+    evaluate_seen_by(world, &DepthCamera::default(), make_policy, protocol)
+}
+
+/// [`evaluate`] with the policies' observations rendered by `camera` (a noisy sensor, for
+/// example; see [`run_recorded_trial_seen_by`]).
+pub fn evaluate_seen_by<P: Policy, F: Fn() -> P + Sync>(
+    world: &PushWorld,
+    camera: &DepthCamera,
+    make_policy: F,
+    protocol: &EvalProtocol,
+) -> EvalSummary {
     let (results, mut frames): (Vec<TrialResult>, Vec<Vec<SceneState>>) = (0..protocol.trials)
         .into_par_iter()
-        .map(|i| run_recorded_trial(world, &mut make_policy(), protocol, i))
+        .map(|i| run_recorded_trial_seen_by(world, camera, &mut make_policy(), protocol, i))
         .unzip();
     let example = results
         .iter()

@@ -205,3 +205,82 @@ fn expert_rollouts_reach_the_goal_and_record_every_step() {
         assert_eq!(again, r);
     }
 }
+
+/// A policy that sees: it pushes 3 cm from the fingertip toward the centroid of the observed
+/// points' x (channel 0) and y (channel 1), and records every observation it got.
+struct Centroid {
+    seen: Vec<Vec<f32>>,
+}
+
+impl pushgen_sim::Policy for Centroid {
+    fn name(&self) -> &str {
+        "centroid"
+    }
+    fn needs_observation(&self) -> bool {
+        true
+    }
+    fn act(
+        &mut self,
+        observation: Option<&pushgen_sim::Observation>,
+        _scene: &pushgen_sim::SceneState,
+    ) -> Result<pushgen_sim::PolicyStep, pushgen_sim::PolicyError> {
+        let obs = observation.expect("the harness renders for a policy that needs it");
+        let n = obs.width * obs.height;
+        let (mut x, mut y, mut k) = (0.0, 0.0, 0.0);
+        for i in 0..n {
+            if obs.data[i] != 0.0 || obs.data[n + i] != 0.0 {
+                x += obs.data[i] as f64;
+                y += obs.data[n + i] as f64;
+                k += 1.0;
+            }
+        }
+        self.seen.push(obs.data.clone());
+        let d = if k > 0.0 {
+            let (x, y) = (x / k, y / k);
+            let len = (x * x + y * y).sqrt().max(1e-9);
+            pushgen_sim::Vec2::new(0.03 * x / len, 0.03 * y / len)
+        } else {
+            pushgen_sim::Vec2::new(0.0, 0.03)
+        };
+        Ok(pushgen_sim::PolicyStep::push(d))
+    }
+}
+
+#[test]
+fn a_noisy_sensor_is_drawn_per_trial_from_the_seed_and_a_perfect_one_changes_nothing() {
+    use pushgen_sim::DepthCamera;
+    use pushgen_sim::camera::DepthNoise;
+    use pushgen_sim::evaluation::{evaluate_seen_by, run_recorded_trial_seen_by};
+    let w = world();
+    let p = protocol(6);
+    let perfect = DepthCamera::default();
+    let kinect = DepthCamera {
+        noise: DepthNoise::KINECT,
+        ..perfect
+    };
+    let make = || Centroid { seen: Vec::new() };
+    // The perfect sensor is the default harness's.
+    assert_eq!(
+        evaluate(&w, make, &p).to_json(),
+        evaluate_seen_by(&w, &perfect, make, &p).to_json()
+    );
+    // A noisy trial depends only on (seed, index): again, and alone, it sees the same.
+    let seen = |camera: &DepthCamera, index| {
+        let mut policy = make();
+        run_recorded_trial_seen_by(&w, camera, &mut policy, &p, index);
+        policy.seen
+    };
+    assert_eq!(seen(&kinect, 3), seen(&kinect, 3));
+    assert_eq!(
+        evaluate_seen_by(&w, &kinect, make, &p).to_json(),
+        evaluate_seen_by(&w, &kinect, make, &p).to_json()
+    );
+    // And the noise is there: the first observation differs from the perfect sensor's.
+    let (clean, noisy) = (seen(&perfect, 3), seen(&kinect, 3));
+    assert_ne!(clean[0], noisy[0]);
+    let set = |o: &Vec<f32>| o.iter().filter(|v| **v != 0.0).count();
+    assert!(
+        set(&noisy[0]) < set(&clean[0]),
+        "grazing and edge returns are dropped"
+    );
+}

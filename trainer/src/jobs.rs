@@ -12,11 +12,11 @@ use crate::adam::AdamConfig;
 use crate::arch::ArchConfig;
 use crate::checkpoint::{Checkpoint, CheckpointStore};
 use crate::data::{DataConfig, ShardSource};
-use crate::policy::{EvalError, evaluate_checkpoint};
+use crate::policy::{EvalError, evaluate_checkpoint_seen_by};
 use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
 use pushgen_proto::LrSchedule;
-use pushgen_sim::CuboidParams;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
+use pushgen_sim::{CuboidParams, DepthCamera};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use tch::Device;
@@ -112,15 +112,17 @@ pub fn run_train_job(
 }
 
 /// Runs an `evaluate(learned, size)` job: `trials` seeded trials of the checkpoint's policy
-/// on `cuboid` (libtorch single-threaded per trial; trials in parallel on rayon's pool).
+/// on `cuboid`, seen by `camera` (libtorch single-threaded per trial; trials in parallel on
+/// rayon's pool).
 pub fn run_learned_eval_job(
     checkpoint: &Checkpoint,
     cuboid: CuboidParams,
+    camera: &DepthCamera,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
     let before = tch::get_num_threads();
     tch::set_num_threads(1);
-    let out = evaluate_checkpoint(checkpoint, cuboid, protocol);
+    let out = evaluate_checkpoint_seen_by(checkpoint, cuboid, camera, protocol);
     tch::set_num_threads(before);
     out
 }

@@ -7,11 +7,12 @@ use anyhow::{Context, bail, ensure};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pushgen_artifacts::keys::manifest_key;
 use pushgen_proto::LrSchedule;
+use pushgen_sim::camera::DepthNoise;
 use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::failure::FailureMode;
 use pushgen_sim::mdp::{ExpertPolicy, Solution, StateSpace};
 use pushgen_sim::point_cloud::Segmentation;
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsScale};
+use pushgen_sim::{CuboidParams, CuboidSize, DepthCamera, PhysicsScale};
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
 use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
@@ -114,6 +115,16 @@ struct EvalArgs {
     client: ClientArgs,
     #[command(flatten)]
     physics: PhysicsScaleArgs,
+    /// The depth sensor's errors: none (the simulator's perfect camera, as in training) or
+    /// kinect (`DepthNoise::KINECT`), drawn per trial from the seed.
+    #[arg(long, env = "PUSHGEN_SENSOR_NOISE", value_enum, default_value_t = SensorNoise::None)]
+    sensor_noise: SensorNoise,
+}
+
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
+enum SensorNoise {
+    None,
+    Kinect,
 }
 
 /// The cuboid's physics off its training world (robustness evaluations).
@@ -490,9 +501,22 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let (size, protocol) = trial_inputs(&a.trials)?;
     let scale = a.physics.scale();
     let cuboid = CuboidParams::new(size).scaled(&scale)?;
+    let camera = DepthCamera {
+        noise: match a.sensor_noise {
+            SensorNoise::None => DepthNoise::NONE,
+            SensorNoise::Kinect => DepthNoise::KINECT,
+        },
+        ..DepthCamera::default()
+    };
     let s = match (&a.checkpoint, &a.policy_endpoint) {
-        (Some(path), _) => run_learned_eval_job(&read_checkpoint(path)?, cuboid, &protocol)?,
+        (Some(path), _) => {
+            run_learned_eval_job(&read_checkpoint(path)?, cuboid, &camera, &protocol)?
+        }
         (None, Some(endpoint)) => {
+            ensure!(
+                a.sensor_noise == SensorNoise::None,
+                "--sensor-noise is for in-process evaluations; a policy server sees what it is sent"
+            );
             let (token, tls) = a.client.token_and_tls()?;
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(1)
@@ -516,6 +540,9 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         let mut json = s.to_json();
         if !scale.is_none() {
             json["physics_scale"] = serde_json::to_value(scale)?;
+        }
+        if !camera.noise.is_none() {
+            json["sensor_noise"] = serde_json::to_value(camera.noise)?;
         }
         println!("{json}");
     } else {

@@ -5,12 +5,12 @@
 
 use crate::checkpoint::{Checkpoint, CheckpointError};
 use crate::model::PushNet;
-use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate};
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate_seen_by};
 use pushgen_sim::failure::{TrialDiagnosis, diagnose_failures};
 use pushgen_sim::mdp::ExpertPolicy;
 use pushgen_sim::{
-    CuboidParams, CuboidSize, Observation, PhysicsParams, Policy, PolicyError, PolicyStep,
-    PushWorld, SceneState, SimError, Vec2,
+    CuboidParams, CuboidSize, DepthCamera, Observation, PhysicsParams, Policy, PolicyError,
+    PolicyStep, PushWorld, SceneState, SimError, Vec2,
 };
 use std::sync::Arc;
 use tch::Device;
@@ -104,8 +104,19 @@ pub fn evaluate_checkpoint(
     cuboid: CuboidParams,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
+    evaluate_checkpoint_seen_by(checkpoint, cuboid, &DepthCamera::default(), protocol)
+}
+
+/// [`evaluate_checkpoint`] with the observations rendered by `camera` (a noisy sensor, for
+/// example), its noise drawn per trial as `pushgen_sim::evaluation::evaluate_seen_by` says.
+pub fn evaluate_checkpoint_seen_by(
+    checkpoint: &Checkpoint,
+    cuboid: CuboidParams,
+    camera: &DepthCamera,
+    protocol: &EvalProtocol,
+) -> Result<EvalSummary, EvalError> {
     let (world, make) = world_and_policies(checkpoint, cuboid)?;
-    Ok(evaluate(&world, make, protocol))
+    Ok(evaluate_seen_by(&world, camera, make, protocol))
 }
 
 /// Every failed trial of `protocol` on `size`, diagnosed

@@ -312,8 +312,13 @@ async fn learned_eval_job(
     let summary = tokio::task::spawn_blocking(move || {
         let c = Checkpoint::from_parts(&meta_bytes, weights_bytes.to_vec(), &meta.key)
             .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))?;
-        run_learned_eval_job(&c, pushgen_sim::CuboidParams::new(size), &protocol)
-            .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))
+        run_learned_eval_job(
+            &c,
+            pushgen_sim::CuboidParams::new(size),
+            &pushgen_sim::DepthCamera::default(),
+            &protocol,
+        )
+        .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))
     })
     .await
     .map_err(|e| JobError::permanent(format!("evaluation panicked: {e}")))??;

@@ -83,7 +83,13 @@ fn the_shipped_checkpoint_reproduces_its_table_rows() {
             seed,
             ..EvalProtocol::default()
         };
-        let s = run_learned_eval_job(&ck, pushgen_sim::CuboidParams::new(size), &protocol).unwrap();
+        let s = run_learned_eval_job(
+            &ck,
+            pushgen_sim::CuboidParams::new(size),
+            &pushgen_sim::DepthCamera::default(),
+            &protocol,
+        )
+        .unwrap();
         let lo = row["success_ci95"][0].as_f64().unwrap();
         let hi = row["success_ci95"][1].as_f64().unwrap();
         assert!(

@@ -263,7 +263,13 @@ fn the_learned_policy_runs_in_the_closed_loop_harness() {
         ..EvalProtocol::default()
     };
     let size = CuboidSize::from_cm(6.0, 14.0).unwrap();
-    let s = run_learned_eval_job(&ck, pushgen_sim::CuboidParams::new(size), &protocol).unwrap();
+    let s = run_learned_eval_job(
+        &ck,
+        pushgen_sim::CuboidParams::new(size),
+        &pushgen_sim::DepthCamera::default(),
+        &protocol,
+    )
+    .unwrap();
     assert_eq!(s.policy, "learned");
     assert_eq!(s.trials, 3);
     assert_eq!(s.size_cm, (6.0, 14.0));

@@ -13,7 +13,9 @@ DIR/point_cloud.json). The sensor is the camera the policy was trained with unle
 pixels the server found and how it sorted the points.
 
     python act_client.py --endpoint 127.0.0.1:7090 --token-file token \
-        --cloud DIR/point_cloud.f32 --fingertip 0.1,-0.05
+        --cloud DIR/point_cloud.f32 --fingertip=-0.1,-0.05
+
+(write `--fingertip=X,Y` with the `=`: a negative X would otherwise read as an option).
 """
 
 import argparse
@@ -66,7 +68,8 @@ def main():
     p.add_argument("--endpoint", default="127.0.0.1:7090", help="host:port of the server")
     p.add_argument("--token-file", required=True, help="file holding the bearer token")
     p.add_argument("--cloud", required=True, help=".npy or raw float32 file of N x 3 points")
-    p.add_argument("--fingertip", required=True, type=xyz, help="x,y on the table, world frame, m")
+    p.add_argument("--fingertip", required=True, type=xyz,
+                   help="x,y on the table, world frame, m (write --fingertip=X,Y)")
     p.add_argument("--eye", type=xyz, help="x,y,z of the sensor's optical centre, world frame")
     p.add_argument("--target", type=xyz, help="x,y,z of a point on its optical axis")
     p.add_argument("--ca", help="PEM of the CA to trust (the server serves TLS)")

@@ -551,8 +551,11 @@ fn the_binary_serves_the_python_client_a_push_for_a_point_cloud() {
         .arg(&token)
         .arg("--cloud")
         .arg(&file)
-        .arg("--fingertip")
-        .arg(format!("{},{}", scene.fingertip.x, scene.fingertip.y))
+        // `--fingertip=X,Y`: a negative X must not read as an option.
+        .arg(format!(
+            "--fingertip={},{}",
+            scene.fingertip.x, scene.fingertip.y
+        ))
         .output()
         .unwrap();
     assert!(

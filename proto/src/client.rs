@@ -109,10 +109,17 @@ pub async fn connect(endpoint: &str, tls: Option<ClientTls>) -> Result<Channel, 
         endpoint: endpoint.to_string(),
         source,
     };
+    // HTTP/2 keepalive pings find a dead connection (a peer that vanished without a reset:
+    // a host whose address changed, a cable pulled while the server restarted) within
+    // 15 s, so the channel reconnects instead of waiting on it for TCP's retransmission
+    // timeout (many minutes).
     let mut ep = Endpoint::from_shared(uri.clone())
         .map_err(bad)?
         .tcp_nodelay(true)
-        .connect_timeout(std::time::Duration::from_secs(10));
+        .connect_timeout(std::time::Duration::from_secs(10))
+        .http2_keep_alive_interval(std::time::Duration::from_secs(10))
+        .keep_alive_timeout(std::time::Duration::from_secs(5))
+        .keep_alive_while_idle(true);
     if let Some(t) = tls {
         install_crypto_provider();
         let mut cfg = ClientTlsConfig::new();

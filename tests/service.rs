@@ -446,7 +446,9 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
         assert_eq!(r["trials"], spec.eval.trials_per_size);
     }
     // Table I names the exact bytes it came from: the spec written beside it, the dataset
-    // its checkpoints record, and the last checkpoint, which every learned cell evaluated.
+    // its checkpoints record, and the checkpoint every learned cell evaluated: the one of
+    // lowest validation loss, here the last (of the smoke run's checkpoints at steps 50 and
+    // 100, only the last step is validated).
     let artifacts = data.join("artifacts");
     let lineage = &report["lineage"];
     let spec_toml =

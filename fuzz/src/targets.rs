@@ -116,6 +116,9 @@ const SPEC_TOKENS: &[&str] = &[
     "checkpoint_every = ",
     "validation_fraction = ",
     "threads = ",
+    "lr_schedule = ",
+    "head = ",
+    "\"classification\"",
     "training_sizes = ",
     "novel_sizes = ",
     "\"6x14\"",
@@ -261,11 +264,16 @@ fn seed_specs() -> Vec<(&'static str, CampaignSpec)> {
     huge.mdp.bound_m = 1.0;
     huge.mdp.ori_bins = 360;
     huge.mdp.states_per_job = 1;
+    let mut classification = CampaignSpec::paper();
+    if let Some(t) = classification.train.as_mut() {
+        t.head = pushgen_proto::Head::Classification;
+    }
     vec![
         ("smoke", CampaignSpec::smoke()),
         ("smoke-data-only", CampaignSpec::smoke().with_no_train()),
         ("quick", CampaignSpec::quick()),
         ("paper", CampaignSpec::paper()),
+        ("paper-classification", classification),
         ("edge-360m-jobs", huge),
     ]
 }

@@ -54,6 +54,6 @@ pub use client::{
 pub use job::{JobParams, campaign_prefix, derive_seed};
 pub use server::TlsFiles;
 pub use spec::{
-    CampaignSpec, EvalSpec, LrSchedule, MdpSpec, PAPER_VARIANT, PRESETS, RolloutSpec, SpecError,
-    SpecReadError, TrainSpec,
+    CLASSIFICATION_VARIANT, CampaignSpec, EvalSpec, Head, LrSchedule, MdpSpec, PAPER_VARIANT,
+    PRESETS, RolloutSpec, SpecError, SpecReadError, TrainSpec,
 };

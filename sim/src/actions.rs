@@ -66,22 +66,28 @@ impl PushAction {
         }
     }
 
+    /// The displacement of an action that is the same in every scene (all but
+    /// [`PushAction::Perpendicular3`], which depends on the cuboid's pose), m.
+    pub fn fixed_displacement(self) -> Option<Vec2> {
+        match self {
+            PushAction::Forward1 => Some(Vec2::new(0.0, 0.01)),
+            PushAction::Forward2 => Some(Vec2::new(0.0, 0.02)),
+            PushAction::Forward3 => Some(Vec2::new(0.0, 0.03)),
+            PushAction::Left1 => Some(Vec2::new(-0.01, 0.0)),
+            PushAction::Left2 => Some(Vec2::new(-0.02, 0.0)),
+            PushAction::Right1 => Some(Vec2::new(0.01, 0.0)),
+            PushAction::Right2 => Some(Vec2::new(0.02, 0.0)),
+            PushAction::Perpendicular3 => None,
+        }
+    }
+
     /// The fingertip displacement this action commands in `scene`, m.
     pub fn displacement(self, size: CuboidSize, scene: &SceneState) -> Vec2 {
-        match self {
-            PushAction::Forward1 => Vec2::new(0.0, 0.01),
-            PushAction::Forward2 => Vec2::new(0.0, 0.02),
-            PushAction::Forward3 => Vec2::new(0.0, 0.03),
-            PushAction::Left1 => Vec2::new(-0.01, 0.0),
-            PushAction::Left2 => Vec2::new(-0.02, 0.0),
-            PushAction::Right1 => Vec2::new(0.01, 0.0),
-            PushAction::Right2 => Vec2::new(0.02, 0.0),
-            PushAction::Perpendicular3 => {
-                let fp = Footprint::new(scene.cuboid, size);
-                let side = fp.nearest_side(scene.fingertip);
-                fp.world_normal(side).scale(-0.03)
-            }
-        }
+        self.fixed_displacement().unwrap_or_else(|| {
+            let fp = Footprint::new(scene.cuboid, size);
+            let side = fp.nearest_side(scene.fingertip);
+            fp.world_normal(side).scale(-0.03)
+        })
     }
 }
 

@@ -6,6 +6,11 @@ conv2d, avg_pool2d, relu, flatten, linear, and conv2d/linear name their `weight`
 tensors in the safetensors file. `normalisation` holds the input (per channel) and output
 (per component) mean and standard deviation the network was trained with.
 
+The last layer's width names the head. 2: the paper's regression, the normalised push. 10:
+the classification head, eight action logits (in pushgen's action order) and a normalised
+direction; the push is the most likely action's displacement, and for the perpendicular push
+(the last action) the direction, denormalised, at 3 cm.
+
     model, meta = load_checkpoint("checkpoints/step-00003000.json")
     pushes = predict(model, meta, images)   # images: float32 [N, 2, 100, 100] -> [N, 2], m
 
@@ -24,6 +29,13 @@ from safetensors.numpy import load_file
 
 SUPPORTED_FORMAT = "pushgen-checkpoint"
 SUPPORTED_VERSION = 1
+
+
+# The fixed actions' displacements (m) in pushgen's order (`PushAction::ALL`); the last
+# action, the perpendicular push, depends on the cuboid's pose.
+FIXED_PUSHES = [(0.0, 0.01), (0.0, 0.02), (0.0, 0.03), (-0.01, 0.0), (-0.02, 0.0), (0.01, 0.0), (0.02, 0.0)]
+PERPENDICULAR_LENGTH_M = 0.03
+CLASSIFICATION_OUTPUTS = len(FIXED_PUSHES) + 1 + 2
 
 
 class PushNet(torch.nn.Module):
@@ -74,7 +86,18 @@ class PushNet(torch.nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Raw images [N, 2, 100, 100] (m) -> pushes [N, 2] (m)."""
         x = (images - self.input_mean) / self.input_std
-        return self.forward_normalised(x) * self.output_std + self.output_mean
+        out = self.forward_normalised(x)
+        if out.shape[1] != CLASSIFICATION_OUTPUTS:
+            return out * self.output_std + self.output_mean
+        logits, direction = out[:, :-2], out[:, -2:] * self.output_std + self.output_mean
+        chosen = logits.argmax(dim=1)
+        fixed = torch.tensor(FIXED_PUSHES, dtype=torch.float32)
+        length = direction.double().norm(dim=1, keepdim=True)
+        perpendicular = torch.where(
+            length > 1e-9, direction.double() * (PERPENDICULAR_LENGTH_M / length.clamp_min(1e-9)), direction.double()
+        ).float()
+        is_fixed = (chosen < len(FIXED_PUSHES)).unsqueeze(1)
+        return torch.where(is_fixed, fixed[chosen.clamp_max(len(FIXED_PUSHES) - 1)], perpendicular)
 
     def load_weights(self, tensors: dict[str, np.ndarray]) -> None:
         """Copies the named tensors into the modules; every name must be present."""

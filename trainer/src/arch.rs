@@ -8,15 +8,34 @@
 //! The paper's CNN is [`ArchConfig::build`]: four blocks of `conv2d` (stride 1, "same" padding)
 //! -> `relu` -> `avg_pool2d` (2 x 2), then `flatten` -> `linear` -> `relu` -> `linear` to
 //! the 2-D push vector.
+//!
+//! The width of the last layer names the [`Head`], how the output is read:
+//! - [`OUTPUT_DIM`] (2): [`Head::Regression`], the push displacement (normalised);
+//! - [`CLASSIFICATION_OUTPUT_DIM`] (10): [`Head::Classification`], eight logits in
+//!   `PushAction::ALL` order, then the perpendicular push's direction (normalised like a
+//!   push).
 
+pub use pushgen_proto::Head;
 use serde::{Deserialize, Serialize};
 
 /// Side of the square observation image, pixels.
 pub const IMAGE_SIDE: i64 = pushgen_sim::camera::OBSERVATION_SIDE as i64;
 /// Channels of the observation image (x and y relative to the fingertip).
 pub const IMAGE_CHANNELS: i64 = 2;
-/// Dimension of the network's output (the push displacement's x and y).
+/// Dimension of the regression head's output (the push displacement's x and y).
 pub const OUTPUT_DIM: i64 = 2;
+/// Push actions, the classification head's logits.
+pub const ACTION_LOGITS: i64 = pushgen_sim::PushAction::ALL.len() as i64;
+/// Dimension of the classification head's output: the logits, then a 2-D direction.
+pub const CLASSIFICATION_OUTPUT_DIM: i64 = ACTION_LOGITS + OUTPUT_DIM;
+
+/// The width of `head`'s output.
+pub fn head_output_dim(head: Head) -> i64 {
+    match head {
+        Head::Regression => OUTPUT_DIM,
+        Head::Classification => CLASSIFICATION_OUTPUT_DIM,
+    }
+}
 
 /// Why an architecture is not usable.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -31,8 +50,11 @@ pub enum ArchError {
         /// What is wrong.
         reason: String,
     },
-    /// The output is not a vector of [`OUTPUT_DIM`] values.
-    #[error("the network's output has shape {0:?}, not [{OUTPUT_DIM}]")]
+    /// The output is not a vector of [`OUTPUT_DIM`] or [`CLASSIFICATION_OUTPUT_DIM`] values.
+    #[error(
+        "the network's output has shape {0:?}, not [{OUTPUT_DIM}] (regression) or \
+         [{CLASSIFICATION_OUTPUT_DIM}] (classification)"
+    )]
     Output(Vec<i64>),
     /// The same tensor name is used twice.
     #[error("tensor name {0} is used by two layers")]
@@ -127,7 +149,7 @@ impl Layer {
     }
 }
 
-/// An ordered list of layers mapping a [2, 100, 100] image to a 2-D vector.
+/// An ordered list of layers mapping a [2, 100, 100] image to a head's output vector.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(transparent)]
 pub struct Architecture {
@@ -225,10 +247,21 @@ impl Architecture {
             };
             out.push(shape.clone());
         }
-        if shape != [OUTPUT_DIM] {
+        if shape != [OUTPUT_DIM] && shape != [CLASSIFICATION_OUTPUT_DIM] {
             return Err(ArchError::Output(shape));
         }
         Ok(out)
+    }
+
+    /// The head its output width names.
+    pub fn head(&self) -> Result<Head, ArchError> {
+        let shapes = self.shapes()?;
+        let out = shapes.last().map_or(&[][..], |s| &s[..]);
+        Ok(if out == [CLASSIFICATION_OUTPUT_DIM] {
+            Head::Classification
+        } else {
+            Head::Regression
+        })
     }
 
     /// Every parameter tensor, in layer order: (name, shape).
@@ -319,9 +352,14 @@ impl ArchConfig {
         format!("{}/{}/{}", j(&self.channels), j(&self.kernels), self.hidden)
     }
 
-    /// The layer list: `conv{i}` -> relu -> 2x2 average pooling for i = 1..4, then flatten,
-    /// `fc1` -> relu -> `fc2`.
+    /// The paper's layer list, with the regression head: see [`ArchConfig::build_for`].
     pub fn build(&self) -> Result<Architecture, ArchError> {
+        self.build_for(Head::Regression)
+    }
+
+    /// The layer list: `conv{i}` -> relu -> 2x2 average pooling for i = 1..4, then flatten,
+    /// `fc1` -> relu -> `fc2` with `head`'s output width.
+    pub fn build_for(&self, head: Head) -> Result<Architecture, ArchError> {
         let mut layers = Vec::new();
         let mut c_in = IMAGE_CHANNELS;
         let mut side = IMAGE_SIDE;
@@ -362,7 +400,7 @@ impl ArchConfig {
         layers.push(Layer::Relu);
         layers.push(Layer::Linear {
             in_features: self.hidden,
-            out_features: OUTPUT_DIM,
+            out_features: head_output_dim(head),
             weight: "fc2.weight".into(),
             bias: "fc2.bias".into(),
         });
@@ -387,6 +425,14 @@ mod tests {
         // 100 -> 50 -> 25 -> 12 -> 6.
         assert_eq!(shapes[11], vec![64, 6, 6]);
         assert_eq!(shapes.last().unwrap(), &vec![2]);
+        assert_eq!(arch.head().unwrap(), Head::Regression);
+        let classify = ArchConfig::default()
+            .build_for(Head::Classification)
+            .unwrap();
+        assert_eq!(classify.shapes().unwrap().last().unwrap(), &vec![10]);
+        assert_eq!(classify.head().unwrap(), Head::Classification);
+        // Only the last layer differs.
+        assert_eq!(classify.layers[..15], arch.layers[..15]);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use crate::adam::{Adam, AdamConfig};
 use crate::arch::Architecture;
 use crate::data::{Record, densify};
 use crate::model::{IMAGE_LEN, ModelError, Normalisation, PushNet};
-use crate::train::{batch_tensors, train_step};
+use crate::train::{batch_tensors, label_tensor, train_step};
 use pushgen_artifacts::SparseImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -91,6 +91,7 @@ pub fn synthetic_records(n: usize, seed: u64) -> Vec<Record> {
             Record {
                 image: SparseImage::from_dense(&dense),
                 action: [rng.random_range(-0.02..0.02), rng.random_range(0.0..0.03)],
+                label: rng.random_range(0..8),
             }
         })
         .collect()
@@ -121,15 +122,16 @@ pub fn bench(
     let net = PushNet::new(arch, norm, device, 1)?;
     let mut adam = Adam::new(AdamConfig::default(), net.parameters());
     let (x, y) = batch_tensors(&batch.images, &batch.actions, device);
+    let labels = label_tensor(&batch.labels, device);
     for _ in 0..config.warmup_steps {
-        train_step(&net, &mut adam, &x, &y);
+        train_step(&net, &mut adam, &x, &y, &labels);
     }
     let mut rounds = Vec::new();
     for _ in 0..config.rounds.max(1) {
         let t = Instant::now();
         for _ in 0..config.steps.max(1) {
             // The loss read-back synchronises a CUDA device, so the time is the real one.
-            train_step(&net, &mut adam, &x, &y);
+            train_step(&net, &mut adam, &x, &y, &labels);
         }
         let s = t.elapsed().as_secs_f64();
         rounds.push((config.steps.max(1) * config.batch) as f64 / s);

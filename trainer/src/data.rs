@@ -19,9 +19,11 @@
 
 use crate::model::{IMAGE_LEN, Normalisation};
 use pushgen_artifacts::keys::{CAMPAIGNS_DIR, MANIFEST_FILE, manifest_key, parse_shard_key};
+use pushgen_artifacts::shard::NUM_ACTIONS;
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, Manifest, ManifestEntry, ShardReader, SparseImage,
 };
+use pushgen_sim::PushAction;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -292,6 +294,32 @@ pub struct Record {
     pub image: SparseImage,
     /// The expert's push, m.
     pub action: [f32; 2],
+    /// The expert's action, its index in `PushAction::ALL` (see [`expert_label`]).
+    pub label: u8,
+}
+
+/// The index of the action the expert took in a record: the best of its Q-values (ties to
+/// the lowest index, as the solver breaks them) when that action's displacement is the
+/// recorded push, else the best-valued action whose displacement it is. The Q-values are
+/// stored as f32, so two actions the solver told apart in f64 can tie here; the recorded push
+/// settles it.
+pub fn expert_label(action: [f32; 2], q_values: &[f32; NUM_ACTIONS]) -> u8 {
+    let matches = |a: PushAction| match a.fixed_displacement() {
+        Some(d) => [d.x as f32, d.y as f32] == action,
+        None => {
+            let len = (action[0] as f64).hypot(action[1] as f64);
+            (len - a.nominal_length()).abs() < 1e-6
+        }
+    };
+    let mut order: Vec<usize> = (0..NUM_ACTIONS).collect();
+    // Stable: equal Q-values keep the lower index first.
+    order.sort_by(|&a, &b| q_values[b].total_cmp(&q_values[a]));
+    let chosen = order
+        .iter()
+        .copied()
+        .find(|&a| matches(PushAction::ALL[a]))
+        .unwrap_or(order[0]);
+    chosen as u8
 }
 
 /// How data is split, shuffled and batched.
@@ -386,6 +414,7 @@ pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan
         let size = &shard.meta().size_label;
         for i in 0..shard.len() {
             let seq = seqs[i];
+            let record = shard.record(i);
             let val = is_validation(config.seed, size, seq, config.validation_fraction);
             let new_seq = last_seq != Some(seq);
             last_seq = Some(seq);
@@ -395,8 +424,9 @@ pub fn scan(source: &dyn ShardSource, config: &DataConfig) -> Result<DatasetScan
                 scan.validation_sequences += new_seq as u64;
                 if scan.validation.len() < config.max_validation_records {
                     scan.validation.push(Record {
-                        image: shard.record(i).image.to_image(),
+                        image: record.image.to_image(),
                         action,
+                        label: expert_label(action, &record.q_values),
                     });
                 }
                 continue;
@@ -455,6 +485,8 @@ pub struct Batch {
     pub images: Vec<f32>,
     /// [B, 2] pushes, m.
     pub actions: Vec<f32>,
+    /// [B] the expert's action indices (the classification head's targets).
+    pub labels: Vec<i64>,
 }
 
 impl Batch {
@@ -482,6 +514,7 @@ pub fn densify(records: &[Record], epoch: u64, index: u64) -> Batch {
         index,
         images,
         actions,
+        labels: records.iter().map(|r| r.label as i64).collect(),
     }
 }
 
@@ -589,9 +622,12 @@ fn producer(
                     continue;
                 }
                 any = true;
+                let shard_record = shard.record(i);
+                let action = [actions[2 * i], actions[2 * i + 1]];
                 let record = Record {
-                    image: shard.record(i).image.to_image(),
-                    action: [actions[2 * i], actions[2 * i + 1]],
+                    image: shard_record.image.to_image(),
+                    action,
+                    label: expert_label(action, &shard_record.q_values),
                 };
                 if buffer.len() < config.shuffle_buffer {
                     buffer.push(record);
@@ -630,6 +666,39 @@ fn producer(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_label_is_the_best_valued_action_whose_push_was_recorded() {
+        let mut q = [0.0f32; NUM_ACTIONS];
+        q[PushAction::Left2.index()] = 5.0;
+        assert_eq!(
+            expert_label([-0.02, 0.0], &q),
+            PushAction::Left2.index() as u8
+        );
+        // A tie goes to the lower index when its push is the recorded one...
+        q[PushAction::Forward3.index()] = 5.0;
+        assert_eq!(
+            expert_label([0.0, 0.03], &q),
+            PushAction::Forward3.index() as u8
+        );
+        // ...and to the action whose push it is otherwise.
+        assert_eq!(
+            expert_label([-0.02, 0.0], &q),
+            PushAction::Left2.index() as u8
+        );
+        // A perpendicular push along (0.6, -0.8) is no fixed action's.
+        q[PushAction::Perpendicular3.index()] = 4.0;
+        assert_eq!(
+            expert_label([0.018, -0.024], &q),
+            PushAction::Perpendicular3.index() as u8
+        );
+        // A perpendicular push straight ahead is Forward3's push too: the better value wins.
+        q[PushAction::Perpendicular3.index()] = 6.0;
+        assert_eq!(
+            expert_label([0.0, 0.03], &q),
+            PushAction::Perpendicular3.index() as u8
+        );
+    }
 
     /// The split's hash, computed independently (Python: `hashlib.sha256(struct.pack('<Q',
     /// seed) + size.encode() + struct.pack('<q', sequence))`, first 8 bytes little-endian over

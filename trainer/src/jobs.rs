@@ -10,11 +10,11 @@
 
 use crate::adam::AdamConfig;
 use crate::arch::ArchConfig;
-use crate::checkpoint::{Checkpoint, CheckpointStore};
+use crate::checkpoint::{Checkpoint, CheckpointStore, LossPoint};
 use crate::data::{DataConfig, ShardSource};
 use crate::policy::{EvalError, evaluate_checkpoint_seen_by};
 use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
-use pushgen_proto::LrSchedule;
+use pushgen_proto::{Head, LrSchedule};
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
 use pushgen_sim::{CuboidParams, DepthCamera};
 use serde::{Deserialize, Serialize};
@@ -35,6 +35,8 @@ pub struct TrainJobSpec {
     pub learning_rate: f64,
     /// How the learning rate changes over the steps.
     pub lr_schedule: LrSchedule,
+    /// What the network outputs and is trained to match.
+    pub head: Head,
     /// Steps between checkpoints.
     pub checkpoint_every: u64,
     /// Steps between validations.
@@ -57,6 +59,7 @@ impl Default for TrainJobSpec {
             batch_size: data.batch_size,
             learning_rate: AdamConfig::default().lr,
             lr_schedule: LrSchedule::Constant,
+            head: Head::Regression,
             checkpoint_every: 500,
             validate_every: 250,
             validation_fraction: data.validation_fraction,
@@ -71,7 +74,7 @@ impl TrainJobSpec {
     pub fn config(&self) -> Result<TrainConfig, TrainError> {
         let arch = ArchConfig::parse(&self.architecture)
             .map_err(TrainError::Config)?
-            .build()
+            .build_for(self.head)
             .map_err(|e| TrainError::Config(e.to_string()))?;
         let config = TrainConfig {
             architecture: arch,
@@ -111,6 +114,31 @@ pub fn run_train_job(
     train(&config, shards, checkpoints, device, progress)
 }
 
+/// Which of a training run's checkpoints its learned policy is evaluated with: of the steps
+/// `checkpoints` names, the one whose validation loss on the loss curve `curve` (the last
+/// checkpoint's, which records every validation of the run) is lowest, ties to the later
+/// step; the last checkpoint when none of their steps was validated (no validation split, or
+/// checkpoints between validations). Over the paper preset's 14 measured checkpoints the
+/// validation loss ranked closed-loop success almost exactly (BENCHMARKS.md, "Which
+/// checkpoint a campaign evaluates"), and, unlike the last step, it does not pick a
+/// checkpoint at an unlucky swing of a constant learning rate.
+pub fn select_checkpoint(checkpoints: &[u64], curve: &[LossPoint]) -> Option<u64> {
+    let validated = checkpoints.iter().filter_map(|&step| {
+        curve
+            .iter()
+            .find(|p| p.step == step)
+            .and_then(|p| p.validation)
+            .filter(|v| v.is_finite())
+            .map(|v| (step, v))
+    });
+    let best = validated.fold(None, |best: Option<(u64, f64)>, (step, v)| match best {
+        Some((s, b)) if b < v || (b == v && s > step) => Some((s, b)),
+        _ => Some((step, v)),
+    });
+    best.map(|(step, _)| step)
+        .or_else(|| checkpoints.iter().copied().max())
+}
+
 /// Runs an `evaluate(learned, size)` job: `trials` seeded trials of the checkpoint's policy
 /// on `cuboid`, seen by `camera` (libtorch single-threaded per trial; trials in parallel on
 /// rayon's pool).
@@ -130,6 +158,34 @@ pub fn run_learned_eval_job(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_checkpoint_of_lowest_validation_loss_is_selected() {
+        let point = |step, validation| LossPoint {
+            step,
+            train: 1.0,
+            validation,
+        };
+        let curve = [
+            point(250, Some(0.5)),
+            point(500, Some(0.3)),
+            point(750, Some(0.2)),
+            point(1000, Some(0.31)),
+            point(1250, Some(0.3)),
+        ];
+        // 750 has the lowest loss but is no checkpoint; 500 and 1250 tie: the later wins.
+        assert_eq!(select_checkpoint(&[500, 1000, 1250], &curve), Some(1250));
+        assert_eq!(select_checkpoint(&[500, 1000], &curve), Some(500));
+        // A step that was never validated is not a candidate...
+        assert_eq!(select_checkpoint(&[500, 1100], &curve), Some(500));
+        // ...and with no validated checkpoint at all, the last one is evaluated.
+        let unvalidated = [point(500, None), point(1000, None)];
+        assert_eq!(select_checkpoint(&[500, 1000], &unvalidated), Some(1000));
+        assert_eq!(select_checkpoint(&[50, 100], &curve), Some(100));
+        assert_eq!(select_checkpoint(&[], &curve), None);
+        let nan = [point(500, Some(f64::NAN)), point(1000, Some(0.4))];
+        assert_eq!(select_checkpoint(&[500, 1000], &nan), Some(1000));
+    }
 
     #[test]
     fn empty_spec_is_the_default_and_valid() {

@@ -1,5 +1,6 @@
 //! The pushgen trainer: the paper's CNN push policy in tch (libtorch), trained from image/action
-//! shards with Adam on the mean squared error, checkpointed as safetensors + JSON, and
+//! shards with Adam (the paper's push regression, or a classification head over the eight
+//! actions), checkpointed as safetensors + JSON, and
 //! evaluated in closed loop as a [`pushgen_sim::Policy`].
 //!
 //! This is the only crate of the workspace that links libtorch (`scripts/setup-torch.sh`

@@ -6,7 +6,7 @@
 use anyhow::{Context, bail, ensure};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pushgen_artifacts::keys::manifest_key;
-use pushgen_proto::LrSchedule;
+use pushgen_proto::{Head, LrSchedule};
 use pushgen_sim::camera::DepthNoise;
 use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::failure::FailureMode;
@@ -368,6 +368,10 @@ struct TrainArgs {
     /// Learning-rate schedule: constant or cosine (from --lr down to 0 at the last step).
     #[arg(long, env = "PUSHGEN_LR_SCHEDULE", value_parser = parse_lr_schedule)]
     lr_schedule: Option<LrSchedule>,
+    /// What the network outputs: regression (the paper's 2-D push) or classification (8
+    /// action logits and the perpendicular push's direction).
+    #[arg(long, env = "PUSHGEN_HEAD", value_parser = parse_head)]
+    head: Option<Head>,
     /// Seed.
     #[arg(long, env = "PUSHGEN_SEED")]
     seed: Option<u64>,
@@ -867,6 +871,10 @@ fn parse_lr_schedule(name: &str) -> Result<LrSchedule, String> {
     LrSchedule::from_name(name).ok_or_else(|| format!("{name:?}: constant or cosine"))
 }
 
+fn parse_head(name: &str) -> Result<Head, String> {
+    Head::from_name(name).ok_or_else(|| format!("{name:?}: regression or classification"))
+}
+
 fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
     let mut spec: TrainJobSpec = serde_json::from_str(&a.spec).context("--spec")?;
     if let Some(v) = a.arch {
@@ -883,6 +891,9 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
     }
     if let Some(v) = a.lr_schedule {
         spec.lr_schedule = v;
+    }
+    if let Some(v) = a.head {
+        spec.head = v;
     }
     if let Some(v) = a.seed {
         spec.seed = v;

@@ -5,8 +5,16 @@
 //! `x_n[c] = (x[c] - input_mean[c]) / input_std[c]` for the two channels, and the push is
 //! `y = y_n * output_std + output_mean` per component. Training minimises the mean squared
 //! error in the normalised output space. [`PushNet::predict`] applies both for callers.
+//!
+//! With [`Head::Classification`] the network outputs eight action logits and a normalised
+//! direction; [`PushNet::predict`] pushes the most likely action's displacement, and for the
+//! perpendicular push (the one action whose displacement depends on the cuboid's pose) the
+//! direction output, denormalised and scaled to the action's 3 cm.
 
-use crate::arch::{ArchError, Architecture, IMAGE_CHANNELS, IMAGE_SIDE, Layer, OUTPUT_DIM};
+use crate::arch::{
+    ACTION_LOGITS, ArchError, Architecture, Head, IMAGE_CHANNELS, IMAGE_SIDE, Layer, OUTPUT_DIM,
+};
+use pushgen_sim::PushAction;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -83,6 +91,7 @@ impl Normalisation {
 #[derive(Debug)]
 pub struct PushNet {
     arch: Architecture,
+    head: Head,
     norm: Normalisation,
     device: Device,
     /// Parameters in the order of [`Architecture::tensors`].
@@ -177,6 +186,7 @@ impl PushNet {
         };
         Ok(Self {
             arch: arch.clone(),
+            head: arch.head()?,
             input_mean: f(norm.input_mean, &[1, IMAGE_CHANNELS, 1, 1]),
             input_std: f(norm.input_std, &[1, IMAGE_CHANNELS, 1, 1]),
             output_mean: f(norm.output_mean, &[1, OUTPUT_DIM]),
@@ -190,6 +200,11 @@ impl PushNet {
     /// The architecture.
     pub fn architecture(&self) -> &Architecture {
         &self.arch
+    }
+
+    /// How its output is read.
+    pub fn head(&self) -> Head {
+        self.head
     }
 
     /// The normalisation.
@@ -217,7 +232,8 @@ impl PushNet {
         (pushes - &self.output_mean) / &self.output_std
     }
 
-    /// The layers applied to an already normalised [N, 2, 100, 100] batch: normalised pushes.
+    /// The layers applied to an already normalised [N, 2, 100, 100] batch: the head's output
+    /// (normalised pushes, or logits and a normalised direction).
     pub fn forward_normalised(&self, x: &Tensor) -> Tensor {
         let mut x = x.shallow_clone();
         let mut p = self.params.iter().map(|(_, t)| t);
@@ -244,8 +260,9 @@ impl PushNet {
         x
     }
 
-    /// Raw [N, 2, 100, 100] images -> normalised [N, 2] pushes (what training compares with
-    /// [`PushNet::normalise_output`] of the targets).
+    /// Raw [N, 2, 100, 100] images -> the head's output: normalised [N, 2] pushes (what
+    /// training compares with [`PushNet::normalise_output`] of the targets), or [N, 10] logits
+    /// and normalised direction.
     pub fn forward(&self, images: &Tensor) -> Tensor {
         self.forward_normalised(&self.normalise_input(images))
     }
@@ -262,12 +279,48 @@ impl PushNet {
         let x = Tensor::from_slice(images)
             .reshape([n as i64, IMAGE_CHANNELS, IMAGE_SIDE, IMAGE_SIDE])
             .to_device(self.device);
-        let y = self.forward(&x) * &self.output_std + &self.output_mean;
-        let y = y.to_device(Device::Cpu).contiguous();
+        let out = self.forward(&x);
+        let push_n = match self.head {
+            Head::Regression => out.shallow_clone(),
+            Head::Classification => out.narrow(1, ACTION_LOGITS, OUTPUT_DIM),
+        };
+        let y = (push_n * &self.output_std + &self.output_mean)
+            .to_device(Device::Cpu)
+            .contiguous();
         let mut flat = vec![0f32; n * 2];
         y.f_copy_data(&mut flat, n * 2)?;
-        Ok(flat.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+        let mut pushes: Vec<[f32; 2]> = flat.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+        if self.head == Head::Classification {
+            let chosen = out
+                .narrow(1, 0, ACTION_LOGITS)
+                .argmax(1, false)
+                .to_device(Device::Cpu);
+            let mut actions = vec![0i64; n];
+            chosen.f_copy_data(&mut actions, n)?;
+            for (push, a) in pushes.iter_mut().zip(actions) {
+                *push = action_push(PushAction::ALL[a as usize], *push);
+            }
+        }
+        Ok(pushes)
     }
+}
+
+/// The push of `action` chosen by the classification head whose direction output is
+/// `direction` (m): a fixed action's own displacement; the perpendicular push along the
+/// direction, at the action's length (a zero direction is pushed as it is).
+pub fn action_push(action: PushAction, direction: [f32; 2]) -> [f32; 2] {
+    if let Some(d) = action.fixed_displacement() {
+        return [d.x as f32, d.y as f32];
+    }
+    let len = (direction[0] as f64).hypot(direction[1] as f64);
+    if len < 1e-9 {
+        return direction;
+    }
+    let scale = action.nominal_length() / len;
+    [
+        (direction[0] as f64 * scale) as f32,
+        (direction[1] as f64 * scale) as f32,
+    ]
 }
 
 #[cfg(test)]
@@ -317,6 +370,55 @@ mod tests {
         let b = scaled.predict(&img, 1).unwrap()[0];
         assert!((b[0] - (a[0] * 2.0 + 0.5)).abs() < 1e-5, "{a:?} {b:?}");
         assert!((b[1] - (a[1] * 4.0 - 0.25)).abs() < 1e-5, "{a:?} {b:?}");
+    }
+
+    #[test]
+    fn the_classification_head_pushes_its_chosen_actions_displacement() {
+        let arch = ArchConfig {
+            channels: [4, 4, 8, 8],
+            kernels: [3, 3, 3, 3],
+            hidden: 16,
+        }
+        .build_for(Head::Classification)
+        .unwrap();
+        let norm = Normalisation {
+            output_mean: [0.001, 0.002],
+            output_std: [0.01, 0.01],
+            ..Normalisation::IDENTITY
+        };
+        let img: Vec<f32> = (0..IMAGE_LEN).map(|i| (i % 5) as f32 * 0.01).collect();
+        // fc2 ignores its input: the output is its bias, logits then direction.
+        let with_bias = |bias: [f32; 10]| {
+            let fresh = PushNet::new(&arch, norm, Device::Cpu, 1).unwrap();
+            let tensors = fresh
+                .parameters()
+                .iter()
+                .map(|(n, t)| match n.as_str() {
+                    "fc2.weight" => (n.clone(), t.detach().zeros_like()),
+                    "fc2.bias" => (n.clone(), Tensor::from_slice(&bias)),
+                    _ => (n.clone(), t.detach().copy()),
+                })
+                .collect();
+            let net = PushNet::from_tensors(&arch, norm, Device::Cpu, tensors).unwrap();
+            assert_eq!(net.head(), Head::Classification);
+            net.predict(&img, 1).unwrap()[0]
+        };
+        for a in PushAction::ALL {
+            let mut bias = [0.0f32; 10];
+            bias[a.index()] = 3.0;
+            // Normalised direction (0.5, 1.0) is (0.006, 0.012) m: pushed at 3 cm.
+            bias[8] = 0.5;
+            bias[9] = 1.0;
+            let push = with_bias(bias);
+            match a.fixed_displacement() {
+                Some(d) => assert_eq!(push, [d.x as f32, d.y as f32], "{a:?}"),
+                None => {
+                    let s = 0.03 / 0.006f64.hypot(0.012);
+                    assert!((push[0] as f64 - 0.006 * s).abs() < 1e-6, "{push:?}");
+                    assert!((push[1] as f64 - 0.012 * s).abs() < 1e-6, "{push:?}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -5,9 +5,9 @@
 //! `evaluate(learned, size)` jobs (the same closed-loop harness and trials as the baseline's
 //! and the expert's).
 
-use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointStore, LossPoint};
+use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, CheckpointStore, LossPoint};
 use crate::data::{DataError, ShardInfo, ShardSource};
-use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
+use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job, select_checkpoint};
 use crate::train::Control;
 use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
 use pushgen_artifacts::keys::{
@@ -67,6 +67,7 @@ pub fn train_job_spec(spec: &pushgen_proto::CampaignSpec) -> Result<TrainJobSpec
         checkpoint_every: t.checkpoint_every,
         validation_fraction: t.validation_fraction,
         lr_schedule: t.lr_schedule,
+        head: t.head,
         seed: derive_seed(spec.seed, &JobParams::Train.key_stem()),
         ..TrainJobSpec::default()
     })
@@ -291,19 +292,37 @@ async fn learned_eval_job(
     let split = split_of(split)?;
     let metas = ctx.inputs(ArtifactKind::CheckpointMeta)?;
     let weights = ctx.inputs(ArtifactKind::Checkpoint)?;
-    let meta = metas
+    let last = metas
         .iter()
         .max_by_key(|r| parse_checkpoint_key(&r.key))
         .ok_or_else(|| JobError::permanent("evaluate(learned) got no checkpoint"))?
+        .clone();
+    // Read here, not on the blocking pool, so that the store's error keeps its class: a
+    // corrupt checkpoint fails the job at once, an unreachable store is retried.
+    let last_bytes = ctx.store.get_verified(&last).await?;
+    let curve = serde_json::from_slice::<CheckpointMeta>(&last_bytes)
+        .map_err(|e| JobError::permanent(format!("checkpoint metadata {}: {e}", last.key)))?
+        .losses;
+    let steps: Vec<u64> = metas
+        .iter()
+        .filter_map(|r| parse_checkpoint_key(&r.key))
+        .collect();
+    let chosen = select_checkpoint(&steps, &curve);
+    let meta = metas
+        .iter()
+        .find(|r| parse_checkpoint_key(&r.key) == chosen)
+        .unwrap_or(&last)
         .clone();
     let w = checkpoint_weights_key_of_meta(&meta.key)
         .and_then(|wk| weights.iter().find(|r| r.key == wk))
         .ok_or_else(|| JobError::permanent(format!("no weights for {}", meta.key)))?
         .clone();
-    // Read here, not on the blocking pool, so that the store's error keeps its class: a
-    // corrupt checkpoint fails the job at once, an unreachable store is retried.
     let weights_bytes = ctx.store.get_verified(&w).await?;
-    let meta_bytes = ctx.store.get_verified(&meta).await?;
+    let meta_bytes = if meta.key == last.key {
+        last_bytes
+    } else {
+        ctx.store.get_verified(&meta).await?
+    };
     let protocol = ctx.spec.evaluation_protocol(size);
     let variant = ctx.spec.train.map(|t| t.variant()).ok_or_else(|| {
         JobError::permanent("evaluate(learned) in a campaign that does not train")

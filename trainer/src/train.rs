@@ -1,5 +1,6 @@
 //! Training as a library: [`train`] streams batches from a [`ShardSource`], minimises the
-//! mean squared error of the normalised push with Adam, validates periodically, takes
+//! head's loss ([`head_loss`]: the mean squared error of the normalised push for the paper's
+//! regression head) with Adam, validates periodically, takes
 //! checkpoints into a [`CheckpointStore`] and resumes from the store's latest one.
 //!
 //! Resuming restores the weights, Adam's moments and step count, and the data position
@@ -9,7 +10,7 @@
 //! are bit-identical on the CPU).
 
 use crate::adam::{Adam, AdamConfig};
-use crate::arch::{Architecture, IMAGE_CHANNELS, IMAGE_SIDE, OUTPUT_DIM};
+use crate::arch::{ACTION_LOGITS, Architecture, Head, IMAGE_CHANNELS, IMAGE_SIDE, OUTPUT_DIM};
 use crate::checkpoint::{
     Checkpoint, CheckpointError, CheckpointMeta, CheckpointStore, DatasetInfo, LossPoint,
     TrainSettings,
@@ -17,10 +18,11 @@ use crate::checkpoint::{
 use crate::data::{BatchStream, DataConfig, DataError, DatasetScan, ShardSource, densify, scan};
 use crate::model::{ModelError, PushNet};
 use pushgen_proto::LrSchedule;
+use pushgen_sim::PushAction;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
-use tch::{Device, Reduction, Tensor};
+use tch::{Device, Kind, Reduction, Tensor};
 
 /// Why training failed.
 #[derive(Debug, thiserror::Error)]
@@ -161,7 +163,9 @@ pub struct TrainOutcome {
     pub dataset: DatasetInfo,
 }
 
-/// Mean normalised MSE of `net` over `records`, in batches of `batch` (0 for no records).
+/// Mean loss of `net` over `records`, in batches of `batch` (NaN for no records): the
+/// normalised MSE per component for the regression head, [`head_loss`] for the
+/// classification head.
 pub fn validation_loss(net: &PushNet, records: &[crate::data::Record], batch: usize) -> f64 {
     if records.is_empty() {
         return f64::NAN;
@@ -171,12 +175,21 @@ pub fn validation_loss(net: &PushNet, records: &[crate::data::Record], batch: us
     for chunk in records.chunks(batch.max(1)) {
         let b = densify(chunk, 0, 0);
         let (x, y) = batch_tensors(&b.images, &b.actions, net.device());
-        let loss = net
-            .forward(&x)
-            .mse_loss(&net.normalise_output(&y), Reduction::Sum);
-        sum += loss.double_value(&[]);
+        sum += match net.head() {
+            Head::Regression => net
+                .forward(&x)
+                .mse_loss(&net.normalise_output(&y), Reduction::Sum)
+                .double_value(&[]),
+            Head::Classification => {
+                let labels = label_tensor(&b.labels, net.device());
+                head_loss(net, &x, &y, &labels).double_value(&[]) * chunk.len() as f64
+            }
+        };
     }
-    sum / (records.len() as f64 * OUTPUT_DIM as f64)
+    match net.head() {
+        Head::Regression => sum / (records.len() as f64 * OUTPUT_DIM as f64),
+        Head::Classification => sum / records.len() as f64,
+    }
 }
 
 /// Dense host buffers -> ([B, 2, 100, 100], [B, 2]) tensors on `device`.
@@ -191,13 +204,41 @@ pub fn batch_tensors(images: &[f32], actions: &[f32], device: Device) -> (Tensor
     (x, y)
 }
 
-/// One optimiser step on a batch: forward, normalised MSE, backward, Adam. Returns the loss.
-pub fn train_step(net: &PushNet, adam: &mut Adam, x: &Tensor, y: &Tensor) -> f64 {
+/// The expert's action indices as a [B] int64 tensor on `device`.
+pub fn label_tensor(labels: &[i64], device: Device) -> Tensor {
+    Tensor::from_slice(labels).to_device(device)
+}
+
+/// The mean training loss of a batch (`x` raw images, `y` the expert's pushes in m, `labels`
+/// its action indices): for the regression head the MSE of the normalised push; for the
+/// classification head the cross-entropy of the logits on the expert's action plus the MSE
+/// of the normalised direction over the batch's perpendicular pushes (zero when it has none).
+pub fn head_loss(net: &PushNet, x: &Tensor, y: &Tensor, labels: &Tensor) -> Tensor {
+    let out = net.forward(x);
+    let target = net.normalise_output(y);
+    match net.head() {
+        Head::Regression => out.mse_loss(&target, Reduction::Mean),
+        Head::Classification => {
+            let logits = out.narrow(1, 0, ACTION_LOGITS);
+            let direction = out.narrow(1, ACTION_LOGITS, OUTPUT_DIM);
+            let ce = logits.cross_entropy_loss::<Tensor>(labels, None, Reduction::Mean, -100, 0.0);
+            let perpendicular = labels
+                .eq(PushAction::Perpendicular3.index() as i64)
+                .to_kind(Kind::Float);
+            let squared = (direction - target)
+                .square()
+                .sum_dim_intlist(1, false, Kind::Float);
+            let count = perpendicular.sum(Kind::Float).clamp_min(1.0);
+            ce + (squared * &perpendicular).sum(Kind::Float) / (count * OUTPUT_DIM as f64)
+        }
+    }
+}
+
+/// One optimiser step on a batch: forward, [`head_loss`], backward, Adam. Returns the loss.
+pub fn train_step(net: &PushNet, adam: &mut Adam, x: &Tensor, y: &Tensor, labels: &Tensor) -> f64 {
     let params = net.parameters();
     Adam::zero_grad(params);
-    let loss = net
-        .forward(x)
-        .mse_loss(&net.normalise_output(y), Reduction::Mean);
+    let loss = head_loss(net, x, y, labels);
     loss.backward();
     adam.step(params);
     loss.double_value(&[])
@@ -284,9 +325,10 @@ pub fn train(
     while meta.step < config.total_steps {
         let batch = stream.next_batch()?;
         let (x, y) = batch_tensors(&batch.images, &batch.actions, device);
+        let labels = label_tensor(&batch.labels, device);
         // A pure function of the step, so a resumed run uses the same rates.
         adam.set_lr(config.adam.lr * config.lr_schedule.factor(meta.step + 1, config.total_steps));
-        let loss = train_step(&net, &mut adam, &x, &y);
+        let loss = train_step(&net, &mut adam, &x, &y, &labels);
         meta.step += 1;
         meta.epoch = batch.epoch;
         meta.batch_in_epoch = batch.index + 1;

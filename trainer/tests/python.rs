@@ -1,9 +1,9 @@
 //! The Python module `trainer/python/pushgen_model.py` rebuilds the network from a checkpoint's
-//! metadata and gives the Rust model's outputs on the same input (needs `.venv`, from
+//! metadata and gives the Rust model's outputs on the same input, for both heads (needs `.venv`, from
 //! `scripts/setup-torch.sh`; skipped with a `SKIPPED:` line without it, a failure under
 //! `PUSHGEN_REQUIRE_PYTHON=1`).
 
-use pushgen_trainer::arch::ArchConfig;
+use pushgen_trainer::arch::{ArchConfig, Head};
 use pushgen_trainer::bench::synthetic_records;
 use pushgen_trainer::checkpoint::{Checkpoint, CheckpointMeta, DatasetInfo, TrainSettings};
 use pushgen_trainer::data::{DataConfig, densify};
@@ -61,7 +61,13 @@ fn python_rebuild_matches_the_rust_model() {
     let Some(python) = python("python_rebuild_matches_the_rust_model") else {
         return;
     };
-    let arch = ArchConfig::default().build().unwrap();
+    for head in [Head::Regression, Head::Classification] {
+        rebuild_and_compare(&python, head);
+    }
+}
+
+fn rebuild_and_compare(python: &std::path::Path, head: Head) {
+    let arch = ArchConfig::default().build_for(head).unwrap();
     let norm = Normalisation {
         input_mean: [0.001, 0.004],
         input_std: [0.02, 0.03],
@@ -114,6 +120,9 @@ fn python_rebuild_matches_the_rust_model() {
             "rust {rust:?}\npython {py:?}"
         );
     }
-    // The outputs vary with the input, so matching is not an accident of a constant output.
-    assert!((rust[0] - rust[2]).abs() > 1e-6, "{rust:?}");
+    // The outputs vary with the input, so matching is not an accident of a constant output
+    // (a freshly initialised classifier may well choose one action for every image).
+    if head == Head::Regression {
+        assert!((rust[0] - rust[2]).abs() > 1e-6, "{rust:?}");
+    }
 }

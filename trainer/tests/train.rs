@@ -282,3 +282,99 @@ fn the_learned_policy_runs_in_the_closed_loop_harness() {
     assert_eq!(j["policy"], "learned");
     assert_eq!(j["trials"], 3);
 }
+
+/// The classification head (`train.head = "classification"`) learns the expert's actions on
+/// real rollouts, and every push its policy makes is one of the eight actions: a fixed
+/// action's own displacement, or a 3 cm perpendicular push.
+#[test]
+fn the_classification_head_learns_the_experts_actions_and_pushes_one_of_them() {
+    use pushgen_sim::PushAction;
+    use pushgen_trainer::arch::{ArchConfig, Head};
+    use pushgen_trainer::data::{Record, expert_label};
+    let data = common::dataset();
+    let mut config = common::config(600, 600);
+    config.architecture = ArchConfig {
+        channels: [8, 8, 16, 16],
+        kernels: [3, 3, 3, 3],
+        hidden: 32,
+    }
+    .build_for(Head::Classification)
+    .unwrap();
+    config.adam.lr = 3e-3;
+    let mut store = MemoryCheckpointStore::default();
+    let out = train(&config, source(data), &mut store, Device::Cpu, &mut |_| {
+        Control::Continue
+    })
+    .unwrap();
+    let ck = out.checkpoint.unwrap();
+    let losses = &ck.meta.losses;
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    assert!(
+        last.train < 0.75 * first.train,
+        "cross-entropy + direction loss {} -> {}: {losses:?}",
+        first.train,
+        last.train
+    );
+    // Reloaded from its checkpoint, the network is still a classifier.
+    let ck = Checkpoint::from_parts(&ck.meta_json(), ck.weights.clone(), "test").unwrap();
+    let net = ck.model(Device::Cpu).unwrap();
+    assert_eq!(net.head(), Head::Classification);
+
+    // Every record of the dataset, training and validation split alike.
+    let src = source(data);
+    let records: Vec<Record> = src
+        .shards()
+        .iter()
+        .flat_map(|info| {
+            let shard = read_verified(&*src, info).unwrap();
+            (0..shard.len())
+                .map(|i| {
+                    let r = shard.record(i);
+                    Record {
+                        image: r.image.to_image(),
+                        action: r.action,
+                        label: expert_label(r.action, &r.q_values),
+                    }
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut images = vec![0f32; records.len() * IMAGE_LEN];
+    for (r, img) in records.iter().zip(images.chunks_exact_mut(IMAGE_LEN)) {
+        r.image.scatter_into(img);
+    }
+    let pushes = net.predict(&images, records.len()).unwrap();
+    let mut counts = [0usize; 8];
+    let mut agree = 0;
+    for (r, push) in records.iter().zip(&pushes) {
+        counts[r.label as usize] += 1;
+        let fixed = PushAction::ALL.iter().find(|a| {
+            a.fixed_displacement()
+                .is_some_and(|d| [d.x as f32, d.y as f32] == *push)
+        });
+        let len = (push[0] as f64).hypot(push[1] as f64);
+        assert!(
+            fixed.is_some() || (len - 0.03).abs() < 1e-6,
+            "{push:?} is no action's push"
+        );
+        let expert = PushAction::ALL[r.label as usize];
+        agree += match (fixed, expert.fixed_displacement()) {
+            (Some(a), Some(_)) => (*a == expert) as usize,
+            // Both perpendicular: the direction within 30 degrees.
+            (None, None) => {
+                let cos = (push[0] * r.action[0] + push[1] * r.action[1]) as f64 / (0.03 * 0.03);
+                (cos > 30f64.to_radians().cos()) as usize
+            }
+            _ => 0,
+        };
+    }
+    // It chooses among the actions by what it sees: better than always answering the most
+    // common one (the coarse expert's labels are noisy, so the bar is modest).
+    let majority = *counts.iter().max().unwrap();
+    assert!(
+        agree > majority + records.len() / 20,
+        "{agree} of {} pushes are the expert's; the most common action alone gives {majority} \
+         (labels {counts:?})",
+        records.len()
+    );
+}

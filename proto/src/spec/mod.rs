@@ -33,7 +33,8 @@
 mod sections;
 
 pub use sections::{
-    EvalSpec, LrSchedule, MAX_TRAIN_STEPS, MdpSpec, PAPER_VARIANT, RolloutSpec, TrainSpec,
+    CLASSIFICATION_VARIANT, EvalSpec, Head, LrSchedule, MAX_TRAIN_STEPS, MdpSpec, PAPER_VARIANT,
+    RolloutSpec, TrainSpec,
 };
 
 use crate::job::JobParams;
@@ -152,6 +153,7 @@ impl CampaignSpec {
                 validation_fraction: 0.1,
                 threads: 0,
                 lr_schedule: LrSchedule::Constant,
+                head: Head::Regression,
             }),
         }
     }
@@ -185,6 +187,7 @@ impl CampaignSpec {
                 validation_fraction: 0.1,
                 threads: 0,
                 lr_schedule: LrSchedule::Cosine,
+                head: Head::Regression,
             }),
         }
     }
@@ -223,6 +226,7 @@ impl CampaignSpec {
                 validation_fraction: 0.1,
                 threads: 0,
                 lr_schedule: LrSchedule::Cosine,
+                head: Head::Regression,
             }),
         }
     }
@@ -388,6 +392,11 @@ impl CampaignSpec {
                 } else {
                     t.lr_schedule.name().to_string()
                 },
+                head: if t.head.is_regression() {
+                    String::new()
+                } else {
+                    t.head.name().to_string()
+                },
             }),
         }
     }
@@ -443,6 +452,12 @@ impl CampaignSpec {
                                     "{:?} is not a schedule: constant or cosine",
                                     t.lr_schedule
                                 ),
+                            )
+                        })?,
+                        head: Head::from_name(&t.head).ok_or_else(|| {
+                            SpecError::new(
+                                "train.head",
+                                format!("{:?} is not a head: regression or classification", t.head),
                             )
                         })?,
                     })
@@ -800,6 +815,30 @@ mod tests {
         assert_eq!(
             CampaignSpec::from_proto(&p).unwrap_err().field,
             "train.lr_schedule"
+        );
+    }
+
+    #[test]
+    fn the_head_goes_through_toml_and_the_wire_and_names_the_variant() {
+        let mut s = CampaignSpec::smoke();
+        assert_eq!(s.train.unwrap().variant(), PAPER_VARIANT);
+        s.train.as_mut().unwrap().head = Head::Classification;
+        let text = s.to_toml();
+        assert!(text.contains("head = \"classification\""), "{text}");
+        assert_eq!(CampaignSpec::from_toml(&text).unwrap(), s);
+        assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        assert_eq!(s.train.unwrap().variant(), CLASSIFICATION_VARIANT);
+        // Left out, it is the paper's regression, and such a spec's TOML does not name it (so
+        // the bytes, and the sha256 reports name, of every earlier spec are unchanged).
+        assert!(!CampaignSpec::paper().to_toml().contains("head"));
+        let e = CampaignSpec::from_toml(&text.replace("\"classification\"", "\"softmax\""))
+            .unwrap_err();
+        assert!(e.to_string().contains("softmax"), "{e}");
+        let mut p = s.to_proto();
+        p.train.as_mut().unwrap().head = "softmax".into();
+        assert_eq!(
+            CampaignSpec::from_proto(&p).unwrap_err().field,
+            "train.head"
         );
     }
 

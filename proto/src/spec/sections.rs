@@ -244,6 +244,48 @@ pub struct TrainSpec {
     /// How the learning rate changes over the steps (`constant` when left out).
     #[serde(default, skip_serializing_if = "LrSchedule::is_constant")]
     pub lr_schedule: LrSchedule,
+    /// What the network outputs and what it is trained to match (`regression` when left
+    /// out: the paper's).
+    #[serde(default, skip_serializing_if = "Head::is_regression")]
+    pub head: Head,
+}
+
+/// What the network outputs, how it is trained and how its output becomes a push.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Head {
+    /// The paper's: the 2-D push displacement, regressed with a mean squared error.
+    #[default]
+    Regression,
+    /// Eight logits, one per push action, trained with cross-entropy on the expert's action,
+    /// and a 2-D direction trained (MSE) on the perpendicular pushes only. The policy pushes
+    /// the most likely action's displacement; for the perpendicular push, whose direction
+    /// depends on the cuboid's pose, that is the direction output at the action's 3 cm.
+    Classification,
+}
+
+impl Head {
+    /// Whether it is [`Head::Regression`].
+    pub fn is_regression(&self) -> bool {
+        *self == Self::Regression
+    }
+
+    /// Its name in a spec.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Regression => "regression",
+            Self::Classification => "classification",
+        }
+    }
+
+    /// The head named `name` (empty is `regression`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "" | "regression" => Some(Self::Regression),
+            "classification" => Some(Self::Classification),
+            _ => None,
+        }
+    }
 }
 
 /// How the learning rate changes over a run's steps.
@@ -303,6 +345,7 @@ impl Default for TrainSpec {
             validation_fraction: 0.1,
             threads: 0,
             lr_schedule: LrSchedule::Constant,
+            head: Head::Regression,
         }
     }
 }
@@ -311,12 +354,17 @@ impl Default for TrainSpec {
 /// squared error, on the expert's rollouts only.
 pub const PAPER_VARIANT: &str = "paper: 2-D push regression (MSE) on expert rollouts";
 
+/// The learned policy with [`Head::Classification`], on the expert's rollouts only.
+pub const CLASSIFICATION_VARIANT: &str = "pushgen: 8-action classification (cross-entropy) + perpendicular direction, on expert rollouts";
+
 impl TrainSpec {
-    /// Which learned policy these settings train, as reports name its column. Every campaign
-    /// trains the paper's variant today; settings that change the recipe (not just its
-    /// hyper-parameters) get their own name here.
+    /// Which learned policy these settings train, as reports name its column: settings that
+    /// change the recipe (not just its hyper-parameters) get their own name here.
     pub fn variant(&self) -> &'static str {
-        PAPER_VARIANT
+        match self.head {
+            Head::Regression => PAPER_VARIANT,
+            Head::Classification => CLASSIFICATION_VARIANT,
+        }
     }
 
     pub(super) fn validate(&self) -> Result<(), SpecError> {

@@ -8,6 +8,10 @@
 # an interrupted run resumes. Summarise with scripts/summarise-robustness.py OUT.jsonl.
 #
 #   scripts/robustness.sh BIN_DIR CHECKPOINT.json OUT.jsonl [TRIALS [SEED]]
+#
+# ROBUSTNESS_CONDITIONS="nominal kinect_noise" runs only the named conditions;
+# ROBUSTNESS_SIZES=all runs all 16 sizes of the paper preset; ROBUSTNESS_POLICIES=learned
+# leaves the baseline out.
 set -euo pipefail
 bin=$1 ckpt=$2 out=$3 trials=${4:-50} seed=${5:-1}
 touch "$out"
@@ -20,11 +24,21 @@ conditions=(
 )
 sizes=("training:4x10" "training:6x14" "training:8x14" "training:8x18"
        "novel:4x13" "novel:5x19" "novel:6x22" "novel:7x20")
+if [[ ${ROBUSTNESS_SIZES:-} == all ]]; then
+    sizes=("training:4x10" "training:4x12" "training:4x14" "training:6x10" "training:6x14"
+           "training:8x14" "training:8x16" "training:8x18"
+           "novel:4x11" "novel:4x13" "novel:5x13" "novel:5x19" "novel:6x19" "novel:6x22"
+           "novel:7x13" "novel:7x20")
+fi
+policies=(${ROBUSTNESS_POLICIES:-learned baseline})
 for c in "${conditions[@]}"; do
     IFS=: read -r name mt mf ms noise <<<"$c"
+    if [[ -n ${ROBUSTNESS_CONDITIONS:-} && " $ROBUSTNESS_CONDITIONS " != *" $name "* ]]; then
+        continue
+    fi
     for s in "${sizes[@]}"; do
         split=${s%%:*} size=${s#*:}
-        for policy in learned baseline; do
+        for policy in "${policies[@]}"; do
             if [[ $policy == baseline && $noise != none ]]; then
                 continue
             fi

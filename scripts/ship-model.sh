@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Ships a campaign's learned policy in the repository, as `models/paper/` was made:
+# Ships a campaign's learned policy in the repository, as `models/paper/` and
+# `models/paper-randomised/` were made:
 #
 #   scripts/ship-model.sh BIN_DIR CAMPAIGN_DIR [MODEL_DIR]
 #
@@ -84,7 +85,7 @@ provenance = {
         "architecture": meta["architecture"],
     },
     "reproduce": {
-        "command": "pushgen-trainer eval --checkpoint models/paper/checkpoint.json "
+        "command": f"pushgen-trainer eval --checkpoint {out}/checkpoint.json "
                    "--size SIZE --trials 50 --seed 1 --json",
         "trials": 50, "seed": 1, "rows": reproduce,
     },

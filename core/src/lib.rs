@@ -7,6 +7,8 @@
 //!   arithmetic, which the spec, the coordinator's job ranges and the expert share;
 //! - [`protocol`]: the parameters of a closed-loop evaluation (trials, seed, push budget, start
 //!   gaps);
+//! - [`randomisation`]: the ranges of a data set's domain randomisation (sensor noise and
+//!   friction per sequence);
 //! - [`seeds`]: how every job's seed derives from the campaign seed and the job's key;
 //! - [`keys`]: the campaign prefix of every storage key (the keys are `pushgen_artifacts::keys`).
 //!
@@ -16,10 +18,12 @@
 pub mod geometry;
 pub mod keys;
 pub mod protocol;
+pub mod randomisation;
 pub mod seeds;
 pub mod state_space;
 
 pub use geometry::{CuboidSize, GeometryError, Vec2, in_goal_region, normalize_ori_deg};
 pub use protocol::EvalProtocol;
+pub use randomisation::{Randomisation, RandomisationError};
 pub use seeds::derive_seed;
 pub use state_space::{InvalidParameter, StateSpace};

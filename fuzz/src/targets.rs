@@ -102,6 +102,11 @@ const SPEC_TOKENS: &[&str] = &[
     "[rollouts]\n",
     "[eval]\n",
     "[train]\n",
+    "[rollouts.randomise]\n",
+    "sensor_noise = ",
+    "table_friction = ",
+    "fingertip_friction = ",
+    "[0.7, 1.3]",
     "[[mdp]]\n",
     "resolution_m = ",
     "bound_m = ",
@@ -268,12 +273,19 @@ fn seed_specs() -> Vec<(&'static str, CampaignSpec)> {
     if let Some(t) = classification.train.as_mut() {
         t.head = pushgen_proto::Head::Classification;
     }
+    let mut randomised = CampaignSpec::paper();
+    randomised.rollouts.randomise = Some(pushgen_proto::Randomisation {
+        sensor_noise: [0.0, 1.5],
+        table_friction: [0.7, 1.3],
+        fingertip_friction: [0.7, 1.3],
+    });
     vec![
         ("smoke", CampaignSpec::smoke()),
         ("smoke-data-only", CampaignSpec::smoke().with_no_train()),
         ("quick", CampaignSpec::quick()),
         ("paper", CampaignSpec::paper()),
         ("paper-classification", classification),
+        ("paper-randomised", randomised),
         ("edge-360m-jobs", huge),
     ]
 }

@@ -55,5 +55,5 @@ pub use job::{JobParams, campaign_prefix, derive_seed};
 pub use server::TlsFiles;
 pub use spec::{
     CLASSIFICATION_VARIANT, CampaignSpec, EvalSpec, Head, LrSchedule, MdpSpec, PAPER_VARIANT,
-    PRESETS, RolloutSpec, SpecError, SpecReadError, TrainSpec,
+    PRESETS, Randomisation, RolloutSpec, SpecError, SpecReadError, TrainSpec,
 };

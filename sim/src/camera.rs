@@ -101,6 +101,21 @@ impl DepthNoise {
         edge_jump: 0.02,
     };
 
+    /// This sensor's errors scaled by `s` from a perfect sensor's: the depth noise, the depth
+    /// step and the edge dropout (at most 1) times `s`, and the grazing angle beyond which
+    /// nothing returns `s` times as far below 90 degrees (at least 10). `scaled(0.0)` is
+    /// [`DepthNoise::NONE`] and `scaled(1.0)` is `self`: what domain randomisation draws from.
+    pub fn scaled(&self, s: f64) -> DepthNoise {
+        let s = s.max(0.0);
+        DepthNoise {
+            sigma_at_1m: self.sigma_at_1m * s,
+            quantisation_at_1m: self.quantisation_at_1m * s,
+            max_incidence_deg: (90.0 - (90.0 - self.max_incidence_deg) * s).clamp(10.0, 90.0),
+            edge_dropout: (self.edge_dropout * s).min(1.0),
+            edge_jump: self.edge_jump,
+        }
+    }
+
     /// Whether this is a perfect sensor (no generator needed).
     pub fn is_none(&self) -> bool {
         self.sigma_at_1m == 0.0
@@ -311,6 +326,11 @@ impl Renderer {
     /// The camera.
     pub fn camera(&self) -> &DepthCamera {
         &self.camera
+    }
+
+    /// Sees from now on through a sensor with `noise` (the camera's pose and intrinsics stay).
+    pub fn set_noise(&mut self, noise: DepthNoise) {
+        self.camera.noise = noise;
     }
 
     /// Casts the rays that can see the cuboid in `scene` and returns what each met. With

@@ -181,6 +181,14 @@ pub fn initial_scene(world: &PushWorld, protocol: &EvalProtocol, index: usize) -
     SceneState { cuboid, fingertip }
 }
 
+/// The generator of the sensor noise of trial (or sequence) `index` under `seed`: stream
+/// `2^63 + index`, apart from the initial scenes' streams.
+pub fn sensor_noise_rng(seed: u64, index: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream((1 << 63) | index);
+    rng
+}
+
 /// Whether `p` satisfies the protocol's initial fingertip rule for the footprint `fp`.
 fn start_is_valid(fp: &Footprint, protocol: &EvalProtocol, p: Vec2) -> bool {
     let gap = fp.distance_to_point(p) - FINGERTIP_RADIUS;
@@ -222,11 +230,8 @@ pub fn run_recorded_trial_seen_by<P: Policy>(
     let mut renderer = policy
         .needs_observation()
         .then(|| Renderer::new(*camera, *world.cuboid()));
-    let mut noise = (!camera.noise.is_none()).then(|| {
-        let mut rng = ChaCha8Rng::seed_from_u64(protocol.seed);
-        rng.set_stream((1 << 63) | index as u64);
-        rng
-    });
+    let mut noise =
+        (!camera.noise.is_none()).then(|| sensor_noise_rng(protocol.seed, index as u64));
     let mut pushes = 0;
     let mut travel_m = 0.0;
     let mut success = false;

@@ -18,11 +18,26 @@
 //!   that the simulator cannot continue from is a fault to report, not a sequence to end
 //!   silently (the worker's `rollouts` job fails with it, `gen-data` stops with it).
 //! - Nothing here is random: the same world, expert and start give the same rollout.
+//!
+//! [`RolloutPlan`] is a data set's rollouts: sequence `i` starts from the evaluation protocol's
+//! initial scene `i`. With [`Randomisation`] on (domain randomisation), each sequence is also
+//! seen through a sensor and pushed under physics drawn for it: the Kinect-like noise scaled
+//! by a factor, and the table's and fingertip's friction multiplied by factors, each uniform
+//! in its range. The draw uses stream `2^62 + i` of the protocol's seed and the sensor noise
+//! stream `2^63 + i` (as an evaluation trial's does), so a sequence's data depends only on
+//! (seed, size, i), never on how sequences are split into jobs. The initial scenes are those
+//! of the unrandomised data set, and with randomisation off the rollouts are exactly
+//! [`expert_rollout`]'s.
 
-use crate::camera::{Observation, Renderer};
+use crate::camera::{DepthNoise, Observation, Renderer};
+use crate::evaluation::{initial_scene, sensor_noise_rng};
 use crate::geometry::{Vec2, in_goal_region};
 use crate::mdp::{ACTIONS, ExpertPolicy};
-use crate::world::{PushWorld, SceneState, SimError};
+use crate::world::{PhysicsScale, PushWorld, SceneState, SimError};
+use pushgen_core::EvalProtocol;
+pub use pushgen_core::Randomisation;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 /// One recorded step of a rollout.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,6 +79,19 @@ pub fn expert_rollout(
     initial: SceneState,
     max_steps: usize,
 ) -> Result<Rollout, SimError> {
+    rollout_seen(world, renderer, expert, initial, max_steps, None)
+}
+
+/// [`expert_rollout`] with the renderer's sensor noise drawn from `noise` (given when the
+/// renderer's camera is noisy).
+fn rollout_seen(
+    world: &PushWorld,
+    renderer: &mut Renderer,
+    expert: &ExpertPolicy,
+    initial: SceneState,
+    max_steps: usize,
+    mut noise: Option<&mut ChaCha8Rng>,
+) -> Result<Rollout, SimError> {
     let size = world.cuboid().size;
     let mut scene = initial;
     let mut steps = Vec::new();
@@ -71,7 +99,10 @@ pub fn expert_rollout(
     while !reached_goal && steps.len() < max_steps {
         let decision = expert.decide(&scene);
         let action = decision.action.displacement(size, &scene);
-        let observation = renderer.observe(&scene, None);
+        let observation = renderer.observe(
+            &scene,
+            noise.as_deref_mut().map(|g| g as &mut dyn rand::RngCore),
+        );
         let outcome = world.push(&scene, action)?;
         steps.push(RolloutStep {
             scene,
@@ -88,4 +119,129 @@ pub fn expert_rollout(
         reached_goal,
         last: scene,
     })
+}
+
+/// The sensor and physics one sequence is rolled out under.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SequenceConditions {
+    /// The sensor's errors.
+    pub noise: DepthNoise,
+    /// The physics' multipliers.
+    pub physics: PhysicsScale,
+}
+
+/// The conditions of sequence `sequence` under `seed`, drawn from `randomisation` (stream
+/// `2^62 + sequence`).
+pub fn sequence_conditions(
+    randomisation: &Randomisation,
+    seed: u64,
+    sequence: u64,
+) -> SequenceConditions {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream((1 << 62) | sequence);
+    let mut uniform = |[lo, hi]: [f64; 2]| {
+        if lo == hi {
+            lo
+        } else {
+            rng.random_range(lo..=hi)
+        }
+    };
+    let noise = DepthNoise::KINECT.scaled(uniform(randomisation.sensor_noise));
+    let physics = PhysicsScale {
+        mu_table: uniform(randomisation.table_friction),
+        mu_finger: uniform(randomisation.fingertip_friction),
+        mass: 1.0,
+    };
+    SequenceConditions { noise, physics }
+}
+
+/// A data set's expert rollouts: the nominal world, the expert, the protocol whose initial
+/// scenes the sequences start from, the push limit and the randomisation (see the module
+/// documentation). Shared by the worker's `rollouts` jobs and `pushgen-trainer gen-data`.
+pub struct RolloutPlan {
+    world: PushWorld,
+    expert: ExpertPolicy,
+    protocol: EvalProtocol,
+    max_steps: usize,
+    randomisation: Randomisation,
+}
+
+impl RolloutPlan {
+    /// The plan, with `randomisation` checked.
+    ///
+    /// # Errors
+    ///
+    /// [`SimError::InvalidParameter`] naming the range out of bounds.
+    pub fn new(
+        world: PushWorld,
+        expert: ExpertPolicy,
+        protocol: EvalProtocol,
+        max_steps: usize,
+        randomisation: Randomisation,
+    ) -> Result<Self, SimError> {
+        randomisation
+            .validate()
+            .map_err(|e| SimError::InvalidParameter {
+                name: e.field,
+                message: e.message,
+            })?;
+        Ok(Self {
+            world,
+            expert,
+            protocol,
+            max_steps,
+            randomisation,
+        })
+    }
+
+    /// The nominal world.
+    pub fn world(&self) -> &PushWorld {
+        &self.world
+    }
+
+    /// A renderer for this plan's rollouts (one per thread; its noise is set per sequence).
+    pub fn renderer(&self) -> Renderer {
+        Renderer::new(crate::camera::DepthCamera::default(), *self.world.cuboid())
+    }
+
+    /// The conditions sequence `sequence` is rolled out under.
+    pub fn conditions(&self, sequence: u64) -> SequenceConditions {
+        sequence_conditions(&self.randomisation, self.protocol.seed, sequence)
+    }
+
+    /// Rolls sequence `sequence` out (with `renderer` from [`RolloutPlan::renderer`]).
+    ///
+    /// # Errors
+    ///
+    /// The world's error when it refuses a push, or when a drawn friction is outside the
+    /// world's supported range.
+    pub fn rollout(&self, renderer: &mut Renderer, sequence: u64) -> Result<Rollout, SimError> {
+        let start = initial_scene(&self.world, &self.protocol, sequence as usize);
+        if self.randomisation.is_none() {
+            renderer.set_noise(DepthNoise::NONE);
+            return rollout_seen(
+                &self.world,
+                renderer,
+                &self.expert,
+                start,
+                self.max_steps,
+                None,
+            );
+        }
+        let conditions = self.conditions(sequence);
+        let world = PushWorld::new(
+            self.world.cuboid().scaled(&conditions.physics)?,
+            *self.world.physics(),
+        )?;
+        renderer.set_noise(conditions.noise);
+        let mut noise = sensor_noise_rng(self.protocol.seed, sequence);
+        rollout_seen(
+            &world,
+            renderer,
+            &self.expert,
+            start,
+            self.max_steps,
+            (!conditions.noise.is_none()).then_some(&mut noise),
+        )
+    }
 }

@@ -1,14 +1,18 @@
 //! The edge rules of `pushgen_sim::rollout::expert_rollout`, the one rollout implementation
 //! that campaigns and `pushgen-trainer gen-data` share: a start already in the goal records no
 //! step, a push the world refuses fails the rollout (no partial sequence), and `max_steps`
-//! bounds the pushes. (`tests/evaluation.rs` checks full rollouts of a real expert.)
+//! bounds the pushes. (`tests/evaluation.rs` checks full rollouts of a real expert.) And
+//! `RolloutPlan`, which campaigns roll sequences out with: without randomisation exactly
+//! `expert_rollout`, with it reproducible per sequence and seen and pushed under the sensor
+//! and friction drawn for that sequence.
 
-use pushgen_sim::evaluation::{EvalProtocol, initial_scene};
+use pushgen_sim::camera::DepthNoise;
+use pushgen_sim::evaluation::{EvalProtocol, initial_scene, sensor_noise_rng};
 use pushgen_sim::geometry::in_goal_region;
 use pushgen_sim::mdp::{
     ExpertPolicy, SolveParams, StateSpace, TransitionParams, estimate_transitions, value_iteration,
 };
-use pushgen_sim::rollout::expert_rollout;
+use pushgen_sim::rollout::{Randomisation, RolloutPlan, expert_rollout, sequence_conditions};
 use pushgen_sim::{
     CuboidParams, CuboidSize, DepthCamera, PhysicsParams, Pose2, PushWorld, Renderer, SceneState,
     SimError, Vec2,
@@ -111,4 +115,130 @@ fn max_steps_bounds_the_pushes_and_every_step_is_a_push_the_world_made() {
             assert_eq!(after, next, "step {k} leads to the next record");
         }
     }
+}
+
+fn plan(randomisation: Randomisation, max_steps: usize) -> RolloutPlan {
+    let protocol = EvalProtocol {
+        seed: 7,
+        ..EvalProtocol::default()
+    };
+    RolloutPlan::new(world(), expert(), protocol, max_steps, randomisation).unwrap()
+}
+
+const RANDOMISED: Randomisation = Randomisation {
+    sensor_noise: [0.5, 1.5],
+    table_friction: [0.7, 1.3],
+    fingertip_friction: [0.7, 1.3],
+};
+
+#[test]
+fn a_plan_without_randomisation_is_expert_rollout_from_the_protocols_starts() {
+    let p = plan(Randomisation::NONE, 4);
+    let protocol = EvalProtocol {
+        seed: 7,
+        ..EvalProtocol::default()
+    };
+    let mut r = p.renderer();
+    for sequence in 0..3 {
+        let start = initial_scene(&world(), &protocol, sequence as usize);
+        let expected = expert_rollout(&world(), &mut renderer(), &expert(), start, 4).unwrap();
+        assert_eq!(p.rollout(&mut r, sequence).unwrap(), expected, "{sequence}");
+    }
+}
+
+#[test]
+fn drawn_conditions_lie_in_their_ranges_differ_between_sequences_and_repeat_per_seed() {
+    let draws: Vec<_> = (0..20)
+        .map(|i| sequence_conditions(&RANDOMISED, 7, i))
+        .collect();
+    for c in &draws {
+        assert!((0.7..=1.3).contains(&c.physics.mu_table), "{c:?}");
+        assert!((0.7..=1.3).contains(&c.physics.mu_finger), "{c:?}");
+        assert_eq!(c.physics.mass, 1.0);
+        let k = DepthNoise::KINECT;
+        let s = c.noise.sigma_at_1m / k.sigma_at_1m;
+        assert!((0.5..=1.5).contains(&s), "{c:?}");
+        // Every field is the Kinect's scaled by the one drawn factor (to rounding).
+        let e = k.scaled(s);
+        for (got, want) in [
+            (c.noise.quantisation_at_1m, e.quantisation_at_1m),
+            (c.noise.max_incidence_deg, e.max_incidence_deg),
+            (c.noise.edge_dropout, e.edge_dropout),
+            (c.noise.edge_jump, e.edge_jump),
+        ] {
+            assert!((got - want).abs() < 1e-12, "{c:?} against {e:?}");
+        }
+    }
+    assert!(draws.windows(2).all(|w| w[0] != w[1]));
+    assert_eq!(sequence_conditions(&RANDOMISED, 7, 3), draws[3]);
+    assert_ne!(sequence_conditions(&RANDOMISED, 8, 3), draws[3]);
+    let fixed = Randomisation {
+        table_friction: [1.2, 1.2],
+        ..Randomisation::NONE
+    };
+    let c = sequence_conditions(&fixed, 7, 0);
+    assert_eq!(c.physics.mu_table, 1.2);
+    assert!(c.noise.is_none());
+    assert_eq!(DepthNoise::KINECT.scaled(1.0), DepthNoise::KINECT);
+    assert!(DepthNoise::KINECT.scaled(0.0).is_none());
+}
+
+#[test]
+fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats() {
+    let p = plan(RANDOMISED, 4);
+    let mut r = p.renderer();
+    let first = p.rollout(&mut r, 0).unwrap();
+    // The same renderer after another sequence, and a fresh one: the same bytes.
+    p.rollout(&mut r, 1).unwrap();
+    assert_eq!(p.rollout(&mut r, 0).unwrap(), first);
+    assert_eq!(p.rollout(&mut p.renderer(), 0).unwrap(), first);
+
+    let nominal = plan(Randomisation::NONE, 4)
+        .rollout(&mut renderer(), 0)
+        .unwrap();
+    assert_eq!(
+        first.steps[0].scene, nominal.steps[0].scene,
+        "the same start"
+    );
+    assert_ne!(
+        first.steps[0].observation, nominal.steps[0].observation,
+        "seen through a noisy sensor"
+    );
+    // The first image is the drawn sensor's, with the noise from stream 2^63 + sequence.
+    let c = p.conditions(0);
+    let mut noisy = Renderer::new(
+        DepthCamera {
+            noise: c.noise,
+            ..DepthCamera::default()
+        },
+        cuboid(),
+    );
+    let mut rng = sensor_noise_rng(7, 0);
+    assert_eq!(
+        noisy.observe(&first.steps[0].scene, Some(&mut rng)),
+        first.steps[0].observation
+    );
+    // Every push is the drawn friction's world's.
+    let drawn = PushWorld::new(
+        cuboid().scaled(&c.physics).unwrap(),
+        PhysicsParams::default(),
+    )
+    .unwrap();
+    for (k, step) in first.steps.iter().enumerate() {
+        let after = drawn.push(&step.scene, step.action).unwrap().after;
+        let next = first.steps.get(k + 1).map_or(first.last, |s| s.scene);
+        assert_eq!(after, next, "step {k}");
+    }
+}
+
+#[test]
+fn a_plan_refuses_a_range_out_of_bounds_naming_it() {
+    let bad = Randomisation {
+        fingertip_friction: [0.5, 4.0],
+        ..Randomisation::NONE
+    };
+    let e = RolloutPlan::new(world(), expert(), EvalProtocol::default(), 4, bad)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("fingertip_friction"), "{e}");
 }

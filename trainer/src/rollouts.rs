@@ -13,12 +13,10 @@
 
 use pushgen_artifacts::keys::size_label;
 use pushgen_artifacts::{ArtifactStore, Manifest, ShardWriter};
-use pushgen_sim::evaluation::{EvalProtocol, initial_scene};
+use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::mdp::{self, ExpertPolicy, MdpError, Solution, StateSpace, TransitionParams};
-use pushgen_sim::rollout::{Rollout, expert_rollout};
-use pushgen_sim::{
-    CuboidParams, CuboidSize, DepthCamera, PhysicsParams, PushWorld, Renderer, SimError,
-};
+use pushgen_sim::rollout::{Randomisation, Rollout, RolloutPlan};
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld, SimError};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;
@@ -89,25 +87,28 @@ pub fn rollout_shard(
     max_steps: usize,
 ) -> Result<ShardWriter, RolloutError> {
     let cuboid = solution.params.cuboid;
-    let world = PushWorld::new(cuboid, PhysicsParams::default())?;
     let protocol = EvalProtocol {
         seed,
         ..EvalProtocol::default()
     };
-    let expert = ExpertPolicy::new(solution.clone());
+    let plan = RolloutPlan::new(
+        PushWorld::new(cuboid, PhysicsParams::default())?,
+        ExpertPolicy::new(solution.clone()),
+        protocol,
+        max_steps,
+        Randomisation::NONE,
+    )?;
     let rollouts: Vec<Rollout> = (begin..end)
         .into_par_iter()
         .map_init(
-            || Renderer::new(DepthCamera::default(), cuboid),
+            || plan.renderer(),
             |renderer, sequence| {
-                let start = initial_scene(&world, &protocol, sequence as usize);
-                expert_rollout(&world, renderer, &expert, start, max_steps).map_err(|source| {
-                    RolloutError::Rollout {
+                plan.rollout(renderer, sequence)
+                    .map_err(|source| RolloutError::Rollout {
                         size: size_label(cuboid.size),
                         sequence,
                         source,
-                    }
-                })
+                    })
             },
         )
         .collect::<Result<_, _>>()?;

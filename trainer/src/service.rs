@@ -324,7 +324,7 @@ async fn learned_eval_job(
         ctx.store.get_verified(&meta).await?
     };
     let protocol = ctx.spec.evaluation_protocol(size);
-    let variant = ctx.spec.train.map(|t| t.variant()).ok_or_else(|| {
+    let variant = ctx.spec.learned_variant().ok_or_else(|| {
         JobError::permanent("evaluate(learned) in a campaign that does not train")
     })?;
     let built_from = vec![meta.clone(), w.clone()];

@@ -1,6 +1,7 @@
-//! The checkpoint shipped in `models/paper/`: its files are the bytes its provenance names
-//! (the campaign's spec, dataset and checkpoint sha256s), it loads, and evaluated here it
-//! reproduces the Table I rows recorded beside it within their Wilson intervals.
+//! The checkpoints shipped in `models/paper/` (paper-faithful) and `models/paper-randomised/`
+//! (trained on domain-randomised rollouts): each one's files are the bytes its provenance
+//! names (the campaign's spec, dataset and checkpoint sha256s), it loads, and evaluated here
+//! it reproduces the Table I rows recorded beside it within their Wilson intervals.
 
 use pushgen_artifacts::sha256_hex;
 use pushgen_sim::CuboidSize;
@@ -10,22 +11,34 @@ use pushgen_trainer::jobs::run_learned_eval_job;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-fn model_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/paper")
+/// The shipped models, by directory under `models/`.
+const MODELS: &[&str] = &["paper", "paper-randomised"];
+
+fn model_dir(model: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models")
+        .join(model)
 }
 
-fn read(name: &str) -> Vec<u8> {
-    let path = model_dir().join(name);
+fn read(model: &str, name: &str) -> Vec<u8> {
+    let path = model_dir(model).join(name);
     std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-fn provenance() -> Value {
-    serde_json::from_slice(&read("provenance.json")).unwrap()
+fn provenance(model: &str) -> Value {
+    serde_json::from_slice(&read(model, "provenance.json")).unwrap()
 }
 
 #[test]
 fn the_shipped_files_are_the_bytes_their_provenance_names() {
-    let p = provenance();
+    for model in MODELS {
+        files_are_the_bytes_their_provenance_names(model);
+    }
+}
+
+fn files_are_the_bytes_their_provenance_names(model: &str) {
+    let read = |name: &str| read(model, name);
+    let p = provenance(model);
     assert_eq!(
         sha256_hex(&read("spec.toml")),
         p["spec_sha256"].as_str().unwrap()
@@ -58,7 +71,8 @@ fn the_shipped_files_are_the_bytes_their_provenance_names() {
     assert!(shas.contains(&p["checkpoint"]["meta_sha256"].as_str().unwrap()));
     assert!(shas.contains(&p["checkpoint"]["weights_sha256"].as_str().unwrap()));
 
-    let ck = Checkpoint::read(&model_dir().join("checkpoint.json")).unwrap();
+    assert_eq!(learned["variant"], p["variant"], "{model}");
+    let ck = Checkpoint::read(&model_dir(model).join("checkpoint.json")).unwrap();
     assert_eq!(
         ck.meta.dataset.manifest_sha256,
         p["dataset_sha256"].as_str().unwrap()
@@ -67,9 +81,15 @@ fn the_shipped_files_are_the_bytes_their_provenance_names() {
 }
 
 #[test]
-fn the_shipped_checkpoint_reproduces_its_table_rows() {
-    let ck = Checkpoint::read(&model_dir().join("checkpoint.json")).unwrap();
-    let p = provenance();
+fn the_shipped_checkpoints_reproduce_their_table_rows() {
+    for model in MODELS {
+        reproduces_its_table_rows(model);
+    }
+}
+
+fn reproduces_its_table_rows(model: &str) {
+    let ck = Checkpoint::read(&model_dir(model).join("checkpoint.json")).unwrap();
+    let p = provenance(model);
     let rows = p["reproduce"]["rows"].as_array().unwrap();
     assert!(!rows.is_empty());
     let trials = p["reproduce"]["trials"].as_u64().unwrap() as usize;
@@ -94,14 +114,14 @@ fn the_shipped_checkpoint_reproduces_its_table_rows() {
         let hi = row["success_ci95"][1].as_f64().unwrap();
         assert!(
             (lo..=hi).contains(&s.success_rate),
-            "{size}: success {} is outside the recorded [{lo}, {hi}]",
+            "{model} {size}: success {} is outside the recorded [{lo}, {hi}]",
             s.success_rate
         );
         let travel = row["mean_travel_m"].as_f64().unwrap();
         let got = s.mean_travel_m.unwrap();
         assert!(
             (got - travel).abs() <= 0.1 * travel,
-            "{size}: mean travel {got} m, recorded {travel} m"
+            "{model} {size}: mean travel {got} m, recorded {travel} m"
         );
     }
 }

@@ -18,13 +18,13 @@ use pushgen_artifacts::{
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
-use pushgen_sim::evaluation::{EvalSummary, evaluate, initial_scene};
+use pushgen_sim::evaluation::{EvalSummary, evaluate};
 use pushgen_sim::mdp::{
     ExpertPolicy, Solution, SolveParams, TransitionTable, estimate_transitions, merge_chunks,
     value_iteration,
 };
-use pushgen_sim::rollout::{Rollout, expert_rollout};
-use pushgen_sim::{CuboidParams, CuboidSize, DepthCamera, PhysicsParams, PushWorld, Renderer};
+use pushgen_sim::rollout::{Randomisation, Rollout, RolloutPlan};
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld};
 use rayon::prelude::*;
 use serde_json::json;
 use std::sync::Arc;
@@ -210,21 +210,23 @@ pub fn rollouts_of(
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<Vec<Rollout>, JobError> {
     let size = solution.params.cuboid.size;
-    let world = world_of(size)?;
-    let protocol = spec.rollout_protocol(size);
-    let expert = ExpertPolicy::new(solution);
-    let max_steps = spec.rollouts.max_steps as usize;
+    let plan = RolloutPlan::new(
+        world_of(size)?,
+        ExpertPolicy::new(solution),
+        spec.rollout_protocol(size),
+        spec.rollouts.max_steps as usize,
+        spec.rollouts.randomise.unwrap_or(Randomisation::NONE),
+    )
+    .map_err(sim_error)?;
     sequences
         .into_par_iter()
         .map_init(
-            || Renderer::new(DepthCamera::default(), *world.cuboid()),
+            || plan.renderer(),
             |renderer, i| {
                 if stop() {
                     return Err(JobError::LeaseLost);
                 }
-                let start = initial_scene(&world, &protocol, i as usize);
-                let r = expert_rollout(&world, renderer, &expert, start, max_steps)
-                    .map_err(sim_error)?;
+                let r = plan.rollout(renderer, i).map_err(sim_error)?;
                 progress(r.steps.len() as u64);
                 Ok(r)
             },

@@ -40,6 +40,7 @@ pub use sections::{
 use crate::job::JobParams;
 use crate::v1;
 use pushgen_core::CuboidSize;
+pub use pushgen_core::Randomisation;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -140,6 +141,7 @@ impl CampaignSpec {
                 sequences_per_size: 8,
                 sequences_per_job: 4,
                 max_steps: 30,
+                randomise: None,
             },
             eval: EvalSpec {
                 trials_per_size: 5,
@@ -171,6 +173,7 @@ impl CampaignSpec {
                 sequences_per_size: 100,
                 sequences_per_job: 25,
                 max_steps: 50,
+                randomise: None,
             },
             eval: EvalSpec {
                 trials_per_size: 20,
@@ -209,6 +212,7 @@ impl CampaignSpec {
                 sequences_per_size: 1000,
                 sequences_per_job: 50,
                 max_steps: 50,
+                randomise: None,
             },
             eval: EvalSpec {
                 trials_per_size: 50,
@@ -310,6 +314,17 @@ impl CampaignSpec {
         Ok(())
     }
 
+    /// The name reports give the learned policy's column: the training recipe
+    /// ([`TrainSpec::variant`]) and, when the rollouts are randomised, on what data; `None`
+    /// for a data-only spec.
+    pub fn learned_variant(&self) -> Option<String> {
+        let train = self.train?.variant();
+        Some(match &self.rollouts.randomise {
+            None => train.to_string(),
+            Some(r) => format!("{train}, domain-randomised ({})", r.describe()),
+        })
+    }
+
     /// Whether the spec trains a CNN (otherwise it is data-only).
     pub fn trains(&self) -> bool {
         self.train.is_some()
@@ -375,6 +390,14 @@ impl CampaignSpec {
                 sequences_per_size: self.rollouts.sequences_per_size,
                 sequences_per_job: self.rollouts.sequences_per_job,
                 max_steps: self.rollouts.max_steps,
+                randomise: self.rollouts.randomise.map(|r| v1::Randomisation {
+                    sensor_noise_min: r.sensor_noise[0],
+                    sensor_noise_max: r.sensor_noise[1],
+                    table_friction_min: r.table_friction[0],
+                    table_friction_max: r.table_friction[1],
+                    fingertip_friction_min: r.fingertip_friction[0],
+                    fingertip_friction_max: r.fingertip_friction[1],
+                }),
             }),
             eval: Some(v1::EvalSettings {
                 trials_per_size: self.eval.trials_per_size,
@@ -429,6 +452,11 @@ impl CampaignSpec {
                 sequences_per_size: ro.sequences_per_size,
                 sequences_per_job: ro.sequences_per_job,
                 max_steps: ro.max_steps,
+                randomise: ro.randomise.as_ref().map(|r| Randomisation {
+                    sensor_noise: [r.sensor_noise_min, r.sensor_noise_max],
+                    table_friction: [r.table_friction_min, r.table_friction_max],
+                    fingertip_friction: [r.fingertip_friction_min, r.fingertip_friction_max],
+                }),
             },
             eval: EvalSpec {
                 trials_per_size: ev.trials_per_size,
@@ -815,6 +843,83 @@ mod tests {
         assert_eq!(
             CampaignSpec::from_proto(&p).unwrap_err().field,
             "train.lr_schedule"
+        );
+    }
+
+    #[test]
+    fn the_measured_specs_in_docs_are_the_paper_preset_with_their_one_change() {
+        let paper = CampaignSpec::paper();
+        let read = |text: &str| CampaignSpec::from_toml(text).unwrap();
+        let mut classification = paper.clone();
+        classification.name = "paper-classification".into();
+        classification.train.as_mut().unwrap().head = Head::Classification;
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-classification.toml"
+            )),
+            classification
+        );
+        let mut randomised = paper;
+        randomised.name = "paper-randomised".into();
+        randomised.rollouts.randomise = Some(Randomisation {
+            sensor_noise: [0.0, 1.5],
+            table_friction: [0.7, 1.3],
+            fingertip_friction: [0.7, 1.3],
+        });
+        assert_eq!(
+            read(include_str!("../../../docs/specs/paper-randomised.toml")),
+            randomised
+        );
+    }
+
+    #[test]
+    fn domain_randomisation_goes_through_toml_and_the_wire_and_names_the_variant() {
+        let mut s = CampaignSpec::paper();
+        assert_eq!(s.learned_variant().unwrap(), PAPER_VARIANT);
+        // Left out, the section is not in the TOML: earlier specs keep their bytes.
+        assert!(!s.to_toml().contains("randomise"));
+        // Written by hand as a user would: a sub-table of [rollouts], unnamed fields nominal.
+        let text = format!(
+            "{}\n[rollouts.randomise]\nsensor_noise = [0.0, 1.5]\ntable_friction = [0.7, 1.3]\n",
+            s.to_toml()
+        );
+        let read = CampaignSpec::from_toml(&text).unwrap();
+        let r = read.rollouts.randomise.unwrap();
+        assert_eq!(r.sensor_noise, [0.0, 1.5]);
+        assert_eq!(r.table_friction, [0.7, 1.3]);
+        assert_eq!(r.fingertip_friction, [1.0, 1.0]);
+        s.rollouts.randomise = Some(r);
+        assert_eq!(read, s);
+        assert_eq!(CampaignSpec::from_toml(&s.to_toml()).unwrap(), s);
+        assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        assert_eq!(
+            s.learned_variant().unwrap(),
+            format!(
+                "{PAPER_VARIANT}, domain-randomised (sensor noise x0-1.5, table friction x0.7-1.3, fingertip friction x1)"
+            )
+        );
+        let e = CampaignSpec::from_toml(&text.replace("[0.7, 1.3]", "[1.3, 0.7]")).unwrap_err();
+        assert!(
+            e.to_string().contains("rollouts.randomise.table_friction"),
+            "{e}"
+        );
+        let e = CampaignSpec::from_toml(&text.replace("sensor_noise", "sensor_nois")).unwrap_err();
+        assert!(e.to_string().contains("sensor_nois"), "{e}");
+        let mut p = s.to_proto();
+        p.rollouts
+            .as_mut()
+            .unwrap()
+            .randomise
+            .as_mut()
+            .unwrap()
+            .sensor_noise_max = 9.0;
+        assert_eq!(
+            CampaignSpec::from_proto(&p).unwrap_err().field,
+            "rollouts.randomise.sensor_noise"
+        );
+        assert_eq!(
+            CampaignSpec::paper().with_no_train().learned_variant(),
+            None
         );
     }
 

@@ -2,7 +2,7 @@
 //! its defaults and a validation that names the field and its allowed range.
 
 use super::SpecError;
-use pushgen_core::StateSpace;
+use pushgen_core::{Randomisation, StateSpace};
 use serde::{Deserialize, Serialize};
 
 /// The discretised MDP of the expert (see `pushgen_core::state_space` and `pushgen_sim::mdp`).
@@ -126,6 +126,11 @@ pub struct RolloutSpec {
     pub sequences_per_job: u32,
     /// Pushes after which a sequence is cut off, in [1, 1000].
     pub max_steps: u32,
+    /// Domain randomisation of each sequence's sensor noise and friction
+    /// (`[rollouts.randomise]`); left out, every sequence is seen by the perfect sensor in the
+    /// nominal world, and the spec's TOML does not name it (earlier specs keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub randomise: Option<Randomisation>,
 }
 
 impl Default for RolloutSpec {
@@ -134,6 +139,7 @@ impl Default for RolloutSpec {
             sequences_per_size: 100,
             sequences_per_job: 25,
             max_steps: 50,
+            randomise: None,
         }
     }
 }
@@ -176,6 +182,11 @@ impl RolloutSpec {
                 "rollouts.max_steps",
                 format!("{m} is outside [1, 1000]"),
             ));
+        }
+        if let Some(r) = &self.randomise {
+            r.validate().map_err(|e| {
+                SpecError::new(format!("rollouts.randomise.{}", e.field), e.message)
+            })?;
         }
         Ok(())
     }

@@ -19,6 +19,13 @@ pub struct Randomisation {
     pub fingertip_friction: [f64; 2],
 }
 
+/// The factors [`Randomisation::sensor_noise`] may range over.
+pub const SENSOR_NOISE_BOUNDS: [f64; 2] = [0.0, 3.0];
+/// The factors [`Randomisation::table_friction`] and [`Randomisation::fingertip_friction`] may
+/// range over (`pushgen_sim`'s tests check that they keep the default cuboid's coefficients
+/// inside the simulator's supported range).
+pub const FRICTION_FACTOR_BOUNDS: [f64; 2] = [0.1, 3.0];
+
 /// A range out of its bounds: the field and what is allowed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {message}")]
@@ -44,10 +51,18 @@ impl Randomisation {
 
     /// Checks that each range is ordered and inside its bounds.
     pub fn validate(&self) -> Result<(), RandomisationError> {
-        for (field, [lo, hi], min, max) in [
-            ("sensor_noise", self.sensor_noise, 0.0, 3.0),
-            ("table_friction", self.table_friction, 0.1, 3.0),
-            ("fingertip_friction", self.fingertip_friction, 0.1, 3.0),
+        for (field, [lo, hi], [min, max]) in [
+            ("sensor_noise", self.sensor_noise, SENSOR_NOISE_BOUNDS),
+            (
+                "table_friction",
+                self.table_friction,
+                FRICTION_FACTOR_BOUNDS,
+            ),
+            (
+                "fingertip_friction",
+                self.fingertip_friction,
+                FRICTION_FACTOR_BOUNDS,
+            ),
         ] {
             if !(lo.is_finite() && hi.is_finite() && min <= lo && lo <= hi && hi <= max) {
                 return Err(RandomisationError {

@@ -171,7 +171,8 @@ impl RolloutPlan {
     ///
     /// # Errors
     ///
-    /// [`SimError::InvalidParameter`] naming the range out of bounds.
+    /// [`SimError::InvalidParameter`] naming the range out of bounds, or the friction that a
+    /// range's end would give the cuboid when the world does not support it.
     pub fn new(
         world: PushWorld,
         expert: ExpertPolicy,
@@ -185,6 +186,17 @@ impl RolloutPlan {
                 name: e.field,
                 message: e.message,
             })?;
+        // Every friction a sequence can draw must be one the world accepts: refuse the plan
+        // now rather than fail a sequence halfway through a job.
+        for mu_table in randomisation.table_friction {
+            for mu_finger in randomisation.fingertip_friction {
+                world.cuboid().scaled(&PhysicsScale {
+                    mu_table,
+                    mu_finger,
+                    mass: 1.0,
+                })?;
+            }
+        }
         Ok(Self {
             world,
             expert,

@@ -185,7 +185,7 @@ fn drawn_conditions_lie_in_their_ranges_differ_between_sequences_and_repeat_per_
 
 #[test]
 fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats() {
-    let p = plan(RANDOMISED, 4);
+    let p = plan(RANDOMISED, 20);
     let mut r = p.renderer();
     let first = p.rollout(&mut r, 0).unwrap();
     // The same renderer after another sequence, and a fresh one: the same bytes.
@@ -193,12 +193,22 @@ fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats
     assert_eq!(p.rollout(&mut r, 0).unwrap(), first);
     assert_eq!(p.rollout(&mut p.renderer(), 0).unwrap(), first);
 
-    let nominal = plan(Randomisation::NONE, 4)
+    let nominal = plan(Randomisation::NONE, 20)
         .rollout(&mut renderer(), 0)
         .unwrap();
     assert_eq!(
         first.steps[0].scene, nominal.steps[0].scene,
         "the same start"
+    );
+    let scenes = |r: &pushgen_sim::rollout::Rollout| {
+        let mut s: Vec<SceneState> = r.steps.iter().map(|s| s.scene).collect();
+        s.push(r.last);
+        s
+    };
+    assert_ne!(
+        scenes(&first),
+        scenes(&nominal),
+        "pushed under other friction"
     );
     assert_ne!(
         first.steps[0].observation, nominal.steps[0].observation,
@@ -229,6 +239,32 @@ fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats
         let next = first.steps.get(k + 1).map_or(first.last, |s| s.scene);
         assert_eq!(after, next, "step {k}");
     }
+}
+
+#[test]
+fn the_widest_ranges_fit_the_worlds_supported_friction_and_a_narrower_world_is_refused() {
+    use pushgen_core::randomisation::{FRICTION_FACTOR_BOUNDS, SENSOR_NOISE_BOUNDS};
+    let widest = Randomisation {
+        sensor_noise: SENSOR_NOISE_BOUNDS,
+        table_friction: FRICTION_FACTOR_BOUNDS,
+        fingertip_friction: FRICTION_FACTOR_BOUNDS,
+    };
+    // The default cuboid: every spec the coordinator accepts can be rolled out.
+    RolloutPlan::new(world(), expert(), EvalProtocol::default(), 4, widest).unwrap();
+    // A slipperier table than the default: 0.1x would leave the world's range, and the plan
+    // says so before any sequence runs.
+    let slippery = PushWorld::new(
+        CuboidParams {
+            mu_table: 0.3,
+            ..cuboid()
+        },
+        PhysicsParams::default(),
+    )
+    .unwrap();
+    let e = RolloutPlan::new(slippery, expert(), EvalProtocol::default(), 4, widest)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("mu_table"), "{e}");
 }
 
 #[test]

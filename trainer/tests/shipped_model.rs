@@ -72,6 +72,28 @@ fn files_are_the_bytes_their_provenance_names(model: &str) {
     assert!(shas.contains(&p["checkpoint"]["weights_sha256"].as_str().unwrap()));
 
     assert_eq!(learned["variant"], p["variant"], "{model}");
+    // The shipped spec is the one its directory is named for, and it names that variant.
+    let spec =
+        pushgen_proto::CampaignSpec::from_toml(std::str::from_utf8(&read("spec.toml")).unwrap())
+            .unwrap();
+    assert_eq!(
+        spec.learned_variant().as_deref(),
+        p["variant"].as_str(),
+        "{model}"
+    );
+    let expected = match model {
+        "paper" => pushgen_proto::CampaignSpec::paper(),
+        _ => pushgen_proto::CampaignSpec::from_toml(
+            &std::fs::read_to_string(
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../docs/specs")
+                    .join(format!("{model}.toml")),
+            )
+            .unwrap(),
+        )
+        .unwrap(),
+    };
+    assert_eq!(spec, expected, "{model}");
     let ck = Checkpoint::read(&model_dir(model).join("checkpoint.json")).unwrap();
     assert_eq!(
         ck.meta.dataset.manifest_sha256,

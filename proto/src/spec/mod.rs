@@ -320,8 +320,9 @@ impl CampaignSpec {
     pub fn learned_variant(&self) -> Option<String> {
         let train = self.train?.variant();
         Some(match &self.rollouts.randomise {
-            None => train.to_string(),
-            Some(r) => format!("{train}, domain-randomised ({})", r.describe()),
+            Some(r) if !r.is_none() => format!("{train}, domain-randomised ({})", r.describe()),
+            // An all-nominal section rolls out exactly the unrandomised data.
+            _ => train.to_string(),
         })
     }
 
@@ -921,6 +922,14 @@ mod tests {
             CampaignSpec::paper().with_no_train().learned_variant(),
             None
         );
+        // An empty section is the nominal world: valid, and not named as randomisation.
+        let empty = CampaignSpec::from_toml(&format!(
+            "{}\n[rollouts.randomise]\n",
+            CampaignSpec::paper().to_toml()
+        ))
+        .unwrap();
+        assert_eq!(empty.rollouts.randomise, Some(Randomisation::NONE));
+        assert_eq!(empty.learned_variant().unwrap(), PAPER_VARIANT);
     }
 
     #[test]

@@ -206,11 +206,6 @@ impl RolloutPlan {
         })
     }
 
-    /// The nominal world.
-    pub fn world(&self) -> &PushWorld {
-        &self.world
-    }
-
     /// A renderer for this plan's rollouts (one per thread; its noise is set per sequence).
     pub fn renderer(&self) -> Renderer {
         Renderer::new(crate::camera::DepthCamera::default(), *self.world.cuboid())
@@ -229,17 +224,8 @@ impl RolloutPlan {
     /// world's supported range.
     pub fn rollout(&self, renderer: &mut Renderer, sequence: u64) -> Result<Rollout, SimError> {
         let start = initial_scene(&self.world, &self.protocol, sequence as usize);
-        if self.randomisation.is_none() {
-            renderer.set_noise(DepthNoise::NONE);
-            return rollout_seen(
-                &self.world,
-                renderer,
-                &self.expert,
-                start,
-                self.max_steps,
-                None,
-            );
-        }
+        // Without randomisation the conditions are the perfect sensor and friction factors of
+        // exactly 1, so this is the nominal world and no noise generator: the same bytes.
         let conditions = self.conditions(sequence);
         let world = PushWorld::new(
             self.world.cuboid().scaled(&conditions.physics)?,

@@ -201,6 +201,7 @@ mod tests {
             EvalSummary {
                 policy: "learned".into(),
                 size_cm: (8.0, 18.0),
+                shape: Default::default(),
                 trials,
                 successes,
                 success_rate: successes as f64 / trials as f64,

@@ -36,6 +36,7 @@ fn summary(
     EvalSummary {
         policy: policy.into(),
         size_cm: size,
+        shape: Default::default(),
         trials,
         successes,
         success_rate: successes as f64 / trials as f64,

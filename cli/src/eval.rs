@@ -1,4 +1,4 @@
-//! `pushgen eval`: closed-loop evaluation of the baseline or an MDP expert on one cuboid size,
+//! `pushgen eval`: closed-loop evaluation of the baseline or an MDP expert on one object size,
 //! printed as a row of the paper's Table I (or one JSON object).
 
 use crate::expert;
@@ -7,7 +7,7 @@ use clap::{Args, ValueEnum};
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, evaluate};
 use pushgen_sim::mdp::ExpertPolicy;
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PhysicsScale, PushWorld};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams, PhysicsScale, PushWorld, Shape};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -27,6 +27,9 @@ pub struct EvalArgs {
     /// Footprint in cm, e.g. 6x14.
     #[arg(long, env = "PUSHGEN_SIZE")]
     size: String,
+    /// The pushed object: cuboid, ellipsoid or capsule.
+    #[arg(long, env = "PUSHGEN_SHAPE", default_value_t = Shape::Cuboid)]
+    shape: Shape,
     /// Number of seeded trials.
     #[arg(long, env = "PUSHGEN_TRIALS", default_value_t = 50)]
     trials: usize,
@@ -54,7 +57,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
-    let size = CuboidSize::parse_cm(&a.size)?;
+    let body = Body::new(a.shape, CuboidSize::parse_cm(&a.size)?);
     anyhow::ensure!(
         (1..=100_000).contains(&a.trials),
         "--trials must be between 1 and 100000, got {}",
@@ -70,7 +73,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         mass: a.mass_scale,
     };
     let world = PushWorld::new(
-        CuboidParams::new(size).scaled(&scale)?,
+        CuboidParams::of(body).scaled(&scale)?,
         PhysicsParams::default(),
     )?;
     let protocol = EvalProtocol {
@@ -80,13 +83,13 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         ..EvalProtocol::default()
     };
     let summary = match a.policy {
-        PolicyKind::Baseline => evaluate(&world, || BaselinePolicy::new(size), &protocol),
+        PolicyKind::Baseline => evaluate(&world, || BaselinePolicy::new(body), &protocol),
         PolicyKind::Expert => {
             let dir = a
                 .expert
                 .as_ref()
                 .context("--policy expert needs --expert DIR (from `pushgen expert build`)")?;
-            let sol = Arc::new(expert::load(dir, size)?);
+            let sol = Arc::new(expert::load(dir, body)?);
             evaluate(&world, || ExpertPolicy::new(sol.clone()), &protocol)
         }
     };

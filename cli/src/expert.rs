@@ -5,7 +5,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use pushgen_sim::mdp::{self, PushCost, Solution, SolveParams, StateSpace, TransitionParams};
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams, Shape};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,6 +21,9 @@ pub struct BuildArgs {
     /// Footprint in cm, e.g. 6x14.
     #[arg(long, env = "PUSHGEN_SIZE")]
     size: String,
+    /// The pushed object: cuboid, ellipsoid or capsule.
+    #[arg(long, env = "PUSHGEN_SHAPE", default_value_t = Shape::Cuboid)]
+    shape: Shape,
     /// Output directory (created if missing).
     #[arg(long, env = "PUSHGEN_OUT")]
     out: PathBuf,
@@ -69,9 +72,10 @@ pub fn run(cmd: ExpertCommand) -> anyhow::Result<()> {
 
 fn build(a: BuildArgs) -> anyhow::Result<()> {
     let size = CuboidSize::parse_cm(&a.size)?;
+    let body = Body::new(a.shape, size);
     let h = a.half_extent_cm / 100.0;
     let params = TransitionParams {
-        cuboid: CuboidParams::new(size),
+        cuboid: CuboidParams::of(body),
         physics: PhysicsParams::default(),
         space: StateSpace {
             x_min: -h,
@@ -120,6 +124,7 @@ fn build(a: BuildArgs) -> anyhow::Result<()> {
     write(&a.out.join("expert.bin"), &solution.to_bytes())?;
     let summary = json!({
         "size_cm": [size.cm().0, size.cm().1],
+        "shape": a.shape.name(),
         "states": n,
         "samples_per_state_action": a.samples,
         "cell_m": params.space.cell,
@@ -142,7 +147,7 @@ fn build(a: BuildArgs) -> anyhow::Result<()> {
         println!("{summary}");
     } else {
         println!(
-            "expert for {size} cm: {n} states, {} transitions; sampling {sampling_s:.1} s, value iteration {solve_s:.1} s ({} sweeps) -> {}",
+            "expert for {body} cm: {n} states, {} transitions; sampling {sampling_s:.1} s, value iteration {solve_s:.1} s ({} sweeps) -> {}",
             table.next.len(),
             solution.sweeps,
             a.out.display()
@@ -155,23 +160,30 @@ fn write(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// Loads the expert in `dir` and checks it was built for `size`.
-pub fn load(dir: &Path, size: CuboidSize) -> anyhow::Result<Solution> {
+/// Loads the expert in `dir` and checks it was built for `body` (shape and size).
+pub fn load(dir: &Path, body: Body) -> anyhow::Result<Solution> {
+    let size = body.size;
     let path = dir.join("expert.bin");
     let bytes = std::fs::read(&path).with_context(|| {
         format!(
-            "cannot read {}: build one with `pushgen expert build --size {size} --out {}`",
+            "cannot read {}: build one with `pushgen expert build --size {size} --shape {} --out {}`",
             path.display(),
+            body.shape,
             dir.display()
         )
     })?;
     let sol =
         Solution::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
-    let built = sol.params.cuboid.size;
+    let built = sol.params.cuboid.body();
     anyhow::ensure!(
-        (built.long - size.long).abs() < 1e-9 && (built.short - size.short).abs() < 1e-9,
-        "the expert in {} was built for a {built} cm cuboid, not {size} cm",
-        dir.display()
+        built.shape == body.shape
+            && (built.size.long - size.long).abs() < 1e-9
+            && (built.size.short - size.short).abs() < 1e-9,
+        "the expert in {} was built for {} {} cm, not {} {size} cm",
+        dir.display(),
+        built.shape,
+        built.size,
+        body.shape
     );
     Ok(sol)
 }

@@ -3,7 +3,9 @@
 use anyhow::{Context, bail};
 use clap::Args;
 use pushgen_sim::world::{DEFAULT_HEIGHT, DEFAULT_MASS, DEFAULT_MU_FINGER, DEFAULT_MU_TABLE};
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, Pose2, PushWorld, SceneState, Vec2};
+use pushgen_sim::{
+    CuboidParams, CuboidSize, PhysicsParams, Pose2, PushWorld, SceneState, Shape, Vec2,
+};
 use serde_json::json;
 
 /// Flags of `pushgen push`. The cuboid's centre is at the origin before the push.
@@ -12,6 +14,10 @@ pub struct PushArgs {
     /// Footprint in cm, e.g. 6x14 (each side 3..=30).
     #[arg(long, env = "PUSHGEN_SIZE")]
     size: String,
+    /// The pushed object: cuboid, ellipsoid or capsule (the curved shapes are as tall as
+    /// their short side; --height is the cuboid's).
+    #[arg(long, env = "PUSHGEN_SHAPE", default_value_t = Shape::Cuboid)]
+    shape: Shape,
     /// Orientation of the long axis from +x, degrees.
     #[arg(long, env = "PUSHGEN_ORI", allow_hyphen_values = true)]
     ori: f64,
@@ -66,6 +72,7 @@ pub fn run(a: PushArgs) -> anyhow::Result<()> {
     }
     let params = CuboidParams {
         size,
+        shape: a.shape,
         height: a.height,
         mass: a.mass,
         mu_table: a.mu_table,
@@ -83,6 +90,7 @@ pub fn run(a: PushArgs) -> anyhow::Result<()> {
     if a.json {
         let v = json!({
             "size_cm": [size.cm().0, size.cm().1],
+            "shape": a.shape.name(),
             "before": pose(&before.cuboid),
             "after": pose(&after.cuboid),
             "delta_ori_deg": delta_deg,
@@ -104,7 +112,7 @@ pub fn run(a: PushArgs) -> anyhow::Result<()> {
                 p.ori_deg()
             )
         };
-        println!("cuboid {size} cm");
+        println!("{} {size} cm", a.shape);
         println!("before  {}", c(&before.cuboid));
         println!("after   {}", c(&after.cuboid));
         println!("turned  {delta_deg:+.3} deg");

@@ -10,8 +10,8 @@ use pushgen_sim::geometry::{GOAL_MAX_DEG, GOAL_MIN_DEG};
 use pushgen_sim::point_cloud::{OpticalPose, optical_point_cloud};
 use pushgen_sim::world::FINGERTIP_RADIUS;
 use pushgen_sim::{
-    CuboidParams, CuboidSize, DepthCamera, Footprint, Observation, PhysicsParams, Pose2,
-    PushAction, PushWorld, Renderer, SceneState, Vec2,
+    Body, CuboidParams, CuboidSize, DepthCamera, Observation, PhysicsParams, Pose2, PushAction,
+    PushWorld, Renderer, SceneState, Shape, Vec2,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -24,6 +24,9 @@ pub struct RenderArgs {
     /// Footprint in cm, e.g. 6x14.
     #[arg(long, env = "PUSHGEN_SIZE")]
     size: String,
+    /// The pushed object: cuboid, ellipsoid or capsule.
+    #[arg(long, env = "PUSHGEN_SHAPE", default_value_t = Shape::Cuboid)]
+    shape: Shape,
     /// Seed of the initial pose and of the random pushes.
     #[arg(long, env = "PUSHGEN_SEED", default_value_t = 0)]
     seed: u64,
@@ -73,7 +76,8 @@ const OBS_ZOOM: u32 = 4;
 
 pub fn run(a: RenderArgs) -> anyhow::Result<()> {
     let size = CuboidSize::parse_cm(&a.size)?;
-    let params = CuboidParams::new(size);
+    let body = Body::new(a.shape, size);
+    let params = CuboidParams::of(body);
     let world = PushWorld::new(params, PhysicsParams::default())?;
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
     let mut scene = initial_scene(&world, &mut rng);
@@ -83,7 +87,7 @@ pub fn run(a: RenderArgs) -> anyhow::Result<()> {
     let centre = scene.cuboid.centre();
 
     let mut written = vec![];
-    let top = top_view(&scene, size, centre)?;
+    let top = top_view(&scene, body, centre)?;
     written.push(save(&top, &a.out.join("scene.png"))?);
     let obs = renderer.observe(&scene, None);
     let (x, y) = observation_channels(&obs)?;
@@ -96,9 +100,9 @@ pub fn run(a: RenderArgs) -> anyhow::Result<()> {
         let mut obs_frames = vec![observation_channels(&obs)?.0];
         for _ in 0..a.pushes {
             let action = random_push(&world, &scene, &mut rng);
-            let d = action.displacement(size, &scene);
+            let d = action.displacement(body, &scene);
             scene = world.push(&scene, d)?.after;
-            frames.push(top_view(&scene, size, centre)?);
+            frames.push(top_view(&scene, body, centre)?);
             obs_frames.push(observation_channels(&renderer.observe(&scene, None))?.0);
         }
         written.push(save(&strip(&frames)?, &a.out.join("pushes.png"))?);
@@ -158,7 +162,8 @@ fn paint(r: u8, g: u8, b: u8, a: u8) -> Paint<'static> {
 }
 
 /// Top view centred on `centre`: +x right, +y (away from the robot) up.
-fn top_view(scene: &SceneState, size: CuboidSize, centre: Vec2) -> anyhow::Result<Pixmap> {
+fn top_view(scene: &SceneState, body: Body, centre: Vec2) -> anyhow::Result<Pixmap> {
+    let size = body.size;
     let mut pm = Pixmap::new(VIEW_PX, VIEW_PX).context("allocating a picture")?;
     pm.fill(Color::from_rgba8(236, 232, 222, 255));
     let scale = VIEW_PX as f64 / VIEW_SPAN_M;
@@ -219,10 +224,10 @@ fn top_view(scene: &SceneState, size: CuboidSize, centre: Vec2) -> anyhow::Resul
             );
         }
     }
-    // Cuboid.
-    let fp = Footprint::new(scene.cuboid, size);
+    // The object, seen from above.
+    let fp = body.at(scene.cuboid);
     let mut pb = PathBuilder::new();
-    for (i, corner) in fp.corners().iter().enumerate() {
+    for (i, corner) in fp.outline().iter().enumerate() {
         let p = to_px(*corner);
         if i == 0 {
             pb.move_to(p.0, p.1);

@@ -1,5 +1,5 @@
 //! Planar vocabulary of the tabletop shared by every crate: 2-D vectors, cuboid sizes, the
-//! orientation convention and the goal region.
+//! shapes of the pushed object, the orientation convention and the goal region.
 //!
 //! Frame: the table top is the plane z = 0; +x points to the robot's right, +y away from the
 //! robot ("forward"), +z up. All lengths in metres, angles in radians unless a name says `_deg`.
@@ -106,6 +106,69 @@ pub enum GeometryError {
         /// What was given.
         text: String,
     },
+    /// A shape name that is not one of [`Shape::ALL`].
+    #[error("unknown shape {text:?}: expected one of cuboid, ellipsoid, capsule")]
+    UnknownShape {
+        /// What was given.
+        text: String,
+    },
+}
+
+/// What the pushed object is. Every shape lies on the table with a long axis, is the same
+/// under a half turn about the vertical (so the orientation convention and the goal region
+/// hold unchanged) and fills the `long x short` rectangle of its size:
+/// - `Cuboid`: the paper's box, `long x short` footprint, its height a parameter;
+/// - `Ellipsoid`: a prolate spheroid (the paper's rugby ball), semi-axes `long/2` along its
+///   long axis and `short/2` across and up, so it is `short` tall;
+/// - `Capsule`: a cylinder of diameter `short` with hemispherical ends, `long` from end to
+///   end, lying on its side, so it is `short` tall.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Shape {
+    /// A box (the paper's object).
+    #[default]
+    Cuboid,
+    /// A prolate spheroid lying on its side.
+    Ellipsoid,
+    /// A capsule lying on its side.
+    Capsule,
+}
+
+impl Shape {
+    /// Every shape, in the order help texts list them.
+    pub const ALL: [Shape; 3] = [Shape::Cuboid, Shape::Ellipsoid, Shape::Capsule];
+
+    /// The shape's name as specs and flags write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Shape::Cuboid => "cuboid",
+            Shape::Ellipsoid => "ellipsoid",
+            Shape::Capsule => "capsule",
+        }
+    }
+
+    /// Whether this is the paper's cuboid (the default, which specs may leave unsaid).
+    pub fn is_cuboid(&self) -> bool {
+        *self == Shape::Cuboid
+    }
+}
+
+impl fmt::Display for Shape {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Shape {
+    type Err = GeometryError;
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        Shape::ALL
+            .into_iter()
+            .find(|s| s.name() == text.trim().to_ascii_lowercase())
+            .ok_or_else(|| GeometryError::UnknownShape {
+                text: text.to_string(),
+            })
+    }
 }
 
 impl CuboidSize {
@@ -214,6 +277,22 @@ mod tests {
             CuboidSize::parse_cm("6-14"),
             Err(GeometryError::BadSizeText { .. })
         ));
+    }
+
+    #[test]
+    fn shapes_round_trip_through_their_names() {
+        for shape in Shape::ALL {
+            assert_eq!(shape.name().parse::<Shape>(), Ok(shape));
+            assert_eq!(shape.to_string(), shape.name());
+        }
+        assert_eq!(" Ellipsoid".parse::<Shape>(), Ok(Shape::Ellipsoid));
+        assert_eq!(
+            "ball".parse::<Shape>(),
+            Err(GeometryError::UnknownShape {
+                text: "ball".into()
+            })
+        );
+        assert_eq!(Shape::default(), Shape::Cuboid);
     }
 
     #[test]

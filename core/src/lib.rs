@@ -22,7 +22,7 @@ pub mod randomisation;
 pub mod seeds;
 pub mod state_space;
 
-pub use geometry::{CuboidSize, GeometryError, Vec2, in_goal_region, normalize_ori_deg};
+pub use geometry::{CuboidSize, GeometryError, Shape, Vec2, in_goal_region, normalize_ori_deg};
 pub use protocol::EvalProtocol;
 pub use randomisation::{Randomisation, RandomisationError};
 pub use seeds::derive_seed;

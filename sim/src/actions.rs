@@ -1,6 +1,6 @@
 //! The paper's eight push actions and the fingertip displacement each one means in a scene.
 
-use crate::geometry::{CuboidSize, Footprint, Vec2};
+use crate::geometry::{Body, Vec2};
 use crate::world::SceneState;
 use serde::{Deserialize, Serialize};
 
@@ -81,12 +81,15 @@ impl PushAction {
         }
     }
 
-    /// The fingertip displacement this action commands in `scene`, m.
-    pub fn displacement(self, size: CuboidSize, scene: &SceneState) -> Vec2 {
+    /// The fingertip displacement this action commands in `scene` for the object `body` (a
+    /// bare size is the cuboid), m. The perpendicular push goes against the outward normal of
+    /// the surface nearest the fingertip ([`crate::geometry::Footprint::push_normal`]).
+    pub fn displacement(self, body: impl Into<Body>, scene: &SceneState) -> Vec2 {
         self.fixed_displacement().unwrap_or_else(|| {
-            let fp = Footprint::new(scene.cuboid, size);
-            let side = fp.nearest_side(scene.fingertip);
-            fp.world_normal(side).scale(-0.03)
+            body.into()
+                .at(scene.cuboid)
+                .push_normal(scene.fingertip)
+                .scale(-0.03)
         })
     }
 }
@@ -94,7 +97,7 @@ impl PushAction {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::Pose2;
+    use crate::geometry::{CuboidSize, Pose2};
 
     #[test]
     fn perpendicular_points_into_the_nearest_side() {

@@ -12,8 +12,15 @@
 //! about a point near its other end, swinging the far end further away from the robot: the
 //! long axis turns toward +y (counter-clockwise for ori in (0, 90), clockwise for ori in
 //! (90, 180)), until the narrow side faces the robot.
+//!
+//! Other shapes have no sides, so the same push is defined by the long axis: the push goes
+//! perpendicular to the long axis, into the robot-facing half of the object (the half whose
+//! outward normal, rotated like `LongMinus`/`LongPlus`, points toward -y), along the line across
+//! the axis at 85% of its length from the end nearer the robot. The push point is where that
+//! line meets the object's widest outline seen from above; the fingertip stands on the line,
+//! its surface [`PRE_PUSH_GAP`] from the object's (curved) surface, and pushes 3 cm from there.
 
-use crate::geometry::{CuboidSize, Footprint, Side, Vec2};
+use crate::geometry::{Body, Footprint, Shape, Side, Vec2};
 use crate::navigation::Navigator;
 use crate::policy::{Policy, PolicyError, PolicyStep};
 use crate::world::{FINGERTIP_RADIUS, SceneState};
@@ -31,31 +38,40 @@ const AT_GOAL_TOLERANCE: f64 = 0.001;
 /// The scripted baseline policy (name `baseline`); see the module documentation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaselinePolicy {
-    size: CuboidSize,
+    body: Body,
     navigator: Navigator,
 }
 
 impl BaselinePolicy {
-    /// A baseline for a cuboid of `size`, navigating with the default [`Navigator`].
-    pub fn new(size: CuboidSize) -> Self {
-        Self::with_navigator(size, Navigator::default())
+    /// A baseline for `body` (a bare size is the cuboid), navigating with the default
+    /// [`Navigator`].
+    pub fn new(body: impl Into<Body>) -> Self {
+        Self::with_navigator(body, Navigator::default())
     }
 
     /// A baseline that plans its approach paths with `navigator`.
-    pub fn with_navigator(size: CuboidSize, navigator: Navigator) -> Self {
-        Self { size, navigator }
+    pub fn with_navigator(body: impl Into<Body>, navigator: Navigator) -> Self {
+        Self {
+            body: body.into(),
+            navigator,
+        }
     }
 
-    /// The robot-facing long side of the cuboid in `scene`, its push point and its outward
-    /// world normal. At ori = 90 degrees (both long normals horizontal) `LongMinus` is taken.
+    /// The robot-facing long side of the object in `scene`, its push point and its outward
+    /// world normal (for a curved shape, the normal of the rectangle's side: the push is
+    /// perpendicular to the long axis). At ori = 90 degrees (both long normals horizontal)
+    /// `LongMinus` is taken.
     pub fn push_point(&self, scene: &SceneState) -> (Side, Vec2, Vec2) {
-        let fp = Footprint::new(scene.cuboid, self.size);
+        let fp = self.body.at(scene.cuboid);
         let side = if fp.world_normal(Side::LongMinus).y <= 0.0 {
             Side::LongMinus
         } else {
             Side::LongPlus
         };
         let normal = fp.world_normal(side);
+        if fp.shape != Shape::Cuboid {
+            return (side, curved_push_point(&fp, side), normal);
+        }
         let c = fp.corners();
         // Corners are counter-clockwise from local (+x, +y): LongPlus is c[0]-c[1],
         // LongMinus is c[2]-c[3]. Ties in y go to the first of the pair.
@@ -70,7 +86,25 @@ impl BaselinePolicy {
     /// Where the fingertip's centre stands before the push in `scene`.
     pub fn pre_push_position(&self, scene: &SceneState) -> Vec2 {
         let (_, point, normal) = self.push_point(scene);
-        point + normal.scale(FINGERTIP_RADIUS + PRE_PUSH_GAP)
+        let stand_off = FINGERTIP_RADIUS + PRE_PUSH_GAP;
+        if self.body.shape == Shape::Cuboid {
+            return point + normal.scale(stand_off);
+        }
+        // The curved surface may reach out under the fingertip less than its outline does:
+        // walk in from a stand-off from the outline (clear by at least that much) to where the
+        // surface is the stand-off away. The distance grows monotonically outward along the
+        // normal (it is convex along the line and zero inside), so bisection finds it.
+        let fp = self.body.at(scene.cuboid);
+        let (mut inside, mut outside) = (0.0, stand_off);
+        for _ in 0..60 {
+            let mid = (inside + outside) / 2.0;
+            if fp.distance_to_point(point + normal.scale(mid)) < stand_off {
+                inside = mid;
+            } else {
+                outside = mid;
+            }
+        }
+        point + normal.scale(outside)
     }
 
     fn cannot_act(reason: String) -> PolicyError {
@@ -96,14 +130,14 @@ impl Policy for BaselinePolicy {
         _observation: Option<&crate::camera::Observation>,
         scene: &SceneState,
     ) -> Result<PolicyStep, PolicyError> {
-        let (_, point, normal) = self.push_point(scene);
-        let goal = point + normal.scale(FINGERTIP_RADIUS + PRE_PUSH_GAP);
+        let (_, _, normal) = self.push_point(scene);
+        let goal = self.pre_push_position(scene);
         let push = normal.scale(-PUSH_LENGTH);
         let start = scene.fingertip;
         if start.distance(goal) <= AT_GOAL_TOLERANCE {
             return Ok(PolicyStep::push(push));
         }
-        let fp = Footprint::new(scene.cuboid, self.size);
+        let fp = self.body.at(scene.cuboid);
         let mut approach = vec![start];
         let mut from = start;
         if fp.distance_to_point(start) < FINGERTIP_RADIUS {
@@ -127,10 +161,31 @@ impl Policy for BaselinePolicy {
     }
 }
 
+/// Where the line across a curved shape's long axis, 85% of the axis from its end nearer the
+/// robot, meets the widest outline on `side`.
+fn curved_push_point(fp: &Footprint, side: Side) -> Vec2 {
+    let h = fp.size.half_extents();
+    // The axis end farther from the robot (higher world y; on a tie, local -x).
+    let plus_end = fp.pose.to_world(Vec2::new(h.x, 0.0));
+    let minus_end = fp.pose.to_world(Vec2::new(-h.x, 0.0));
+    let far_sign = if plus_end.y > minus_end.y { 1.0 } else { -1.0 };
+    let x = far_sign * (2.0 * PUSH_FRACTION - 1.0) * h.x;
+    let half_width = match fp.shape {
+        Shape::Capsule => {
+            let s = h.x - h.y;
+            let beyond = (x.abs() - s).max(0.0);
+            (h.y * h.y - beyond * beyond).max(0.0).sqrt()
+        }
+        _ => h.y * (1.0 - (x / h.x) * (x / h.x)).max(0.0).sqrt(),
+    };
+    let y = side.local_normal().y * half_width;
+    fp.pose.to_world(Vec2::new(x, y))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::Pose2;
+    use crate::geometry::{CuboidSize, Pose2};
 
     fn scene(ori_deg: f64) -> SceneState {
         SceneState {
@@ -172,5 +227,44 @@ mod tests {
             ..s
         };
         assert!(b.act(None, &there).unwrap().approach.is_empty());
+    }
+
+    #[test]
+    fn curved_shapes_are_pushed_across_the_axis_at_the_far_end_from_a_gap() {
+        for shape in [Shape::Ellipsoid, Shape::Capsule] {
+            let body = Body::new(shape, CuboidSize::from_cm(6.0, 14.0).unwrap());
+            let mut b = BaselinePolicy::new(body);
+            for ori in [30.0, 150.0, 10.0, 170.0] {
+                let s = scene(ori);
+                let fp = body.at(s.cuboid);
+                let (_, p, n) = b.push_point(&s);
+                // Perpendicular to the long axis, out toward the robot.
+                let axis = Vec2::new(1.0, 0.0).rotated(s.cuboid.theta);
+                assert!(
+                    n.dot(axis).abs() < 1e-12 && n.y < 0.0,
+                    "{shape} {ori}: {n:?}"
+                );
+                // On the far half, 0.7 of the half axis from the centre.
+                let along = fp.pose.to_local(p).x;
+                assert!(
+                    (along.abs() - 0.049).abs() < 1e-12,
+                    "{shape} {ori}: {along}"
+                );
+                let end = |sign: f64| fp.pose.to_world(Vec2::new(sign * 0.07, 0.0)).y;
+                assert!(
+                    end(along.signum()) > end(-along.signum()),
+                    "{shape} {ori}: the push is on the half farther from the robot"
+                );
+                let pre = b.pre_push_position(&s);
+                let gap = fp.distance_to_point(pre) - FINGERTIP_RADIUS;
+                assert!(
+                    (gap - PRE_PUSH_GAP).abs() < 1e-9,
+                    "{shape} {ori}: gap {gap}"
+                );
+                let step = b.act(None, &s).unwrap();
+                assert_eq!(*step.approach.last().unwrap(), pre);
+                assert!((step.push + n.scale(PUSH_LENGTH)).norm() < 1e-12);
+            }
+        }
     }
 }

@@ -302,12 +302,9 @@ impl Renderer {
         let table = world.colliders.insert(
             ColliderBuilder::cuboid(t, t, 0.025).translation(Vector::new(0.0, 0.0, -0.025)),
         );
-        let h = cuboid.size.half_extents();
-        let cuboid_collider = world.colliders.insert(ColliderBuilder::cuboid(
-            h.x as f32,
-            h.y as f32,
-            (cuboid.height / 2.0) as f32,
-        ));
+        let cuboid_collider = world
+            .colliders
+            .insert(ColliderBuilder::new(crate::world::object_collider(&cuboid)));
         let fingertip = world
             .colliders
             .insert(ColliderBuilder::ball(FINGERTIP_RADIUS as f32));
@@ -486,7 +483,11 @@ impl Renderer {
     fn place(&mut self, scene: &SceneState) {
         let c = scene.cuboid;
         self.world.colliders[self.cuboid_collider].set_position(Pose::from_parts(
-            Vector::new(c.x as f32, c.y as f32, (self.cuboid.height / 2.0) as f32),
+            Vector::new(
+                c.x as f32,
+                c.y as f32,
+                (self.cuboid.body_height() / 2.0) as f32,
+            ),
             yaw_rotation(c.theta),
         ));
         self.world.colliders[self.fingertip].set_translation(Vector::new(
@@ -501,10 +502,11 @@ impl Renderer {
     /// Inclusive pixel window (rows, cols) covering the cuboid's projected bounding box, or
     /// None when it lies wholly outside the image.
     fn cuboid_pixel_window(&self, scene: &SceneState) -> Option<(usize, usize, usize, usize)> {
+        // Every shape fits in the box of its footprint's rectangle and its height.
         let fp = crate::geometry::Footprint::new(scene.cuboid, self.cuboid.size);
         let (mut rmin, mut rmax, mut cmin, mut cmax) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
         for corner in fp.corners() {
-            for z in [0.0, self.cuboid.height] {
+            for z in [0.0, self.cuboid.body_height()] {
                 let p = Vector::new(corner.x as f32, corner.y as f32, z as f32);
                 // A corner behind the camera: the cuboid may cover any part of the image.
                 let Some((r, c)) = self.frame.project(p) else {

@@ -25,7 +25,7 @@
 //! the approach length plus the push length, summed over the trial.
 
 use crate::camera::{DepthCamera, Renderer};
-use crate::geometry::{Footprint, Pose2, Vec2, in_goal_region};
+use crate::geometry::{Footprint, Pose2, Shape, Vec2, in_goal_region};
 use crate::policy::Policy;
 use crate::world::{FINGERTIP_RADIUS, PushWorld, SceneState};
 use rand::{Rng, SeedableRng};
@@ -60,8 +60,12 @@ pub struct TrialResult {
 pub struct EvalSummary {
     /// Policy name.
     pub policy: String,
-    /// Cuboid sides in cm, paper order (short, long), rounded to 1e-6 cm.
+    /// Object sides in cm, paper order (short, long), rounded to 1e-6 cm.
     pub size_cm: (f64, f64),
+    /// The object's shape (written out only when it is not the paper's cuboid, so cuboid
+    /// summaries and the reports made from them keep their bytes).
+    #[serde(default, skip_serializing_if = "Shape::is_cuboid")]
+    pub shape: Shape,
     /// Number of trials.
     pub trials: usize,
     /// Successful trials.
@@ -97,7 +101,7 @@ impl EvalSummary {
     /// The JSON object of `pushgen eval --json` (and of the reports).
     pub fn to_json(&self) -> serde_json::Value {
         let s = self;
-        serde_json::json!({
+        let mut json = serde_json::json!({
             "policy": s.policy,
             "size_cm": [s.size_cm.0, s.size_cm.1],
             "trials": s.trials,
@@ -109,18 +113,28 @@ impl EvalSummary {
             "failures": s.results.iter().filter(|r| !r.success).map(|r| serde_json::json!({
                 "trial": r.index, "pushes": r.pushes, "final_ori_deg": r.final_ori_deg, "error": r.error,
             })).collect::<Vec<_>>(),
-        })
+        });
+        if !s.shape.is_cuboid() {
+            json["shape"] = s.shape.name().into();
+        }
+        json
     }
 
-    /// A Table I row: `(L, W)  policy  success [ci] / travel m (pushes)`.
+    /// A Table I row: `(L, W)  policy  success [ci] / travel m (pushes)`, the size preceded by
+    /// the shape's name when it is not the cuboid.
     pub fn table_row(&self) -> String {
         let s = self;
         let travel = s
             .mean_travel_m
             .map_or("-".to_string(), |t| format!("{t:.2}"));
         let pushes = s.mean_pushes.map_or("-".to_string(), |p| format!("{p:.1}"));
+        let shape = if s.shape.is_cuboid() {
+            String::new()
+        } else {
+            format!("{} ", s.shape)
+        };
         format!(
-            "({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
+            "{shape}({}, {})  {:<8}  {:.2} [{:.2}, {:.2}] / {} m  ({} pushes, {} trials)",
             s.size_cm.0,
             s.size_cm.1,
             s.policy,
@@ -339,6 +353,7 @@ pub fn evaluate_seen_by<P: Policy, F: Fn() -> P + Sync>(
             let r = |v: f64| (v * 1e6).round() / 1e6;
             (r(a), r(b))
         },
+        shape: world.cuboid().shape,
         trials,
         successes,
         success_rate: if trials > 0 {

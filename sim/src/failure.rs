@@ -26,7 +26,7 @@
 use crate::actions::PushAction;
 use crate::camera::{DepthCamera, Renderer};
 use crate::evaluation::{EvalProtocol, TrialResult, run_recorded_trial};
-use crate::geometry::{CuboidSize, Vec2, in_goal_region};
+use crate::geometry::{Body, Vec2, in_goal_region};
 use crate::mdp::ExpertPolicy;
 use crate::policy::Policy;
 use crate::world::{PushWorld, SceneState};
@@ -237,10 +237,10 @@ pub struct Departure {
 }
 
 /// The action whose displacement in `scene` is nearest `push`, and that distance.
-pub fn nearest_action(size: CuboidSize, scene: &SceneState, push: Vec2) -> (PushAction, f64) {
+pub fn nearest_action(body: Body, scene: &SceneState, push: Vec2) -> (PushAction, f64) {
     PushAction::ALL
         .iter()
-        .map(|a| (*a, a.displacement(size, scene).distance(push)))
+        .map(|a| (*a, a.displacement(body, scene).distance(push)))
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .expect("there are eight actions")
 }
@@ -253,17 +253,17 @@ pub fn first_departure(
     frames: &[SceneState],
     pushes: &[Vec2],
 ) -> Option<Departure> {
-    let size = expert.solution().params.cuboid.size;
+    let body = expert.solution().params.cuboid.body();
     frames
         .iter()
         .zip(pushes)
         .enumerate()
         .find_map(|(i, (scene, push))| {
             let decision = expert.decide(scene);
-            let (nearest, off) = nearest_action(size, scene, *push);
+            let (nearest, off) = nearest_action(body, scene, *push);
             let gap = f64::from(decision.q[decision.action.index()] - decision.q[nearest.index()]);
             (nearest != decision.action && gap > 0.0).then(|| {
-                let e = decision.action.displacement(size, scene);
+                let e = decision.action.displacement(body, scene);
                 Departure {
                     step: i,
                     expert_action: decision.action.name().to_string(),
@@ -343,12 +343,12 @@ pub fn diagnose<P: Policy>(
                     policy.act(obs.as_ref(), scene).ok().map(|s| s.push)
                 })
                 .collect();
-            let size = world.cuboid().size;
+            let body = world.cuboid().body();
             let count = pushed
                 .iter()
                 .zip(&pushes)
                 .filter(|(scene, push)| {
-                    nearest_action(size, scene, **push).0 != expert.action(scene)
+                    nearest_action(body, scene, **push).0 != expert.action(scene)
                 })
                 .count();
             (first_departure(expert, pushed, &pushes), count)

@@ -18,12 +18,13 @@ pub mod point_cloud;
 pub mod policy;
 pub mod quasi_static;
 pub mod rollout;
+pub mod spheroid;
 pub mod workload;
 pub mod world;
 
 pub use actions::PushAction;
 pub use camera::{DepthCamera, Observation, Renderer};
-pub use geometry::{CuboidSize, Footprint, Pose2, Vec2};
+pub use geometry::{Body, CuboidSize, Footprint, Pose2, Shape, Vec2};
 pub use navigation::{Navigator, Path};
 pub use policy::{Policy, PolicyError, PolicyStep};
 pub use world::{

@@ -7,7 +7,7 @@
 //! segment-rectangle distance), finds the shortest path up to the polygon's approximation
 //! (within 1% of the true geodesic for the default 4 vertices per corner).
 
-use crate::geometry::{Footprint, Vec2};
+use crate::geometry::{Footprint, Shape, Vec2};
 use serde::{Deserialize, Serialize};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -194,6 +194,9 @@ impl Navigator {
     /// Vertices of a polygon whose edges are tangent to the rounded rectangle at distance
     /// `clearance` around the footprint, counter-clockwise.
     fn polygon(&self, footprint: &Footprint, clearance: f64) -> Vec<Vec2> {
+        if footprint.shape != Shape::Cuboid {
+            return self.support_polygon(footprint, clearance);
+        }
         let k = self.corner_vertices.max(1);
         let step = std::f64::consts::FRAC_PI_2 / k as f64;
         // Vertices of the circumscribed polygon sit at the half-angles, radius c / cos(step/2).
@@ -231,6 +234,30 @@ impl Navigator {
         }
         out
     }
+
+    /// For a curved shape: the polygon circumscribing its outline seen from above grown by
+    /// `clearance`, from 8 support lines per corner's worth of vertices (32 by default). The
+    /// outline contains the shape's projection, and the distance in 3-D is at least the
+    /// planar distance to the projection, so every edge keeps `clearance` from the shape.
+    fn support_polygon(&self, footprint: &Footprint, clearance: f64) -> Vec<Vec2> {
+        let n = 8 * self.corner_vertices.max(1);
+        let step = 2.0 * std::f64::consts::PI / n as f64;
+        let line = |i: usize| {
+            let a = step * i as f64;
+            let normal = Vec2::new(libm::cos(a), libm::sin(a));
+            (normal, footprint.local_support(normal) + clearance)
+        };
+        (0..n)
+            .map(|i| {
+                // The vertex where support lines i and i + 1 meet.
+                let ((n0, h0), (n1, h1)) = (line(i), line(i + 1));
+                let det = n0.cross(n1);
+                let local =
+                    Vec2::new(h0 * n1.y - h1 * n0.y, n0.x * h1 - n1.x * h0).scale(1.0 / det);
+                footprint.pose.to_world(local)
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]
@@ -252,6 +279,24 @@ mod tests {
             .unwrap();
         assert_eq!(p.points.len(), 2);
         assert!((p.length - 0.4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn goes_around_curved_shapes_and_keeps_clearance() {
+        let nav = Navigator::default();
+        for shape in [Shape::Ellipsoid, Shape::Capsule] {
+            let body = crate::geometry::Body::new(shape, CuboidSize::from_cm(7.0, 18.0).unwrap());
+            let f = body.at(Pose2::from_deg(0.01, 0.0, 70.0));
+            let (a, b) = (Vec2::new(0.0, -0.12), Vec2::new(0.0, 0.12));
+            let p = nav.plan(&f, a, b).unwrap();
+            assert!(p.points.len() > 2, "{shape}");
+            for w in p.points.windows(2) {
+                let d = f.distance_to_segment(w[0], w[1]);
+                assert!(d >= nav.radius + 0.5 * nav.margin - 1e-9, "{shape}: {d}");
+            }
+            // Around the shape, not a detour: within 10 cm of the straight line's length.
+            assert!(p.length < a.distance(b) + 0.1, "{shape}: {}", p.length);
+        }
     }
 
     #[test]

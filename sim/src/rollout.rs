@@ -92,13 +92,13 @@ fn rollout_seen(
     max_steps: usize,
     mut noise: Option<&mut ChaCha8Rng>,
 ) -> Result<Rollout, SimError> {
-    let size = world.cuboid().size;
+    let body = world.cuboid().body();
     let mut scene = initial;
     let mut steps = Vec::new();
     let mut reached_goal = in_goal_region(scene.cuboid.ori_deg());
     while !reached_goal && steps.len() < max_steps {
         let decision = expert.decide(&scene);
-        let action = decision.action.displacement(size, &scene);
+        let action = decision.action.displacement(body, &scene);
         let observation = renderer.observe(
             &scene,
             noise.as_deref_mut().map(|g| g as &mut dyn rand::RngCore),

@@ -1,4 +1,5 @@
-//! The physics world: a cuboid on a table pushed by a kinematic spherical fingertip, in rapier3d.
+//! The physics world: a cuboid (or another [`Shape`]) on a table pushed by a kinematic spherical
+//! fingertip, in rapier3d.
 //!
 //! Every push builds a fresh rapier world from the planar scene state, so a push is a pure
 //! function of (parameters, scene, displacement): no history, no hidden state, and the same
@@ -12,8 +13,22 @@
 //! - No contact recycling and a 2 mm prediction distance: with the defaults a contact computed
 //!   for a near miss was kept and moved the cuboid.
 //! - Zero contact skin: a skin floats the cuboid and changes the rotation.
+//!
+//! The ellipsoid and the capsule lie on their side and are bodies of revolution about their
+//! long axis: free to roll, any push across them would roll them away, which is rolling, not
+//! the planar pushing the paper studies. So their roll and pitch are locked (only the cuboid
+//! is fully free); they slide and turn about the vertical like the cuboid. The capsule is
+//! rapier's exact capsule; the ellipsoid is the exact spheroid of [`crate::spheroid`], which
+//! rests on a small patch of four points around its lowest point (one point has no friction
+//! against turning, and a pushed spheroid spun without end). The capsule rests on a line, its
+//! two ends' contacts. With per-point Coulomb friction and 4 solver iterations a 3 cm push at
+//! the capsule's centre turned it 14 degrees, and the spheroid 2.9 (always counter-clockwise:
+//! the first point solved takes more of the friction), so the curved shapes' worlds use
+//! rapier's simplified friction model, which solves a manifold's friction at its centre
+//! (tangent and twist): the same pushes turn them by under a degree. The cuboid keeps the
+//! per-point model its physics was checked with.
 
-use crate::geometry::{CuboidSize, Footprint, Pose2, Vec2};
+use crate::geometry::{Body, CuboidSize, Footprint, Pose2, Shape, Vec2};
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -22,12 +37,18 @@ pub const FINGERTIP_RADIUS: f64 = 0.01;
 /// Gap between the fingertip sphere and the table, m: it moves "just above" the table.
 pub const FINGERTIP_TABLE_GAP: f64 = 0.001;
 
-/// Physical properties of the pushed cuboid.
+/// Physical properties of the pushed object (the paper's cuboid unless `shape` says otherwise).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CuboidParams {
     /// Footprint.
     pub size: CuboidSize,
-    /// Height, m (default 0.05; at least the fingertip's diameter plus its table gap).
+    /// The object's shape (default the cuboid; written out only when it is not, so every
+    /// cuboid's serialised parameters, and the files and digests made from them, stay as they
+    /// were before shapes existed).
+    #[serde(default, skip_serializing_if = "Shape::is_cuboid")]
+    pub shape: Shape,
+    /// Height of the cuboid, m (default 0.05; at least the fingertip's diameter plus its table
+    /// gap). The other shapes are as tall as their short side, see [`Body::height`].
     pub height: f64,
     /// Mass, kg (default 0.2).
     pub mass: f64,
@@ -49,13 +70,29 @@ pub const DEFAULT_MU_FINGER: f64 = 0.3;
 impl CuboidParams {
     /// A cuboid of the given footprint with the documented defaults.
     pub fn new(size: CuboidSize) -> Self {
+        Self::of(Body::cuboid(size))
+    }
+
+    /// An object of `body`'s shape and size with the documented defaults.
+    pub fn of(body: Body) -> Self {
         Self {
-            size,
+            size: body.size,
+            shape: body.shape,
             height: DEFAULT_HEIGHT,
             mass: DEFAULT_MASS,
             mu_table: DEFAULT_MU_TABLE,
             mu_finger: DEFAULT_MU_FINGER,
         }
+    }
+
+    /// The object's shape and size.
+    pub fn body(&self) -> Body {
+        Body::new(self.shape, self.size)
+    }
+
+    /// How tall the object stands, m.
+    pub fn body_height(&self) -> f64 {
+        self.body().height(self.height)
     }
 
     /// Checks every field against its supported range.
@@ -254,11 +291,35 @@ pub struct CuboidRest {
     pub fingertip_clearance: f64,
 }
 
-/// The pushing world for one cuboid: parameters plus the push primitive.
-#[derive(Debug, Clone)]
+/// The pushing world for one object: parameters plus the push primitive.
+#[derive(Clone)]
 pub struct PushWorld {
     cuboid: CuboidParams,
     physics: PhysicsParams,
+    /// The object's collision shape, built once (the ellipsoid's hull takes a while).
+    collider: SharedShape,
+}
+
+impl std::fmt::Debug for PushWorld {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PushWorld")
+            .field("cuboid", &self.cuboid)
+            .field("physics", &self.physics)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The object's collision shape in its own frame (long axis along x, centre at the origin).
+pub(crate) fn object_collider(params: &CuboidParams) -> SharedShape {
+    let h = params.size.half_extents();
+    match params.shape {
+        Shape::Cuboid => SharedShape::cuboid(h.x as f32, h.y as f32, (params.height / 2.0) as f32),
+        Shape::Capsule => {
+            let r = h.y;
+            SharedShape::capsule_x((h.x - r).max(0.0) as f32, r as f32)
+        }
+        Shape::Ellipsoid => SharedShape::new(crate::spheroid::Spheroid::new(h.x, h.y)),
+    }
 }
 
 /// Distance beyond contact at which rapier starts generating (speculative) contacts, m.
@@ -273,7 +334,11 @@ impl PushWorld {
     pub fn new(cuboid: CuboidParams, physics: PhysicsParams) -> Result<Self, SimError> {
         cuboid.validate()?;
         physics.validate()?;
-        Ok(Self { cuboid, physics })
+        Ok(Self {
+            collider: object_collider(&cuboid),
+            cuboid,
+            physics,
+        })
     }
 
     /// The cuboid's parameters.
@@ -286,9 +351,9 @@ impl PushWorld {
         &self.physics
     }
 
-    /// The cuboid's footprint at `pose`.
+    /// The object's footprint at `pose`.
     pub fn footprint(&self, pose: Pose2) -> Footprint {
-        Footprint::new(pose, self.cuboid.size)
+        self.cuboid.body().at(pose)
     }
 
     /// Whether the fingertip at `p` is clear of the cuboid at `pose` (touching counts as clear).
@@ -395,6 +460,7 @@ impl PushWorld {
         let remaining = displacement.scale(1.0 - approach);
         let mut w = Scene::build(
             &self.cuboid,
+            &self.collider,
             &self.physics,
             &SceneState {
                 cuboid: scene.cuboid,
@@ -471,7 +537,12 @@ pub(crate) fn yaw_rotation(theta: f64) -> Rotation {
 }
 
 impl Scene {
-    pub(crate) fn build(cuboid: &CuboidParams, physics: &PhysicsParams, s: &SceneState) -> Self {
+    pub(crate) fn build(
+        cuboid: &CuboidParams,
+        collider: &SharedShape,
+        physics: &PhysicsParams,
+        s: &SceneState,
+    ) -> Self {
         let mut world = PhysicsWorld {
             gravity: Vector::new(0.0, 0.0, -9.81),
             ..PhysicsWorld::default()
@@ -479,11 +550,15 @@ impl Scene {
         let ip = &mut world.integration_parameters;
         ip.dt = physics.dt as f32;
         ip.num_solver_iterations = physics.solver_iterations;
-        ip.friction_model = FrictionModel::Coulomb;
+        ip.friction_model = if !cuboid.shape.is_cuboid() {
+            // See the module documentation: the curved shapes' contacts need it.
+            FrictionModel::Simplified
+        } else {
+            FrictionModel::Coulomb
+        };
         ip.contact_recycling = false;
         ip.normalized_prediction_distance = PREDICTION_DISTANCE as f32;
 
-        let half = cuboid.size.half_extents();
         world.insert(
             RigidBodyBuilder::fixed(),
             ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
@@ -491,18 +566,23 @@ impl Scene {
                 .friction_combine_rule(CoefficientCombineRule::Min)
                 .contact_skin(0.0),
         );
+        let mut body = RigidBodyBuilder::dynamic()
+            .pose(Pose::from_parts(
+                Vector::new(
+                    s.cuboid.x as f32,
+                    s.cuboid.y as f32,
+                    (cuboid.body_height() / 2.0) as f32,
+                ),
+                yaw_rotation(s.cuboid.theta),
+            ))
+            .sleeping(true);
+        if !cuboid.shape.is_cuboid() {
+            // Bodies of revolution lying on their side: see the module documentation.
+            body = body.enabled_rotations(false, false, true);
+        }
         let (cuboid_body, cuboid_collider) = world.insert(
-            RigidBodyBuilder::dynamic()
-                .pose(Pose::from_parts(
-                    Vector::new(
-                        s.cuboid.x as f32,
-                        s.cuboid.y as f32,
-                        (cuboid.height / 2.0) as f32,
-                    ),
-                    yaw_rotation(s.cuboid.theta),
-                ))
-                .sleeping(true),
-            ColliderBuilder::cuboid(half.x as f32, half.y as f32, (cuboid.height / 2.0) as f32)
+            body,
+            ColliderBuilder::new(collider.clone())
                 .mass(cuboid.mass as f32)
                 // The pair's friction is the smaller of the two coefficients: the cuboid's
                 // is set high so the table and the fingertip each decide their own pair.
@@ -579,6 +659,16 @@ impl Scene {
         let b = &self.world.bodies[self.cuboid_body];
         let up = b.rotation() * Vector::Z;
         let tilt = libm::acos((up.z as f64).clamp(-1.0, 1.0));
+        if !params.shape.is_cuboid() {
+            // Roll and pitch are locked: the planar pose places the shape exactly.
+            let pose = self.cuboid_pose(0.0);
+            return CuboidRest {
+                centre_z: b.translation().z as f64,
+                tilt,
+                fingertip_clearance: params.body().at(pose).distance_to_point(fingertip)
+                    - FINGERTIP_RADIUS,
+            };
+        }
         // Exact sphere-box distance in the cuboid's frame.
         let inv = b.rotation().inverse();
         let rel = inv

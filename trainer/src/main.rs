@@ -12,7 +12,7 @@ use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::failure::FailureMode;
 use pushgen_sim::mdp::{ExpertPolicy, Solution, StateSpace};
 use pushgen_sim::point_cloud::Segmentation;
-use pushgen_sim::{CuboidParams, CuboidSize, DepthCamera, PhysicsScale};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, DepthCamera, PhysicsScale, Shape};
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
 use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
@@ -157,6 +157,9 @@ struct TrialArgs {
     /// Footprint in cm, e.g. 6x14.
     #[arg(long, env = "PUSHGEN_SIZE")]
     size: String,
+    /// The pushed object: cuboid (the training shape), ellipsoid or capsule.
+    #[arg(long, env = "PUSHGEN_SHAPE", default_value_t = Shape::Cuboid)]
+    shape: Shape,
     /// Number of seeded trials.
     #[arg(long, env = "PUSHGEN_TRIALS", default_value_t = 50)]
     trials: usize,
@@ -476,9 +479,9 @@ fn serve(a: ServeArgs, device: Device) -> anyhow::Result<()> {
     })
 }
 
-/// The checkpoint, size and protocol of `pushgen-trainer eval`-style arguments.
-fn trial_inputs(a: &TrialArgs) -> anyhow::Result<(CuboidSize, EvalProtocol)> {
-    let size = CuboidSize::parse_cm(&a.size)?;
+/// The object and protocol of `pushgen-trainer eval`-style arguments.
+fn trial_inputs(a: &TrialArgs) -> anyhow::Result<(Body, EvalProtocol)> {
+    let body = Body::new(a.shape, CuboidSize::parse_cm(&a.size)?);
     ensure!(
         (1..=100_000).contains(&a.trials),
         "--trials must be between 1 and 100000, got {}",
@@ -494,7 +497,7 @@ fn trial_inputs(a: &TrialArgs) -> anyhow::Result<(CuboidSize, EvalProtocol)> {
         push_budget: a.push_budget,
         ..EvalProtocol::default()
     };
-    Ok((size, protocol))
+    Ok((body, protocol))
 }
 
 fn read_checkpoint(path: &Path) -> anyhow::Result<Checkpoint> {
@@ -502,9 +505,9 @@ fn read_checkpoint(path: &Path) -> anyhow::Result<Checkpoint> {
 }
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
-    let (size, protocol) = trial_inputs(&a.trials)?;
+    let (body, protocol) = trial_inputs(&a.trials)?;
     let scale = a.physics.scale();
-    let cuboid = CuboidParams::new(size).scaled(&scale)?;
+    let cuboid = CuboidParams::of(body).scaled(&scale)?;
     let camera = DepthCamera {
         noise: match a.sensor_noise {
             SensorNoise::None => DepthNoise::NONE,
@@ -556,7 +559,8 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
 }
 
 fn failures(a: FailuresArgs) -> anyhow::Result<()> {
-    let (size, protocol) = trial_inputs(&a.trials)?;
+    let (body, protocol) = trial_inputs(&a.trials)?;
+    let size = body.size;
     let ck = read_checkpoint(&a.checkpoint)?;
     let expert = match &a.expert {
         Some(path) => {
@@ -564,11 +568,16 @@ fn failures(a: FailuresArgs) -> anyhow::Result<()> {
                 std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
             let solution = Solution::from_bytes(&bytes)
                 .with_context(|| format!("reading the expert {}", path.display()))?;
-            let built = solution.params.cuboid.size;
+            let built = solution.params.cuboid.body();
             ensure!(
-                (built.long - size.long).abs() < 1e-9 && (built.short - size.short).abs() < 1e-9,
-                "{} is the expert of a {built} cm cuboid, not {size} cm",
-                path.display()
+                built.shape == body.shape
+                    && (built.size.long - size.long).abs() < 1e-9
+                    && (built.size.short - size.short).abs() < 1e-9,
+                "{} is the expert of {} {} cm, not {} {size} cm",
+                path.display(),
+                built.shape,
+                built.size,
+                body.shape
             );
             Some(ExpertPolicy::new(Arc::new(solution)))
         }
@@ -576,7 +585,7 @@ fn failures(a: FailuresArgs) -> anyhow::Result<()> {
     };
     let before = tch::get_num_threads();
     tch::set_num_threads(1);
-    let diagnoses = diagnose_checkpoint(&ck, size, expert.as_ref(), &protocol);
+    let diagnoses = diagnose_checkpoint(&ck, body, expert.as_ref(), &protocol);
     tch::set_num_threads(before);
     let diagnoses = diagnoses?;
     let mut by_mode = serde_json::Map::new();

@@ -9,8 +9,8 @@ use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate_seen_by};
 use pushgen_sim::failure::{TrialDiagnosis, diagnose_failures};
 use pushgen_sim::mdp::ExpertPolicy;
 use pushgen_sim::{
-    CuboidParams, CuboidSize, DepthCamera, Observation, PhysicsParams, Policy, PolicyError,
-    PolicyStep, PushWorld, SceneState, SimError, Vec2,
+    Body, CuboidParams, DepthCamera, Observation, PhysicsParams, Policy, PolicyError, PolicyStep,
+    PushWorld, SceneState, SimError, Vec2,
 };
 use std::sync::Arc;
 use tch::Device;
@@ -119,16 +119,16 @@ pub fn evaluate_checkpoint_seen_by(
     Ok(evaluate_seen_by(&world, camera, make, protocol))
 }
 
-/// Every failed trial of `protocol` on `size`, diagnosed
+/// Every failed trial of `protocol` on `body`, diagnosed
 /// ([`pushgen_sim::failure::diagnose_failures`]): how it ended and, with the expert of that
 /// size, where the checkpoint's policy first departed from it. Set libtorch's intra-op threads
 /// to 1 first, as for [`evaluate_checkpoint`].
 pub fn diagnose_checkpoint(
     checkpoint: &Checkpoint,
-    size: CuboidSize,
+    body: Body,
     expert: Option<&ExpertPolicy>,
     protocol: &EvalProtocol,
 ) -> Result<Vec<TrialDiagnosis>, EvalError> {
-    let (world, make) = world_and_policies(checkpoint, CuboidParams::new(size))?;
+    let (world, make) = world_and_policies(checkpoint, CuboidParams::of(body))?;
     Ok(diagnose_failures(&world, make, expert, protocol))
 }

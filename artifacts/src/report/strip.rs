@@ -9,10 +9,10 @@ use super::draw::{Align, Canvas, Rgba};
 use crate::error::{Error, Result};
 use crate::eval::{EvalRecord, Split};
 use crate::keys::size_label;
+use pushgen_sim::Vec2;
 use pushgen_sim::evaluation::TrialFrames;
-use pushgen_sim::geometry::{Footprint, GOAL_MAX_DEG, GOAL_MIN_DEG, in_goal_region};
+use pushgen_sim::geometry::{Body, GOAL_MAX_DEG, GOAL_MIN_DEG, in_goal_region};
 use pushgen_sim::world::{FINGERTIP_RADIUS, SceneState};
-use pushgen_sim::{CuboidSize, Vec2};
 
 /// The most frames one strip draws.
 pub const MAX_STRIP_FRAMES: usize = 64;
@@ -53,6 +53,7 @@ pub fn example_strips(records: &[EvalRecord]) -> Result<Vec<(String, Vec<u8>)>> 
     let mut strips = vec![];
     for (record, example) in training.chain(novel) {
         let size = record.size()?;
+        let body = Body::new(record.summary.shape, size);
         let frames = &example.frames[..example.frames.len().min(MAX_STRIP_FRAMES)];
         let outcome = if example.success {
             "success"
@@ -63,8 +64,13 @@ pub fn example_strips(records: &[EvalRecord]) -> Result<Vec<(String, Vec<u8>)>> 
             "{policy}, {} size, trial {} ({outcome})",
             record.split, example.index
         );
-        let png = render_rollout_strip(&title, size, frames)?;
-        strips.push((format!("{policy}-{}", size_label(size)), png));
+        let png = render_rollout_strip(&title, body, frames)?;
+        let name = if body.shape.is_cuboid() {
+            format!("{policy}-{}", size_label(size))
+        } else {
+            format!("{policy}-{}-{}", body.shape, size_label(size))
+        };
+        strips.push((name, png));
     }
     Ok(strips)
 }
@@ -92,14 +98,14 @@ struct View {
 }
 
 impl View {
-    fn fit(size: CuboidSize, frames: &[SceneState]) -> Self {
+    fn fit(body: Body, frames: &[SceneState]) -> Self {
         let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
         let mut take = |x: f64, y: f64, r: f64| {
             lo = (lo.0.min(x - r), lo.1.min(y - r));
             hi = (hi.0.max(x + r), hi.1.max(y + r));
         };
         for f in frames {
-            for c in Footprint::new(f.cuboid, size).corners() {
+            for c in body.at(f.cuboid).corners() {
                 take(c.x, c.y, 0.0);
             }
             take(f.fingertip.x, f.fingertip.y, FINGERTIP_RADIUS);
@@ -122,13 +128,14 @@ impl View {
 }
 
 /// A PNG strip of `frames` (the scene before the first push, then after each push) of a
-/// rollout of a cuboid of `size`, headed by `title` (e.g. `learned policy, trial 3`): up to 8
+/// rollout of `body` (a bare size is the cuboid), headed by `title` (e.g. `learned policy, trial 3`): up to 8
 /// tiles a row, at most [`MAX_STRIP_FRAMES`] frames.
 pub fn render_rollout_strip(
     title: &str,
-    size: CuboidSize,
+    body: impl Into<Body>,
     frames: &[SceneState],
 ) -> Result<Vec<u8>> {
+    let body = body.into();
     if frames.is_empty() || frames.len() > MAX_STRIP_FRAMES {
         return Err(Error::Report {
             reason: format!(
@@ -153,14 +160,15 @@ pub fn render_rollout_strip(
             reason: "a rollout frame holds a non-finite pose".into(),
         });
     }
-    let view = View::fit(size, frames);
+    let view = View::fit(body, frames);
     let cols = frames.len().min(PER_ROW);
     let rows = frames.len().div_ceil(PER_ROW);
     let pushes = frames.len() - 1;
     let plural = if pushes == 1 { "" } else { "es" };
     let heading = format!(
-        "{title}: {} cm cuboid, {pushes} push{plural}",
-        size_label(size)
+        "{title}: {} cm {}, {pushes} push{plural}",
+        size_label(body.size),
+        body.shape
     );
     let legend = format!(
         "top view, +y away from the robot, 5 cm grid; green wedge: goal orientations {GOAL_MIN_DEG:.0}-{GOAL_MAX_DEG:.0} deg; arrow: fingertip move"
@@ -175,7 +183,7 @@ pub fn render_rollout_strip(
     canvas.text(PAD, 10.0, &heading, 2, Align::Left, Rgba::BLACK);
     canvas.text(PAD, 32.0, &legend, 1, Align::Left, Rgba::GREY);
     for (i, f) in frames.iter().enumerate() {
-        let tile = draw_tile(size, &view, f, i.checked_sub(1).map(|p| &frames[p]))?;
+        let tile = draw_tile(body, &view, f, i.checked_sub(1).map(|p| &frames[p]))?;
         let (col, row) = (i % PER_ROW, i / PER_ROW);
         let x = PAD + col as f32 * (TILE + PAD);
         let y = HEADER + row as f32 * (TILE + CAPTION + PAD);
@@ -201,11 +209,12 @@ pub fn render_rollout_strip(
 }
 
 fn draw_tile(
-    size: CuboidSize,
+    body: Body,
     view: &View,
     frame: &SceneState,
     previous: Option<&SceneState>,
 ) -> Result<Canvas> {
+    let size = body.size;
     let mut c = Canvas::new(TILE as u32, TILE as u32, TABLE)?;
     // Grid lines on world multiples of 5 cm.
     let half = TILE as f64 / 2.0 / view.scale;
@@ -234,8 +243,8 @@ fn draw_tile(
         c.polygon(&pts, GOAL);
     }
     let outline = |pose| -> Vec<(f32, f32)> {
-        Footprint::new(pose, size)
-            .corners()
+        body.at(pose)
+            .outline()
             .iter()
             .map(|p| view.px(p.x, p.y))
             .collect()

@@ -67,7 +67,7 @@ impl Policy for ExpertPolicy {
     ) -> Result<PolicyStep, PolicyError> {
         let a = self.action(scene);
         Ok(PolicyStep::push(
-            a.displacement(self.solution.params.cuboid.size, scene),
+            a.displacement(self.solution.params.cuboid.body(), scene),
         ))
     }
 }

@@ -109,7 +109,7 @@ fn state_transitions(
                 cuboid: Pose2::new(0.0, 0.0, theta),
                 fingertip: rel,
             };
-            let d = action.displacement(params.cuboid.size, &scene);
+            let d = action.displacement(params.cuboid.body(), &scene);
             let after = world.push(&scene, d)?.after;
             let rel_after = after.fingertip - after.cuboid.centre();
             nexts.push(space.discretise(rel_after, after.cuboid.ori_deg()).0 as u32);

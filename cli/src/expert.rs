@@ -176,9 +176,7 @@ pub fn load(dir: &Path, body: Body) -> anyhow::Result<Solution> {
         Solution::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
     let built = sol.params.cuboid.body();
     anyhow::ensure!(
-        built.shape == body.shape
-            && (built.size.long - size.long).abs() < 1e-9
-            && (built.size.short - size.short).abs() < 1e-9,
+        sol.is_for(body),
         "the expert in {} was built for {} {} cm, not {} {size} cm",
         dir.display(),
         built.shape,

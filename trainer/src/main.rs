@@ -570,9 +570,7 @@ fn failures(a: FailuresArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("reading the expert {}", path.display()))?;
             let built = solution.params.cuboid.body();
             ensure!(
-                built.shape == body.shape
-                    && (built.size.long - size.long).abs() < 1e-9
-                    && (built.size.short - size.short).abs() < 1e-9,
+                solution.is_for(body),
                 "{} is the expert of {} {} cm, not {} {size} cm",
                 path.display(),
                 built.shape,

@@ -24,6 +24,16 @@ pub struct Solution {
     pub residual: f64,
 }
 
+impl Solution {
+    /// Whether this expert was built for `body`: the same shape and, to 1e-9 m, the same size.
+    pub fn is_for(&self, body: crate::geometry::Body) -> bool {
+        let built = self.params.cuboid.body();
+        built.shape == body.shape
+            && (built.size.long - body.size.long).abs() < 1e-9
+            && (built.size.short - body.size.short).abs() < 1e-9
+    }
+}
+
 /// Solves the MDP by value iteration (Jacobi sweeps, parallel over states: the result does not
 /// depend on the thread count).
 pub fn value_iteration(table: &TransitionTable, solve: &SolveParams) -> Result<Solution, MdpError> {

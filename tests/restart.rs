@@ -411,6 +411,7 @@ fn assert_store_calls_unavailable(endpoint: &str, id: &str) {
                 name: "outage-probe".into(),
                 kinds: vec![v1::JobKind::Noop as i32],
                 eval_policies: vec![],
+                spec_features: vec![],
             })
             .await
             .expect("RegisterWorker needs no store")

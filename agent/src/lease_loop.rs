@@ -252,6 +252,10 @@ fn registration(config: &AgentConfig) -> v1::RegisterWorkerRequest {
         name: config.name.clone(),
         kinds: config.kinds.iter().map(|k| *k as i32).collect(),
         eval_policies: config.eval_policies.iter().map(|p| *p as i32).collect(),
+        spec_features: pushgen_proto::SPEC_FEATURES
+            .iter()
+            .map(|f| f.to_string())
+            .collect(),
     }
 }
 

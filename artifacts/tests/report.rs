@@ -11,7 +11,7 @@ use pushgen_artifacts::{
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, TrialResult, evaluate, wilson_interval};
 use pushgen_sim::geometry::in_goal_region;
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, Policy, PushWorld, SceneState};
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, Policy, PushWorld, SceneState, Shape};
 use tiny_skia::Pixmap;
 
 /// A summary with `successes` of `trials`, successful trials travelling `travel` m in `pushes`.
@@ -360,6 +360,32 @@ fn data_only_campaigns_have_no_learned_cells_and_conflicts_are_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("4x10 is in both"), "{e}");
+}
+
+#[test]
+fn a_table_of_another_shape_names_it_and_one_of_two_shapes_is_refused() {
+    let cuboid = Table1::build(&campaign_records(false), dataset(), &provenance()).unwrap();
+    assert!(!cuboid.to_markdown().contains("pushed object"));
+    assert!(!serde_json::to_string(&cuboid).unwrap().contains("shape"));
+    let mut records = campaign_records(false);
+    for r in &mut records {
+        r.summary.shape = Shape::Capsule;
+    }
+    let t = Table1::build(&records, dataset(), &provenance()).unwrap();
+    assert_eq!(t.shape, Shape::Capsule);
+    assert!(
+        t.to_markdown()
+            .contains("The pushed object is the capsule, not the paper's cuboid"),
+        "{}",
+        t.to_markdown()
+    );
+    let json = serde_json::to_string(&t).unwrap();
+    assert!(json.contains("\"shape\":\"capsule\""), "{json}");
+    records[0].summary.shape = Shape::Ellipsoid;
+    let e = Table1::build(&records, dataset(), &provenance())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("two shapes"), "{e}");
 }
 
 /// Pixels of `png` exactly of colour (r, g, b).

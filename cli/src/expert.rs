@@ -177,10 +177,10 @@ pub fn load(dir: &Path, body: Body) -> anyhow::Result<Solution> {
     let built = sol.params.cuboid.body();
     anyhow::ensure!(
         sol.is_for(body),
-        "the expert in {} was built for {} {} cm, not {} {size} cm",
+        "the expert in {} was built for a {} cm {}, not a {size} cm {}",
         dir.display(),
-        built.shape,
         built.size,
+        built.shape,
         body.shape
     );
     Ok(sol)

@@ -9,9 +9,20 @@ fn pushgen(args: &[&str]) -> std::process::Output {
         .expect("run pushgen")
 }
 
+/// Runs `pushgen args` (which must end in `--json`), asserts it succeeded and parses its JSON.
+fn pushgen_json(args: &[&str]) -> serde_json::Value {
+    let out = pushgen(args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 #[test]
 fn push_json_reports_poses_travel_and_contact() {
-    let out = pushgen(&[
+    let v = pushgen_json(&[
         "push",
         "--size",
         "6x14",
@@ -25,12 +36,6 @@ fn push_json_reports_poses_travel_and_contact() {
         "0.03",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["before"]["x"], 0.0);
     assert_eq!(v["contact"], true);
     assert!((v["fingertip_travel_m"].as_f64().unwrap() - 0.03).abs() < 1e-12);
@@ -40,6 +45,50 @@ fn push_json_reports_poses_travel_and_contact() {
         "an off-centre push turns the cuboid: {ori}"
     );
     assert!(v["after"]["y"].as_f64().unwrap() > 0.01);
+}
+
+#[test]
+fn shapes_are_pushed_evaluated_and_named_and_an_unknown_shape_is_refused() {
+    let v = pushgen_json(&[
+        "push",
+        "--size",
+        "6x14",
+        "--shape",
+        "capsule",
+        "--ori",
+        "0",
+        "--fingertip",
+        "0.049,-0.045",
+        "--dir",
+        "0,1",
+        "--dist",
+        "0.03",
+        "--json",
+    ]);
+    assert_eq!(v["shape"], "capsule");
+    assert_eq!(v["contact"], true, "{v}");
+    let v = pushgen_json(&[
+        "eval",
+        "--policy",
+        "baseline",
+        "--shape",
+        "ellipsoid",
+        "--size",
+        "7x20",
+        "--trials",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(v["shape"], "ellipsoid");
+    assert_eq!(v["trials"], 3);
+    let out = pushgen(&[
+        "eval", "--policy", "baseline", "--shape", "ball", "--size", "6x14",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("ball") && err.contains("ellipsoid, capsule"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -254,7 +303,7 @@ fn expert_beats_the_baseline_travel_and_evaluations_are_reproducible() {
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("built for a 4x10 cm cuboid, not 6x14"),
+        !out.status.success() && err.contains("built for a 4x10 cm cuboid, not a 6x14 cm cuboid"),
         "{err}"
     );
     // A damaged expert file is refused.

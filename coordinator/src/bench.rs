@@ -171,6 +171,7 @@ pub async fn run(cfg: BenchConfig) -> Result<BenchReport, BenchError> {
                 name: format!("bench-{i}"),
                 kinds: vec![v1::JobKind::Noop as i32],
                 eval_policies: vec![],
+                spec_features: vec![],
             })
             .await?
             .into_inner()

@@ -65,11 +65,27 @@ fn all_policies() -> Vec<i32> {
 
 type Workers = pushgen_proto::v1::workers_client::WorkersClient<AuthChannel>;
 
+/// A campaigns and a workers client of `srv`, with the token.
+async fn clients(srv: &Running) -> (CampaignsClient<AuthChannel>, Workers) {
+    let ep = format!("http://{}", srv.grpc);
+    let c = pushgen_proto::connect_campaigns(&ep, TOKEN, None)
+        .await
+        .unwrap();
+    let w = pushgen_proto::connect_workers(&ep, TOKEN, None)
+        .await
+        .unwrap();
+    (c, w)
+}
+
 async fn register(w: &mut Workers, name: &str) -> v1::RegisterWorkerResponse {
     w.register_worker(v1::RegisterWorkerRequest {
         name: name.into(),
         kinds: all_kinds(),
         eval_policies: all_policies(),
+        spec_features: pushgen_proto::SPEC_FEATURES
+            .iter()
+            .map(|f| f.to_string())
+            .collect(),
     })
     .await
     .unwrap()
@@ -164,12 +180,7 @@ async fn end_to_end() {
     let srv = start(None).await;
     let ep = format!("http://{}", srv.grpc);
     auth_refusals(srv.grpc).await;
-    let mut c = pushgen_proto::connect_campaigns(&ep, TOKEN, None)
-        .await
-        .unwrap();
-    let mut w = pushgen_proto::connect_workers(&ep, TOKEN, None)
-        .await
-        .unwrap();
+    let (mut c, mut w) = clients(&srv).await;
 
     // A bad spec names its field.
     let mut bad = CampaignSpec::smoke().to_proto();
@@ -193,6 +204,7 @@ async fn end_to_end() {
             name: "x".into(),
             kinds: vec![v1::JobKind::Evaluate as i32],
             eval_policies: vec![],
+            spec_features: vec![],
         })
         .await
         .unwrap_err();
@@ -622,6 +634,69 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
         .into_inner()
         .lost;
     assert_eq!(lost[0].reason, v1::LeaseLoss::Cancelled as i32);
+}
+
+/// A worker too old to know a spec feature (it declares none) runs the cuboid campaigns but is
+/// given no job of a campaign that uses one, which a worker that declares it gets as a first
+/// attempt (the leases given back do not count).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_without_a_spec_feature_gets_no_job_of_a_campaign_that_uses_it() {
+    tokio::time::timeout(Duration::from_secs(60), async {
+        let srv = start(None).await;
+        let (mut c, mut w) = clients(&srv).await;
+        let submit = |spec: CampaignSpec| v1::SubmitCampaignRequest {
+            spec: Some(spec.to_proto()),
+        };
+        let old = w
+            .register_worker(v1::RegisterWorkerRequest {
+                name: "old-worker".into(),
+                kinds: all_kinds(),
+                eval_policies: all_policies(),
+                spec_features: vec![],
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let plain_id = c
+            .submit_campaign(submit(CampaignSpec::smoke()))
+            .await
+            .unwrap()
+            .into_inner()
+            .campaign_id;
+        let first = lease_one(&mut w, &old.worker_id, 2_000).await.unwrap();
+        assert_eq!(
+            first.campaign_id, plain_id,
+            "the old worker runs a cuboid campaign"
+        );
+        c.cancel_campaign(v1::CancelCampaignRequest {
+            campaign_id: plain_id,
+        })
+        .await
+        .unwrap();
+
+        let mut shaped = CampaignSpec::smoke();
+        shaped.shape = pushgen_proto::Shape::Ellipsoid;
+        assert_eq!(shaped.features(), ["shape"]);
+        let shaped_id = c
+            .submit_campaign(submit(shaped))
+            .await
+            .unwrap()
+            .into_inner()
+            .campaign_id;
+        for _ in 0..3 {
+            assert!(lease_one(&mut w, &old.worker_id, 200).await.is_none());
+        }
+        let new = register(&mut w, "new-worker").await;
+        let j = lease_one(&mut w, &new.worker_id, 2_000).await.unwrap();
+        assert_eq!(j.campaign_id, shaped_id);
+        assert_eq!(j.spec.as_ref().unwrap().shape, "ellipsoid");
+        assert_eq!(
+            j.attempt, first.attempt,
+            "leases given back count no attempt"
+        );
+    })
+    .await
+    .expect("the test took over 60 s");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

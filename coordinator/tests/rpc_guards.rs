@@ -18,7 +18,8 @@ use prost::Message;
 use pushgen_coordinator::server::validation::{
     MAX_ARTIFACT_KEY_BYTES, MAX_CAPABILITIES, MAX_HEARTBEAT_LEASES, MAX_ID_BYTES, MAX_JOB_CPU_MS,
     MAX_LEASE_JOBS, MAX_LEASE_TOKEN_BYTES, MAX_LIST_CAMPAIGNS, MAX_OUTPUTS, MAX_REQUEST_BYTES,
-    MAX_SUMMARY_BYTES, MAX_WAIT_MS, MAX_WORKER_NAME_CHARS,
+    MAX_SPEC_FEATURE_CHARS, MAX_SPEC_FEATURES, MAX_SUMMARY_BYTES, MAX_WAIT_MS,
+    MAX_WORKER_NAME_CHARS,
 };
 use pushgen_proto::{CampaignSpec, v1};
 use std::collections::{BTreeMap, BTreeSet};
@@ -252,6 +253,7 @@ fn registration() -> v1::RegisterWorkerRequest {
         name: "guard".into(),
         kinds: vec![v1::JobKind::Noop as i32],
         eval_policies: vec![],
+        spec_features: vec![],
     }
 }
 
@@ -424,6 +426,30 @@ fn bad_requests() -> BTreeMap<&'static str, Vec<Case>> {
                     ..registration()
                 },
                 "eval_policies",
+            ),
+            invalid(
+                "too many spec features",
+                v1::RegisterWorkerRequest {
+                    spec_features: vec!["shape".into(); MAX_SPEC_FEATURES + 1],
+                    ..registration()
+                },
+                "spec_features",
+            ),
+            invalid(
+                "an empty spec feature",
+                v1::RegisterWorkerRequest {
+                    spec_features: vec![String::new()],
+                    ..registration()
+                },
+                "spec_features",
+            ),
+            invalid(
+                "an oversized spec feature",
+                v1::RegisterWorkerRequest {
+                    spec_features: vec!["f".repeat(MAX_SPEC_FEATURE_CHARS + 1)],
+                    ..registration()
+                },
+                "spec_features",
             ),
         ],
     );

@@ -55,5 +55,6 @@ pub use job::{JobParams, campaign_prefix, derive_seed};
 pub use server::TlsFiles;
 pub use spec::{
     CLASSIFICATION_VARIANT, CampaignSpec, EvalSpec, Head, LrSchedule, MdpSpec, PAPER_VARIANT,
-    PRESETS, Randomisation, RolloutSpec, SpecError, SpecReadError, TrainSpec,
+    PRESETS, Randomisation, RolloutSpec, SPEC_FEATURES, Shape, SpecError, SpecReadError, TrainSpec,
+    features_used,
 };

@@ -571,10 +571,10 @@ fn failures(a: FailuresArgs) -> anyhow::Result<()> {
             let built = solution.params.cuboid.body();
             ensure!(
                 solution.is_for(body),
-                "{} is the expert of {} {} cm, not {} {size} cm",
+                "{} is the expert of a {} cm {}, not a {size} cm {}",
                 path.display(),
-                built.shape,
                 built.size,
+                built.shape,
                 body.shape
             );
             Some(ExpertPolicy::new(Arc::new(solution)))

@@ -324,6 +324,7 @@ async fn learned_eval_job(
         ctx.store.get_verified(&meta).await?
     };
     let protocol = ctx.spec.evaluation_protocol(size);
+    let shape = ctx.spec.shape;
     let variant = ctx.spec.learned_variant().ok_or_else(|| {
         JobError::permanent("evaluate(learned) in a campaign that does not train")
     })?;
@@ -333,7 +334,7 @@ async fn learned_eval_job(
             .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))?;
         run_learned_eval_job(
             &c,
-            pushgen_sim::CuboidParams::new(size),
+            pushgen_sim::CuboidParams::of(pushgen_sim::Body::new(shape, size)),
             &pushgen_sim::DepthCamera::default(),
             &protocol,
         )

@@ -24,7 +24,7 @@ use pushgen_sim::mdp::{
     value_iteration,
 };
 use pushgen_sim::rollout::{Randomisation, Rollout, RolloutPlan};
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams, PushWorld};
 use rayon::prelude::*;
 use serde_json::json;
 use std::sync::Arc;
@@ -175,7 +175,8 @@ async fn solve(ctx: &JobContext, size: CuboidSize) -> Result<JobOutcome, JobErro
     })
 }
 
-/// Loads the expert among the job's inputs and checks it is `size`'s.
+/// Loads the expert among the job's inputs and checks it is that of `size` (in the spec's
+/// shape).
 async fn load_expert(ctx: &JobContext, size: CuboidSize) -> Result<Solution, JobError> {
     let inputs = ctx.inputs(ArtifactKind::Expert)?;
     let [r] = &inputs[..] else {
@@ -188,17 +189,19 @@ async fn load_expert(ctx: &JobContext, size: CuboidSize) -> Result<Solution, Job
     let solution = Solution::from_bytes(&bytes)
         .with_context(|| format!("reading {}", r.key))
         .map_err(JobError::Permanent)?;
-    if solution.params.cuboid.size != size {
+    let body = Body::new(ctx.spec.shape, size);
+    if !solution.is_for(body) {
         return Err(JobError::permanent(format!(
-            "{} holds the expert of a {} cm cuboid, not {size} cm",
-            r.key, solution.params.cuboid.size
+            "{} holds the expert of a {} cm {}, not a {size} cm {}",
+            r.key, solution.params.cuboid.size, solution.params.cuboid.shape, body.shape
         )));
     }
     Ok(solution)
 }
 
-fn world_of(size: CuboidSize) -> Result<PushWorld, JobError> {
-    PushWorld::new(CuboidParams::new(size), PhysicsParams::default()).map_err(sim_error)
+/// The nominal world of `body`.
+fn world_of(body: Body) -> Result<PushWorld, JobError> {
+    PushWorld::new(CuboidParams::of(body), PhysicsParams::default()).map_err(sim_error)
 }
 
 /// Rolls the expert out over `sequences` (in parallel, results in order).
@@ -211,7 +214,7 @@ pub fn rollouts_of(
 ) -> Result<Vec<Rollout>, JobError> {
     let size = solution.params.cuboid.size;
     let plan = RolloutPlan::new(
-        world_of(size)?,
+        world_of(solution.params.cuboid.body())?,
         ExpertPolicy::new(solution),
         spec.rollout_protocol(size),
         spec.rollouts.max_steps as usize,
@@ -286,17 +289,19 @@ async fn rollouts(
     })
 }
 
-/// Evaluates the baseline or an expert on `size` with the campaign's protocol.
+/// Evaluates the baseline or an expert on `size` (in the spec's shape) with the campaign's
+/// protocol.
 pub fn evaluate_sim_policy(
     spec: &pushgen_proto::CampaignSpec,
     size: CuboidSize,
     expert: Option<Arc<Solution>>,
 ) -> Result<EvalSummary, JobError> {
-    let world = world_of(size)?;
+    let body = Body::new(spec.shape, size);
+    let world = world_of(body)?;
     let protocol = spec.evaluation_protocol(size);
     Ok(match expert {
         Some(solution) => evaluate(&world, || ExpertPolicy::new(solution.clone()), &protocol),
-        None => evaluate(&world, || BaselinePolicy::new(size), &protocol),
+        None => evaluate(&world, || BaselinePolicy::new(body), &protocol),
     })
 }
 
@@ -463,5 +468,21 @@ mod tests {
         assert_eq!(stored(&e, ".json"), eval_key(c, "learned", size));
         assert_eq!(producer_of(c, &shard_key(c, size, 50, 100)), "shards");
         assert_eq!(producer_of(c, &eval_key(c, "expert", size)), "eval");
+    }
+
+    /// A campaign's shape reaches every job that builds a world: the transitions' parameters
+    /// (so its expert), the baseline's evaluation and its record.
+    #[test]
+    fn the_spec_shape_reaches_the_jobs_worlds() {
+        let mut spec = pushgen_proto::CampaignSpec::smoke();
+        spec.eval.trials_per_size = 2;
+        let size = spec.training_sizes[0];
+        for shape in pushgen_sim::Shape::ALL {
+            spec.shape = shape;
+            assert_eq!(seeds::transition_params(&spec, size).cuboid.shape, shape);
+            let summary = evaluate_sim_policy(&spec, size, None).unwrap();
+            assert_eq!(summary.shape, shape);
+            assert_eq!(summary.trials, 2);
+        }
     }
 }

@@ -6,12 +6,13 @@
 
 use pushgen_proto::{CampaignSpec, derive_seed};
 use pushgen_sim::mdp::TransitionParams;
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams};
 
-/// The transition parameters of `size` in `spec` (every `transitions` chunk of the size).
+/// The transition parameters of `size` in `spec` (every `transitions` chunk of the size), for
+/// the spec's shape.
 pub fn transition_params(spec: &CampaignSpec, size: CuboidSize) -> TransitionParams {
     TransitionParams {
-        cuboid: CuboidParams::new(size),
+        cuboid: CuboidParams::of(Body::new(spec.shape, size)),
         physics: PhysicsParams::default(),
         space: spec.mdp.state_space(),
         samples: spec.mdp.samples_per_state_action as usize,

@@ -35,7 +35,7 @@ use crate::keys::{report_key, size_label};
 use crate::manifest::DatasetCounts;
 use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore, sha256_hex};
 use pushgen_sim::evaluation::wilson_interval;
-use pushgen_sim::geometry::CuboidSize;
+use pushgen_sim::geometry::{CuboidSize, Shape};
 use serde::{Deserialize, Serialize};
 use std::cmp::Ordering;
 
@@ -101,6 +101,10 @@ pub struct Lineage {
 /// Table I with the dataset it came from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Table1 {
+    /// The object every record pushed (written out only when it is not the paper's cuboid,
+    /// so a cuboid campaign's `table1.json` is what it was before shapes).
+    #[serde(default, skip_serializing_if = "Shape::is_cuboid")]
+    pub shape: Shape,
     /// Every cell, sizes first then "all" rows, per split (training, novel).
     pub rows: Vec<Table1Row>,
     /// How much training data the campaign produced.
@@ -136,14 +140,21 @@ fn fail(reason: String) -> Error {
 
 impl Table1 {
     /// Builds the table from a campaign's evaluation records. Refuses two records of the same
-    /// (split, size, policy), a size that appears in both splits and two variants in one
-    /// column.
+    /// (split, size, policy), a size that appears in both splits, two variants in one
+    /// column and records of two shapes.
     pub fn build(
         records: &[EvalRecord],
         dataset: DatasetCounts,
         provenance: &Provenance,
     ) -> Result<Self> {
         let lineage = lineage(records, provenance)?;
+        let shape = records.first().map_or(Shape::Cuboid, |r| r.summary.shape);
+        if let Some(other) = records.iter().find(|r| r.summary.shape != shape) {
+            return Err(fail(format!(
+                "records of two shapes in one table: {shape} and {}",
+                other.summary.shape
+            )));
+        }
         let mut cells: Vec<Table1Row> = records
             .iter()
             .map(|r| {
@@ -204,6 +215,7 @@ impl Table1 {
             }
         }
         Ok(Self {
+            shape,
             rows,
             dataset,
             lineage,
@@ -254,6 +266,12 @@ impl Table1 {
     pub fn to_markdown(&self) -> String {
         let policies = self.policies();
         let mut md = String::from("# Table I: closed-loop pushing\n\n");
+        if !self.shape.is_cuboid() {
+            md.push_str(&format!(
+                "The pushed object is the {}, not the paper's cuboid (the campaign spec's `shape`).\n\n",
+                self.shape
+            ));
+        }
         md.push_str(
             "Each cell: success rate [95% Wilson interval] / mean fingertip travel over the successful trials; \
              `—` where the policy was not evaluated on that size.\n\n",

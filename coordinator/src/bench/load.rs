@@ -331,6 +331,7 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport, BenchError> {
                 name: format!("load-{i}"),
                 kinds: vec![v1::JobKind::Noop as i32],
                 eval_policies: vec![],
+                spec_features: vec![],
             })
             .await?
             .into_inner()

@@ -278,6 +278,7 @@ mod tests {
                             name: "tasks".into(),
                             kinds: vec![v1::JobKind::Noop as i32],
                             eval_policies: vec![],
+                            spec_features: vec![],
                         })
                         .await?
                         .into_inner()

@@ -31,6 +31,8 @@ pub(crate) struct WorkerInfo {
     pub(crate) name: String,
     pub(crate) kinds: Vec<v1::JobKind>,
     pub(crate) policies: Vec<v1::EvalPolicy>,
+    /// The spec features it declared (`RegisterWorkerRequest::spec_features`).
+    pub(crate) spec_features: Vec<String>,
     pub(crate) last_seen: Instant,
 }
 
@@ -156,6 +158,7 @@ mod tests {
             name: "w".into(),
             kinds: vec![v1::JobKind::Noop],
             policies: vec![],
+            spec_features: vec![],
             last_seen,
         }
     }

@@ -24,6 +24,10 @@ pub const MAX_LEASE_TOKEN_BYTES: usize = 64;
 pub const MAX_WORKER_NAME_CHARS: usize = 128;
 /// Most entries of a `kinds` or `eval_policies` list (there are 7 kinds and 3 policies).
 pub const MAX_CAPABILITIES: usize = 16;
+/// Most entries of a `spec_features` list (this version knows 2).
+pub const MAX_SPEC_FEATURES: usize = 32;
+/// The longest name in a `spec_features` list.
+pub const MAX_SPEC_FEATURE_CHARS: usize = 64;
 /// Most jobs one `LeaseJobs` call asks for (`max_jobs`; 0 means 1).
 pub const MAX_LEASE_JOBS: u32 = 256;
 /// Longest `wait_ms` of a `LeaseJobs` call.
@@ -267,7 +271,22 @@ impl Validate for v1::RegisterWorkerRequest {
                 ),
             ));
         }
-        check_capability_lists(&self.kinds, &self.eval_policies)
+        check_capability_lists(&self.kinds, &self.eval_policies)?;
+        check_list_len("spec_features", self.spec_features.len(), MAX_SPEC_FEATURES)?;
+        // Names this coordinator does not know are kept: a newer worker knows more features.
+        if let Some(f) = self.spec_features.iter().find(|f| {
+            f.is_empty()
+                || f.len() > MAX_SPEC_FEATURE_CHARS
+                || !f.bytes().all(|b| b.is_ascii_graphic())
+        }) {
+            return Err(invalid(
+                "spec_features",
+                format!(
+                    "{f:?}: a feature name is 1 to {MAX_SPEC_FEATURE_CHARS} printable ASCII characters"
+                ),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -596,6 +615,7 @@ mod tests {
             name,
             kinds: vec![1],
             eval_policies: vec![],
+            spec_features: vec![],
         };
         name("é".repeat(MAX_WORKER_NAME_CHARS)).validate().unwrap();
         refused(

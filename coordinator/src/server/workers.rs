@@ -98,9 +98,11 @@ impl Workers for WorkersService {
             name: name.clone(),
             kinds: kinds.clone(),
             policies: policies.clone(),
+            spec_features: r.spec_features.clone(),
             last_seen: Instant::now(),
         });
-        tracing::info!(worker = %worker_id, name = %name, ?kinds, ?policies, "worker registered");
+        tracing::info!(worker = %worker_id, name = %name, ?kinds, ?policies,
+            spec_features = ?r.spec_features, "worker registered");
         let c = &self.0.config;
         Ok(Response::new(v1::RegisterWorkerResponse {
             worker_id,
@@ -128,7 +130,7 @@ impl Workers for WorkersService {
         check_capabilities(&kinds, &policies)?;
         let ttl = self.0.config.lease_ttl;
         let request = LeaseRequest {
-            worker_id: r.worker_id,
+            worker_id: r.worker_id.clone(),
             stages: dag::lease_stages(&kinds, &policies),
             max: r.max_jobs.max(1),
             ttl_ms: ttl.as_millis() as i64,
@@ -153,8 +155,37 @@ impl Workers for WorkersService {
             }
         };
         let mut jobs = Vec::with_capacity(leases.len());
+        let mut given_back = 0;
         for l in leases {
-            jobs.push(self.leased_job(l).await?);
+            let job = self.leased_job(l).await?;
+            let spec = job.spec.as_ref().expect("leased_job sets the spec");
+            let missing: Vec<&str> = pushgen_proto::features_used(spec)
+                .into_iter()
+                .filter(|f| !info.spec_features.iter().any(|d| d == f))
+                .collect();
+            if missing.is_empty() {
+                jobs.push(job);
+                continue;
+            }
+            // An older worker would drop the fields it does not know and run the job as if
+            // they were not there: give the lease back at once (the attempt does not count)
+            // for a worker that knows them.
+            tracing::warn!(worker = %r.worker_id, job = job.job_id, campaign = %job.campaign_id,
+                ?missing, "lease given back: the worker does not declare the campaign's spec features");
+            self.0
+                .store
+                .release(job.job_id as i64, &job.lease_token, now_ms())
+                .await
+                .map_err(store_status)?;
+            given_back += 1;
+        }
+        if given_back > 0 {
+            self.0.ready.notify_waiters();
+            self.0.bump();
+            if jobs.is_empty() {
+                // Not at once: this worker would ask again and be given the same job back.
+                tokio::time::sleep_until(deadline.into()).await;
+            }
         }
         Ok(Response::new(v1::LeaseJobsResponse {
             jobs,

@@ -40,7 +40,7 @@ pub use sections::{
 use crate::job::JobParams;
 use crate::v1;
 use pushgen_core::CuboidSize;
-pub use pushgen_core::Randomisation;
+pub use pushgen_core::{Randomisation, Shape};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -69,6 +69,37 @@ impl SpecError {
     }
 }
 
+/// The spec features a worker of this version understands ([`CampaignSpec::features`]):
+/// `RegisterWorkerRequest::spec_features` declares them.
+pub const SPEC_FEATURES: [&str; 2] = ["randomise", "shape"];
+
+/// The features of [`SPEC_FEATURES`] that the spec `p` uses: a worker must declare each to be
+/// given its jobs. A nominal (empty) randomisation and the cuboid use none: a worker that
+/// does not know them runs such jobs exactly as they are meant.
+pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
+    let mut used = vec![];
+    let randomised = p
+        .rollouts
+        .as_ref()
+        .and_then(|r| r.randomise.as_ref())
+        .is_some_and(|r| !randomisation_from_proto(r).is_none());
+    if randomised {
+        used.push("randomise");
+    }
+    if !(p.shape.is_empty() || p.shape == Shape::Cuboid.name()) {
+        used.push("shape");
+    }
+    used
+}
+
+fn randomisation_from_proto(r: &v1::Randomisation) -> Randomisation {
+    Randomisation {
+        sensor_noise: [r.sensor_noise_min, r.sensor_noise_max],
+        table_friction: [r.table_friction_min, r.table_friction_max],
+        fingertip_friction: [r.fingertip_friction_min, r.fingertip_friction_max],
+    }
+}
+
 /// What a campaign produces.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -83,6 +114,11 @@ pub struct CampaignSpec {
     /// Novel sizes (0 to 32, distinct, none a training size).
     #[serde(with = "sizes_cm", default)]
     pub novel_sizes: Vec<CuboidSize>,
+    /// The pushed object: the paper's cuboid (the default, left out of a written spec, so a
+    /// cuboid campaign's spec and its sha256 are what they were before shapes), an ellipsoid
+    /// or a capsule, on every size of the campaign.
+    #[serde(default, skip_serializing_if = "Shape::is_cuboid")]
+    pub shape: Shape,
     /// The MDP.
     #[serde(default)]
     pub mdp: MdpSpec,
@@ -130,6 +166,7 @@ impl CampaignSpec {
             seed: 1,
             training_sizes: sizes(&["6x14"]),
             novel_sizes: sizes(&["5x13"]),
+            shape: Shape::Cuboid,
             mdp: MdpSpec {
                 resolution_m: 0.02,
                 bound_m: 0.24,
@@ -168,6 +205,7 @@ impl CampaignSpec {
             seed: 1,
             training_sizes: sizes(&["4x10", "6x14", "8x18"]),
             novel_sizes: sizes(&["5x13", "7x20"]),
+            shape: Shape::Cuboid,
             mdp: MdpSpec::default(),
             rollouts: RolloutSpec {
                 sequences_per_size: 100,
@@ -207,6 +245,7 @@ impl CampaignSpec {
             novel_sizes: sizes(&[
                 "4x11", "4x13", "5x13", "5x19", "6x19", "6x22", "7x13", "7x20",
             ]),
+            shape: Shape::Cuboid,
             mdp: MdpSpec::default(),
             rollouts: RolloutSpec {
                 sequences_per_size: 1000,
@@ -326,6 +365,11 @@ impl CampaignSpec {
         })
     }
 
+    /// The features of [`SPEC_FEATURES`] this spec uses (see [`features_used`]).
+    pub fn features(&self) -> Vec<&'static str> {
+        features_used(&self.to_proto())
+    }
+
     /// Whether the spec trains a CNN (otherwise it is data-only).
     pub fn trains(&self) -> bool {
         self.train.is_some()
@@ -404,6 +448,11 @@ impl CampaignSpec {
                 trials_per_size: self.eval.trials_per_size,
                 push_budget: self.eval.push_budget,
             }),
+            shape: if self.shape.is_cuboid() {
+                String::new()
+            } else {
+                self.shape.name().to_string()
+            },
             train: self.train.map(|t| v1::TrainSettings {
                 steps: t.steps,
                 batch_size: t.batch_size,
@@ -442,6 +491,13 @@ impl CampaignSpec {
             seed: p.seed,
             training_sizes: sizes("training_sizes", &p.training_sizes)?,
             novel_sizes: sizes("novel_sizes", &p.novel_sizes)?,
+            shape: if p.shape.is_empty() {
+                Shape::Cuboid
+            } else {
+                p.shape.parse().map_err(|e: pushgen_core::GeometryError| {
+                    SpecError::new("shape", e.to_string())
+                })?
+            },
             mdp: MdpSpec {
                 resolution_m: mdp.resolution_m,
                 bound_m: mdp.bound_m,
@@ -453,11 +509,7 @@ impl CampaignSpec {
                 sequences_per_size: ro.sequences_per_size,
                 sequences_per_job: ro.sequences_per_job,
                 max_steps: ro.max_steps,
-                randomise: ro.randomise.as_ref().map(|r| Randomisation {
-                    sensor_noise: [r.sensor_noise_min, r.sensor_noise_max],
-                    table_friction: [r.table_friction_min, r.table_friction_max],
-                    fingertip_friction: [r.fingertip_friction_min, r.fingertip_friction_max],
-                }),
+                randomise: ro.randomise.as_ref().map(randomisation_from_proto),
             },
             eval: EvalSpec {
                 trials_per_size: ev.trials_per_size,
@@ -848,7 +900,7 @@ mod tests {
     }
 
     #[test]
-    fn the_measured_specs_in_docs_are_the_paper_preset_with_their_one_change() {
+    fn the_measured_specs_in_docs_are_a_preset_with_their_one_change() {
         let paper = CampaignSpec::paper();
         let read = |text: &str| CampaignSpec::from_toml(text).unwrap();
         let mut classification = paper.clone();
@@ -870,6 +922,13 @@ mod tests {
         assert_eq!(
             read(include_str!("../../../docs/specs/paper-randomised.toml")),
             randomised
+        );
+        let mut ellipsoid = CampaignSpec::quick();
+        ellipsoid.name = "quick-ellipsoid".into();
+        ellipsoid.shape = Shape::Ellipsoid;
+        assert_eq!(
+            read(include_str!("../../../docs/specs/quick-ellipsoid.toml")),
+            ellipsoid
         );
     }
 
@@ -954,6 +1013,53 @@ mod tests {
             CampaignSpec::from_proto(&p).unwrap_err().field,
             "train.head"
         );
+    }
+
+    #[test]
+    fn a_spec_uses_a_feature_only_when_it_changes_what_jobs_do() {
+        let mut s = CampaignSpec::smoke();
+        assert!(s.features().is_empty());
+        s.rollouts.randomise = Some(Randomisation::NONE);
+        assert!(
+            s.features().is_empty(),
+            "a nominal randomisation changes nothing"
+        );
+        s.rollouts.randomise = Some(Randomisation {
+            table_friction: [0.7, 1.3],
+            ..Randomisation::NONE
+        });
+        assert_eq!(s.features(), ["randomise"]);
+        s.shape = Shape::Capsule;
+        assert_eq!(s.features(), ["randomise", "shape"]);
+        s.rollouts.randomise = None;
+        assert_eq!(s.features(), ["shape"]);
+        assert!(s.features().iter().all(|f| SPEC_FEATURES.contains(f)));
+    }
+
+    #[test]
+    fn the_shape_goes_through_toml_and_the_wire_and_a_cuboid_spec_does_not_name_it() {
+        let mut s = CampaignSpec::smoke();
+        s.shape = Shape::Ellipsoid;
+        let text = s.to_toml();
+        assert!(text.contains("shape = \"ellipsoid\""), "{text}");
+        assert_eq!(CampaignSpec::from_toml(&text).unwrap(), s);
+        assert_eq!(s.to_proto().shape, "ellipsoid");
+        assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        // The cuboid is the default: left out of the TOML and of the wire.
+        assert!(!CampaignSpec::paper().to_toml().contains("shape"));
+        assert_eq!(CampaignSpec::paper().to_proto().shape, "");
+        let cuboid = text.replace("\"ellipsoid\"", "\"cuboid\"");
+        assert_eq!(
+            CampaignSpec::from_toml(&cuboid).unwrap().shape,
+            Shape::Cuboid
+        );
+        let e = CampaignSpec::from_toml(&text.replace("\"ellipsoid\"", "\"ball\"")).unwrap_err();
+        assert!(e.to_string().contains("ball"), "{e}");
+        let mut p = s.to_proto();
+        p.shape = "ball".into();
+        let e = CampaignSpec::from_proto(&p).unwrap_err();
+        assert_eq!(e.field, "shape");
+        assert!(e.message.contains("ellipsoid"), "{e}");
     }
 
     #[test]

@@ -90,21 +90,10 @@ impl BaselinePolicy {
         if self.body.shape == Shape::Cuboid {
             return point + normal.scale(stand_off);
         }
-        // The curved surface may reach out under the fingertip less than its outline does:
-        // walk in from a stand-off from the outline (clear by at least that much) to where the
-        // surface is the stand-off away. The distance grows monotonically outward along the
-        // normal (it is convex along the line and zero inside), so bisection finds it.
-        let fp = self.body.at(scene.cuboid);
-        let (mut inside, mut outside) = (0.0, stand_off);
-        for _ in 0..60 {
-            let mid = (inside + outside) / 2.0;
-            if fp.distance_to_point(point + normal.scale(mid)) < stand_off {
-                inside = mid;
-            } else {
-                outside = mid;
-            }
-        }
-        point + normal.scale(outside)
+        // The curved surface may reach out under the fingertip less (or, across a thick
+        // body's flank, more) than its outline does: the point along the normal where the
+        // surface is the stand-off away.
+        clear_along(&self.body.at(scene.cuboid), point, normal, stand_off)
     }
 
     fn cannot_act(reason: String) -> PolicyError {
@@ -145,11 +134,16 @@ impl Policy for BaselinePolicy {
             let out = (start - closest).normalized();
             if out == Vec2::default() {
                 return Err(Self::cannot_act(format!(
-                    "the fingertip at ({:.4}, {:.4}) m is inside the cuboid",
+                    "the fingertip at ({:.4}, {:.4}) m is inside the object",
                     start.x, start.y
                 )));
             }
             from = closest + out.scale(FINGERTIP_RADIUS + 1e-6);
+            if fp.distance_to_point(from) < FINGERTIP_RADIUS {
+                // A curved side seen from above: the radius out from its outline is not yet
+                // the radius clear of its surface.
+                from = clear_along(&fp, closest, out, FINGERTIP_RADIUS + 1e-6);
+            }
             approach.push(from);
         }
         let path = self
@@ -159,6 +153,27 @@ impl Policy for BaselinePolicy {
         approach.extend_from_slice(&path.points[1..]);
         Ok(PolicyStep { approach, push })
     }
+}
+
+/// The first point `p + dir * t` (t >= 0, `dir` a unit vector pointing away from the object)
+/// at least `clear` from the surface of `fp`: the bracket [0, clear] is widened by doubling
+/// until its end is clear, then bisected. The distance grows monotonically outward along such
+/// a line (it is convex along the line and zero inside), so the answer is unique.
+fn clear_along(fp: &Footprint, p: Vec2, dir: Vec2, clear: f64) -> Vec2 {
+    let at = |t: f64| fp.distance_to_point(p + dir.scale(t));
+    let (mut inside, mut outside) = (0.0, clear);
+    while at(outside) < clear && outside < 1.0 {
+        (inside, outside) = (outside, 2.0 * outside);
+    }
+    for _ in 0..60 {
+        let mid = (inside + outside) / 2.0;
+        if at(mid) < clear {
+            inside = mid;
+        } else {
+            outside = mid;
+        }
+    }
+    p + dir.scale(outside)
 }
 
 /// Where the line across a curved shape's long axis, 85% of the axis from its end nearer the
@@ -231,8 +246,13 @@ mod tests {
 
     #[test]
     fn curved_shapes_are_pushed_across_the_axis_at_the_far_end_from_a_gap() {
-        for shape in [Shape::Ellipsoid, Shape::Capsule] {
-            let body = Body::new(shape, CuboidSize::from_cm(6.0, 14.0).unwrap());
+        // 6x14, and near-round small sizes whose flanks curve away under the fingertip.
+        let sizes = [(6.0, 14.0), (3.0, 3.0), (3.0, 5.0)];
+        for (shape, (short, long)) in [Shape::Ellipsoid, Shape::Capsule]
+            .into_iter()
+            .flat_map(|shape| sizes.map(|size| (shape, size)))
+        {
+            let body = Body::new(shape, CuboidSize::from_cm(short, long).unwrap());
             let mut b = BaselinePolicy::new(body);
             for ori in [30.0, 150.0, 10.0, 170.0] {
                 let s = scene(ori);
@@ -247,10 +267,10 @@ mod tests {
                 // On the far half, 0.7 of the half axis from the centre.
                 let along = fp.pose.to_local(p).x;
                 assert!(
-                    (along.abs() - 0.049).abs() < 1e-12,
+                    (along.abs() - 0.7 * long / 200.0).abs() < 1e-12,
                     "{shape} {ori}: {along}"
                 );
-                let end = |sign: f64| fp.pose.to_world(Vec2::new(sign * 0.07, 0.0)).y;
+                let end = |sign: f64| fp.pose.to_world(Vec2::new(sign * long / 200.0, 0.0)).y;
                 assert!(
                     end(along.signum()) > end(-along.signum()),
                     "{shape} {ori}: the push is on the half farther from the robot"
@@ -264,6 +284,18 @@ mod tests {
                 let step = b.act(None, &s).unwrap();
                 assert_eq!(*step.approach.last().unwrap(), pre);
                 assert!((step.push + n.scale(PUSH_LENGTH)).norm() < 1e-12);
+                // A fingertip left 5 mm deep in the object backs out to a clear start.
+                let deep = SceneState {
+                    fingertip: fp.closest_point(pre) + n.scale(0.005),
+                    ..s
+                };
+                assert!(fp.distance_to_point(deep.fingertip) < FINGERTIP_RADIUS);
+                let step = b.act(None, &deep).unwrap();
+                let out = step.approach[1];
+                assert!(
+                    fp.distance_to_point(out) >= FINGERTIP_RADIUS,
+                    "{shape} {short}x{long} {ori}: backed out to {out:?}"
+                );
             }
         }
     }

@@ -43,7 +43,8 @@ impl Spheroid {
     /// The point of the surface nearest `p` (local frame, f64) and whether `p` is inside.
     pub fn project(&self, p: [f64; 3]) -> ([f64; 3], bool) {
         let rho = (p[1] * p[1] + p[2] * p[2]).sqrt();
-        let inside = (p[0] / self.a).powi(2) + (rho / self.b).powi(2) <= 1.0;
+        let (u, v) = (p[0] / self.a, rho / self.b);
+        let inside = u * u + v * v <= 1.0;
         let (x0, r0) = closest_on_ellipse(self.a, self.b, p[0].abs(), rho);
         // On the axis every direction about it is as near: take +y.
         let (cy, cz) = if rho > 0.0 {

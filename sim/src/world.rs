@@ -107,7 +107,18 @@ impl CuboidParams {
             .map_err(|e| SimError::InvalidParameter {
                 name: "size",
                 message: e.to_string(),
-            })
+            })?;
+        // `CuboidSize::new` orders the sides; fields set by hand (or read from a file) may not.
+        if self.size.long < self.size.short {
+            return Err(SimError::InvalidParameter {
+                name: "size",
+                message: format!(
+                    "long side {} m shorter than the short side {} m",
+                    self.size.long, self.size.short
+                ),
+            });
+        }
+        Ok(())
     }
 }
 
@@ -296,7 +307,7 @@ pub struct CuboidRest {
 pub struct PushWorld {
     cuboid: CuboidParams,
     physics: PhysicsParams,
-    /// The object's collision shape, built once (the ellipsoid's hull takes a while).
+    /// The object's collision shape, built once.
     collider: SharedShape,
 }
 
@@ -365,9 +376,18 @@ impl PushWorld {
     /// cuboid, so the physics would leave everything as it is.
     pub fn sweep_misses(&self, scene: &SceneState, displacement: Vec2) -> bool {
         let end = scene.fingertip + displacement;
-        self.footprint(scene.cuboid)
-            .distance_to_segment(scene.fingertip, end)
-            > FINGERTIP_RADIUS + PREDICTION_DISTANCE + FAST_PATH_MARGIN
+        let clear = FINGERTIP_RADIUS + PREDICTION_DISTANCE + FAST_PATH_MARGIN;
+        let fp = self.footprint(scene.cuboid);
+        // Every shape lies within the box of its footprint and height, and the fingertip's
+        // centre moves inside that box's height, so the distance to the box's rectangle is a
+        // lower bound: a far miss is decided by it in closed form, without the curved shape's
+        // iterative distance (the same answer, as the exact distance is at least the bound).
+        if !fp.shape.is_cuboid()
+            && Footprint::new(fp.pose, fp.size).distance_to_segment(scene.fingertip, end) > clear
+        {
+            return true;
+        }
+        fp.distance_to_segment(scene.fingertip, end) > clear
     }
 
     /// Moves the fingertip along a straight segment and lets the cuboid come to rest.

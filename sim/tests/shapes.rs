@@ -151,8 +151,9 @@ fn every_point_the_camera_sees_lies_on_the_curved_shape() {
                 .to_local(Vec2::new(h.point[0] as f64, h.point[1] as f64));
             let z = h.point[2] as f64 - 0.03;
             let d = surface_distance(shape, p.size, [l.x, l.y, z]);
-            // The ellipsoid is seen through its hull, which lies inside by under a millimetre.
-            assert!(d.abs() < 1e-3, "{shape}: point {:?} is {d} m off", h.point);
+            // Both shapes are exact in the camera; f32 rays and the first-order distance leave
+            // a few micrometres.
+            assert!(d.abs() < 1e-4, "{shape}: point {:?} is {d} m off", h.point);
         }
         let obs = r.observe(&scene, None);
         assert_eq!(obs.point_count(), hits.len(), "{shape}");

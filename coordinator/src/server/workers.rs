@@ -172,12 +172,19 @@ impl Workers for WorkersService {
             // for a worker that knows them.
             tracing::warn!(worker = %r.worker_id, job = job.job_id, campaign = %job.campaign_id,
                 ?missing, "lease given back: the worker does not declare the campaign's spec features");
-            self.0
+            // Best effort: a lease that cannot be given back (its campaign was cancelled in
+            // between, say) must not cost this call the jobs already granted; one left
+            // leased expires and is requeued by the reaper.
+            match self
+                .0
                 .store
                 .release(job.job_id as i64, &job.lease_token, now_ms())
                 .await
-                .map_err(store_status)?;
-            given_back += 1;
+            {
+                Ok(_) => given_back += 1,
+                Err(e) => tracing::warn!(job = job.job_id, error = %e,
+                    "could not give back a lease the worker cannot run"),
+            }
         }
         if given_back > 0 {
             self.0.ready.notify_waiters();

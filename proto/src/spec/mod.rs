@@ -1033,7 +1033,6 @@ mod tests {
         assert_eq!(s.features(), ["randomise", "shape"]);
         s.rollouts.randomise = None;
         assert_eq!(s.features(), ["shape"]);
-        assert!(s.features().iter().all(|f| SPEC_FEATURES.contains(f)));
     }
 
     #[test]

@@ -392,14 +392,10 @@ fn killed_worker_mid_rollouts_loses_and_duplicates_nothing() {
     assert_eq!(m.dataset_counts(), undisturbed.dataset_counts());
 }
 
-/// The smoke campaign with training: a trainer process leases `train`, publishes checkpoints
-/// as it goes (the artifact list shows them before the campaign ends), and the report has the
-/// learned policy's rows next to the baseline's and the expert's.
-#[test]
-fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
-    let dir = tempfile::tempdir().unwrap();
-    let up = Up::start(
-        dir.path(),
+/// `pushgen up` with one single-threaded worker and one single-threaded trainer.
+fn one_worker_and_one_trainer(dir: &Path) -> Up {
+    Up::start(
+        dir,
         &[
             "--workers",
             "1",
@@ -411,7 +407,16 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
             "1",
         ],
         3,
-    );
+    )
+}
+
+/// The smoke campaign with training: a trainer process leases `train`, publishes checkpoints
+/// as it goes (the artifact list shows them before the campaign ends), and the report has the
+/// learned policy's rows next to the baseline's and the expert's.
+#[test]
+fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let up = one_worker_and_one_trainer(dir.path());
     let data = up.data.clone();
     let data_s = data.to_str().unwrap().to_string();
     let d = ["--data", data_s.as_str()];
@@ -776,4 +781,176 @@ fn a_sigkilled_worker_is_restarted_and_the_campaign_keeps_its_bytes() {
         manifest_digests(&verified_manifest(&artifacts, &reference))
     );
     stop_with_sigterm(&mut up);
+}
+
+/// The smoke campaign with one DAgger round: 4 learned-policy sequences of its training
+/// size in 2 `dagger` jobs, then 20 more training steps.
+fn dagger_spec() -> CampaignSpec {
+    let mut spec = CampaignSpec::smoke();
+    spec.name = "smoke-dagger".into();
+    spec.dagger = Some(pushgen_proto::DaggerSpec {
+        rounds: 1,
+        sequences_per_size: 4,
+        sequences_per_job: 2,
+        steps: 20,
+        learning_rate: None,
+    });
+    spec
+}
+
+/// Checkpoint relative key -> sha256, weights and metadata.
+fn checkpoint_digests(m: &Manifest) -> BTreeMap<String, String> {
+    m.of_kind(ArtifactKind::Checkpoint)
+        .chain(m.of_kind(ArtifactKind::CheckpointMeta))
+        .map(|e| {
+            (
+                pushgen_artifacts::keys::campaign_relative_key(&e.key).to_string(),
+                e.sha256.clone(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_dagger_round_adds_expert_labelled_learned_policy_pairs_and_reruns_to_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let up = one_worker_and_one_trainer(dir.path());
+    let data = up.data.clone();
+    let data_s = data.to_str().unwrap().to_string();
+    let d = ["--data", data_s.as_str()];
+    let spec = dagger_spec();
+    let spec_path = dir.path().join("dagger.toml");
+    std::fs::write(&spec_path, spec.to_toml()).unwrap();
+    let spec_arg = ["--spec", spec_path.to_str().unwrap()];
+    let id = submit_and_watch(&d, &spec_arg);
+    let artifacts = data.join("artifacts");
+    let m = verified_manifest(&artifacts, &id);
+
+    // The round's shards lie where the contract puts them, one a job.
+    let shards = shard_digests(&m);
+    let dagger: Vec<&String> = shards.keys().filter(|k| k.contains("dagger")).collect();
+    assert_eq!(
+        dagger,
+        [
+            "shards/dagger-1/6x14/000000-000002.safetensors",
+            "shards/dagger-1/6x14/000002-000004.safetensors"
+        ]
+    );
+
+    // Every pair is labelled by the campaign's expert: the Q-values of its state and the
+    // push of its greedy action.
+    let size = spec.training_sizes[0];
+    let store = ArtifactStore::open(artifacts.to_str().unwrap()).unwrap();
+    let expert_entry = m
+        .of_kind(ArtifactKind::Expert)
+        .next()
+        .expect("the manifest lists the expert");
+    let expert = runtime()
+        .block_on(pushgen_artifacts::read_expert(
+            &store,
+            &expert_entry.artifact_ref(),
+            pushgen_sim::Body::new(spec.shape, size),
+        ))
+        .unwrap();
+    let world = pushgen_sim::PushWorld::new(
+        pushgen_sim::CuboidParams::of(pushgen_sim::Body::new(spec.shape, size)),
+        pushgen_sim::PhysicsParams::default(),
+    )
+    .unwrap();
+    let mut departures = 0;
+    let mut records = 0;
+    for key in &dagger {
+        let full = format!("campaigns/{id}/{key}");
+        let shard =
+            ShardReader::parse(&full, &std::fs::read(artifacts.join(&full)).unwrap()).unwrap();
+        assert!(!shard.is_empty(), "{key} holds no pair");
+        let mut previous: Option<pushgen_artifacts::ShardRecord<'_>> = None;
+        for r in shard.records() {
+            records += 1;
+            let s = r.state_index as usize;
+            assert_eq!(r.q_values[..], expert.q[s * 8..(s + 1) * 8], "{key}");
+            let action = pushgen_sim::PushAction::ALL[expert.policy[s] as usize];
+            match action.fixed_displacement() {
+                Some(push) => assert_eq!(r.action, [push.x as f32, push.y as f32]),
+                None => {
+                    let len = (r.action[0] as f64).hypot(r.action[1] as f64);
+                    assert!((len - action.nominal_length()).abs() < 1e-6);
+                }
+            }
+            if r.step_id == 0 {
+                // A sequence starts from the round's own seeded start, not an expert
+                // rollout's.
+                let protocol = spec.dagger_protocol(size, 1);
+                let start = pushgen_sim::evaluation::initial_scene(
+                    &world,
+                    &protocol,
+                    r.sequence_id as usize,
+                );
+                assert_eq!(r.state, pushgen_artifacts::shard::state_vector(&start));
+                let expert_start = pushgen_sim::evaluation::initial_scene(
+                    &world,
+                    &spec.rollout_protocol(size),
+                    r.sequence_id as usize,
+                );
+                assert_ne!(start, expert_start);
+            } else if let Some(p) = &previous {
+                // The fingertip moved by the learner's push; count those that were not
+                // the expert's label.
+                let moved = [r.state[3] - p.state[3], r.state[4] - p.state[4]];
+                let off = (moved[0] - p.action[0]).hypot(moved[1] - p.action[1]);
+                departures += (off > 1e-3) as usize;
+            }
+            previous = Some(r);
+        }
+    }
+    assert!(
+        departures > 0,
+        "every one of the {records} DAgger pairs followed the expert: these are not the learned policy's states"
+    );
+
+    // Round 1 trains on after round 0: its checkpoint at 100 + 20 steps starts from round
+    // 0's chosen (here its last) checkpoint, on a dataset with the DAgger shards.
+    let metas: Vec<_> = m.of_kind(ArtifactKind::CheckpointMeta).collect();
+    let steps: Vec<u64> = metas
+        .iter()
+        .map(|e| pushgen_artifacts::keys::parse_checkpoint_key(&e.key).unwrap())
+        .collect();
+    assert_eq!(steps, [50, 100, 120]);
+    let meta_json = |e: &pushgen_artifacts::ManifestEntry| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(artifacts.join(&e.key)).unwrap()).unwrap()
+    };
+    let (round0, round1) = (meta_json(metas[1]), meta_json(metas[2]));
+    assert_eq!(round1["parent_weights_sha256"], round0["weights_sha256"]);
+    assert_eq!(round1["training"]["first_step"], 100);
+    assert_eq!(round0["dataset"]["shards"], 2);
+    assert_eq!(round1["dataset"]["shards"], 4);
+    assert_ne!(
+        round1["dataset"]["manifest_sha256"],
+        round0["dataset"]["manifest_sha256"]
+    );
+    // Its loss curve continues round 0's.
+    let curve = round1["losses"].as_array().unwrap();
+    assert_eq!(
+        curve[..round0["losses"].as_array().unwrap().len()],
+        round0["losses"].as_array().unwrap()[..]
+    );
+
+    // Table I names the variant.
+    let report = json_of(&pushgen(&["report", &id, "--json", "--data", &data_s]));
+    let column = report["lineage"]["columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["policy"] == "learned")
+        .unwrap()
+        .clone();
+    assert_eq!(column["variant"], spec.learned_variant().unwrap().as_str());
+    assert!(column["variant"].as_str().unwrap().contains("DAgger"));
+
+    // The same spec again: the same bytes, DAgger shards and checkpoints included.
+    let again = submit_and_watch(&d, &spec_arg);
+    let m2 = verified_manifest(&artifacts, &again);
+    assert_eq!(shard_digests(&m2), shards);
+    assert_eq!(checkpoint_digests(&m2), checkpoint_digests(&m));
+    drop(up);
 }

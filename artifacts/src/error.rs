@@ -116,6 +116,14 @@ pub enum Error {
         /// What was wrong (every failing key is named).
         reason: String,
     },
+    /// A solved expert does not decode, or is another object's expert.
+    #[error("expert {key:?} is unusable: {reason}")]
+    InvalidExpert {
+        /// The artifact's key.
+        key: String,
+        /// What was wrong.
+        reason: String,
+    },
     /// A report could not be built or drawn.
     #[error("report: {reason}")]
     Report {

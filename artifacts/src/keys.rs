@@ -51,6 +51,27 @@ pub fn shard_key(campaign_id: &str, size: CuboidSize, begin: u64, end: u64) -> S
     )
 }
 
+/// `campaigns/{id}/shards/dagger-{round}/{size}/{begin:06}-{end:06}.safetensors`: the shard
+/// of a `dagger` job of DAgger round `round` (from 1) over learned-policy sequences
+/// `begin..end`; round 0 is [`shard_key`]'s expert rollouts.
+pub fn dagger_shard_key(
+    campaign_id: &str,
+    round: u32,
+    size: CuboidSize,
+    begin: u64,
+    end: u64,
+) -> String {
+    if round == 0 {
+        return shard_key(campaign_id, size, begin, end);
+    }
+    format!(
+        "{}shards/dagger-{round}/{}/{}.safetensors",
+        campaign_prefix(campaign_id),
+        size_label(size),
+        range(begin, end)
+    )
+}
+
 /// `campaigns/{id}/eval/{policy}/{size}.json`: one evaluation result.
 pub fn eval_key(campaign_id: &str, policy: &str, size: CuboidSize) -> String {
     format!(
@@ -169,6 +190,9 @@ pub struct ShardKeyParts {
     pub sequence_begin: u64,
     /// One past the last sequence.
     pub sequence_end: u64,
+    /// The DAgger round whose learned-policy sequences the shard holds; 0 for the expert's
+    /// rollouts.
+    pub dagger_round: u32,
 }
 
 /// The part of `key` below its campaign's prefix (`shards/6x14/000000-000050.safetensors` of
@@ -180,11 +204,22 @@ pub fn campaign_relative_key(key: &str) -> &str {
         .map_or(key, |(_, relative)| relative)
 }
 
-/// Parses a key built by [`shard_key`]; `None` for anything else.
+/// Parses a key built by [`shard_key`] or [`dagger_shard_key`]; `None` for anything else.
 pub fn parse_shard_key(key: &str) -> Option<ShardKeyParts> {
     let rest = key.strip_prefix("campaigns/")?;
     let (campaign_id, rest) = rest.split_once('/')?;
     let rest = rest.strip_prefix("shards/")?;
+    let (dagger_round, rest) = match rest.strip_prefix("dagger-") {
+        Some(r) => {
+            let (round, rest) = r.split_once('/')?;
+            let canonical = round
+                .parse::<u32>()
+                .ok()
+                .filter(|r| *r >= 1 && r.to_string() == round)?;
+            (canonical, rest)
+        }
+        None => (0, rest),
+    };
     let (size, file) = rest.split_once('/')?;
     let stem = file.strip_suffix(".safetensors")?;
     let (b, e) = stem.split_once('-')?;
@@ -197,6 +232,7 @@ pub fn parse_shard_key(key: &str) -> Option<ShardKeyParts> {
         size_label: size.to_string(),
         sequence_begin: b.parse().ok()?,
         sequence_end: e.parse().ok()?,
+        dagger_round,
     })
 }
 
@@ -292,8 +328,36 @@ mod tests {
                 size_label: "8x18".into(),
                 sequence_begin: 950,
                 sequence_end: 1000,
+                dagger_round: 0,
             })
         );
+        let d = dagger_shard_key("abc", 3, s("6x14"), 0, 50);
+        assert_eq!(
+            d,
+            "campaigns/abc/shards/dagger-3/6x14/000000-000050.safetensors"
+        );
+        assert_eq!(
+            parse_shard_key(&d),
+            Some(ShardKeyParts {
+                campaign_id: "abc".into(),
+                size_label: "6x14".into(),
+                sequence_begin: 0,
+                sequence_end: 50,
+                dagger_round: 3,
+            })
+        );
+        assert_eq!(
+            dagger_shard_key("abc", 0, s("6x14"), 0, 50),
+            shard_key("abc", s("6x14"), 0, 50)
+        );
+        for not_one in [
+            "campaigns/abc/shards/dagger-0/6x14/000000-000050.safetensors",
+            "campaigns/abc/shards/dagger-01/6x14/000000-000050.safetensors",
+            "campaigns/abc/shards/dagger-x/6x14/000000-000050.safetensors",
+            "campaigns/abc/shards/dagger-1/000000-000050.safetensors",
+        ] {
+            assert_eq!(parse_shard_key(not_one), None, "{not_one}");
+        }
         assert_eq!(parse_shard_key("campaigns/abc/eval/expert/6x14.json"), None);
         assert_eq!(
             parse_shard_key("campaigns/abc/shards/6x14/1-2.safetensors"),

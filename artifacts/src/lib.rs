@@ -7,6 +7,7 @@
 
 pub mod error;
 pub mod eval;
+pub mod expert;
 pub mod keys;
 pub mod manifest;
 pub mod report;
@@ -15,6 +16,7 @@ pub mod store;
 
 pub use error::{Error, Result};
 pub use eval::{EvalRecord, Split};
+pub use expert::read_expert;
 pub use manifest::{
     DatasetCounts, Manifest, ManifestEntry, VerifySummary, dataset_sha256, verify_manifest,
 };

@@ -37,7 +37,7 @@
 //! and the reader parses with the crate.
 
 use crate::error::{Error, Result};
-use crate::keys::{parse_shard_key, shard_key, size_label};
+use crate::keys::{dagger_shard_key, parse_shard_key, size_label};
 use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore};
 use bytes::Bytes;
 use pushgen_sim::camera::{OBSERVATION_SIDE, Observation};
@@ -227,6 +227,8 @@ pub struct ShardMeta {
 pub struct ShardWriter {
     meta: ShardMeta,
     cols: Columns,
+    /// The DAgger round its sequences belong to (0: expert rollouts); only its key says it.
+    dagger_round: u32,
 }
 
 /// A shard's tensors, decoded, in record order (the version 2 layout).
@@ -416,7 +418,16 @@ impl ShardWriter {
                 sequence_end,
             },
             cols: Columns::default(),
+            dagger_round: 0,
         }
+    }
+
+    /// The same writer for the learned-policy sequences of DAgger round `round` (from 1): the
+    /// shard's bytes are a shard's like any other, its key is
+    /// [`crate::keys::dagger_shard_key`]'s.
+    pub fn in_dagger_round(mut self, round: u32) -> Self {
+        self.dagger_round = round;
+        self
     }
 
     /// The shard's metadata.
@@ -542,10 +553,12 @@ impl ShardWriter {
         Bytes::from(out)
     }
 
-    /// The shard's key in campaign `campaign_id` (`shards/{size}/{begin:06}-{end:06}.safetensors`).
+    /// The shard's key in campaign `campaign_id` (`shards/{size}/{begin:06}-{end:06}.safetensors`,
+    /// or `shards/dagger-{round}/...` in a DAgger round).
     pub fn key(&self, campaign_id: &str) -> String {
-        shard_key(
+        dagger_shard_key(
             campaign_id,
+            self.dagger_round,
             self.meta.size,
             self.meta.sequence_begin,
             self.meta.sequence_end,

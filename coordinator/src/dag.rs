@@ -6,8 +6,12 @@
 //! - `rollouts(size, sequence range)` after its size's `solve`;
 //! - `evaluate(baseline, size)` for every size of both splits, no dependencies;
 //! - `evaluate(expert, size)` for every training size, after its `solve`;
-//! - if the spec trains: `train` after every `rollouts`, and `evaluate(learned, size)` for
-//!   every size of both splits after `train`;
+//! - if the spec trains: `train(0)` after every `rollouts`;
+//! - for each DAgger round `r` of the spec: `dagger(r, size, sequence range)` for every
+//!   training size after `train(r - 1)` and its size's `solve`, then `train(r)` after
+//!   `train(r - 1)`, every `rollouts` and every `dagger` job of rounds `1..=r` (those are its
+//!   inputs: the previous round's checkpoints and every shard so far);
+//! - `evaluate(learned, size)` for every size of both splits after the last `train`;
 //! - `report` after every `evaluate`, and in a data-only campaign after every `rollouts`
 //!   too (nothing else waits for them there, and the report's manifest must list every
 //!   shard).
@@ -66,9 +70,32 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
             ));
         }
     }
-    let train = spec
+    let mut train = spec
         .trains()
-        .then(|| push(&mut jobs, JobParams::Train, rollouts.clone()));
+        .then(|| push(&mut jobs, JobParams::Train { round: 0 }, rollouts.clone()));
+    let mut shards = rollouts.clone();
+    if let (Some(dagger), Some(mut previous)) = (spec.dagger, train) {
+        for round in 1..=dagger.rounds {
+            for (&size, (_, solve)) in spec.training_sizes.iter().zip(&solve_of) {
+                for (sequence_begin, sequence_end) in dagger.sequence_ranges() {
+                    shards.push(push(
+                        &mut jobs,
+                        JobParams::Dagger {
+                            round,
+                            size,
+                            sequence_begin,
+                            sequence_end,
+                        },
+                        vec![previous, *solve],
+                    ));
+                }
+            }
+            let mut deps = vec![previous];
+            deps.extend(&shards);
+            previous = push(&mut jobs, JobParams::Train { round }, deps);
+        }
+        train = Some(previous);
+    }
     let mut evaluations = Vec::new();
     for e in spec.evaluations() {
         let deps = match e {
@@ -98,11 +125,12 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
 }
 
 /// The stages in DAG order, for display.
-pub const STAGES: [&str; 8] = [
+pub const STAGES: [&str; 9] = [
     "transitions",
     "solve",
     "rollouts",
     "train",
+    "dagger",
     "evaluate/baseline",
     "evaluate/expert",
     "evaluate/learned",
@@ -112,11 +140,12 @@ pub const STAGES: [&str; 8] = [
 /// The order in which a worker's stages are tried: the end of the DAG first (finish
 /// what is started, results early), the baseline evaluations (no dependencies, filler work)
 /// last.
-pub const LEASE_ORDER: [&str; 9] = [
+pub const LEASE_ORDER: [&str; 10] = [
     "report",
     "evaluate/expert",
     "evaluate/learned",
     "train",
+    "dagger",
     "solve",
     "rollouts",
     "transitions",
@@ -179,6 +208,59 @@ mod tests {
         assert_eq!(jobs[report].deps.len(), 5);
         for (i, j) in jobs.iter().enumerate() {
             assert!(j.deps.iter().all(|&d| d < i), "{} depends forward", key(i));
+        }
+    }
+
+    #[test]
+    fn dagger_rounds_chain_train_dagger_train() {
+        let mut spec = CampaignSpec::smoke();
+        spec.dagger = Some(pushgen_proto::DaggerSpec {
+            rounds: 2,
+            sequences_per_size: 6,
+            sequences_per_job: 4,
+            steps: 20,
+            learning_rate: None,
+        });
+        let jobs = plan(&spec);
+        assert_eq!(jobs.len(), spec.job_count());
+        let find = |stem: &str| {
+            jobs.iter()
+                .position(|j| j.params.key_stem() == stem)
+                .unwrap_or_else(|| panic!("no job {stem}"))
+        };
+        let (solve, train0) = (find("experts/6x14/expert"), find("checkpoints"));
+        let (train1, train2) = (find("checkpoints/dagger-1"), find("checkpoints/dagger-2"));
+        let d1 = [
+            find("shards/dagger-1/6x14/000000-000004"),
+            find("shards/dagger-1/6x14/000004-000006"),
+        ];
+        let d2 = [
+            find("shards/dagger-2/6x14/000000-000004"),
+            find("shards/dagger-2/6x14/000004-000006"),
+        ];
+        for d in d1 {
+            assert_eq!(jobs[d].deps, vec![train0, solve]);
+        }
+        for d in d2 {
+            assert_eq!(jobs[d].deps, vec![train1, solve]);
+        }
+        let rollouts = [
+            find("shards/6x14/000000-000004"),
+            find("shards/6x14/000004-000008"),
+        ];
+        let mut want1 = vec![train0];
+        want1.extend(rollouts);
+        want1.extend(d1);
+        assert_eq!(jobs[train1].deps, want1);
+        let mut want2 = vec![train1];
+        want2.extend(rollouts);
+        want2.extend(d1);
+        want2.extend(d2);
+        assert_eq!(jobs[train2].deps, want2);
+        // The learned policy evaluated is the last round's.
+        assert_eq!(jobs[find("eval/learned/5x13")].deps, vec![train2]);
+        for (i, j) in jobs.iter().enumerate() {
+            assert!(j.deps.iter().all(|&d| d < i));
         }
     }
 

@@ -202,7 +202,7 @@ fn with_database_replaces_only_the_path() {
     );
 }
 
-const ALL: [&str; 9] = pushgen_coordinator::dag::LEASE_ORDER;
+const ALL: [&str; 10] = pushgen_coordinator::dag::LEASE_ORDER;
 const TTL: i64 = 1_000;
 const RETRY: RetryPolicy = RetryPolicy {
     max_attempts: 3,

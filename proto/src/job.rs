@@ -13,7 +13,8 @@
 //! | solve | `experts/{size}/expert` | `.pge` |
 //! | rollouts | `shards/{size}/{begin:06}-{end:06}` | `.safetensors` |
 //! | evaluate | `eval/{policy}/{size}` | `.json` |
-//! | train | `checkpoints` | `checkpoints/step-{step:08}.safetensors` and `.json` |
+//! | train | `checkpoints` (round 0), `checkpoints/dagger-{round}` | `checkpoints/step-{step:08}-{sha16}.safetensors` and `.json` (a DAgger round's steps continue its parent's count) |
+//! | dagger | `shards/dagger-{round}/{size}/{begin:06}-{end:06}` | `.safetensors` |
 //! | report | `report` | `report/table1.*`, `report/*.png`, `manifest.json` |
 
 use crate::spec::{SpecError, size_from_proto, size_to_proto};
@@ -56,7 +57,7 @@ impl v1::SizeSplit {
 
 impl v1::JobKind {
     /// Lowercase name: `transitions`, `solve`, `rollouts`, `train`, `evaluate`, `report`,
-    /// `noop`.
+    /// `dagger`, `noop`.
     pub fn name(self) -> &'static str {
         match self {
             v1::JobKind::Unspecified => "unspecified",
@@ -66,6 +67,7 @@ impl v1::JobKind {
             v1::JobKind::Train => "train",
             v1::JobKind::Evaluate => "evaluate",
             v1::JobKind::Report => "report",
+            v1::JobKind::Dagger => "dagger",
             v1::JobKind::Noop => "noop",
         }
     }
@@ -78,6 +80,7 @@ impl v1::JobKind {
             "train" => v1::JobKind::Train,
             "evaluate" => v1::JobKind::Evaluate,
             "report" => v1::JobKind::Report,
+            "dagger" => v1::JobKind::Dagger,
             "noop" => v1::JobKind::Noop,
             _ => return None,
         })
@@ -146,8 +149,25 @@ pub enum JobParams {
         /// One past the last sequence.
         sequence_end: u64,
     },
-    /// Train the CNN.
-    Train,
+    /// Train the CNN: round 0 on the expert's rollouts, DAgger round `r` resumed from round
+    /// `r - 1` on every shard so far.
+    Train {
+        /// The DAgger round (0: the first training).
+        round: u32,
+    },
+    /// DAgger round `round`: roll the learned policy out over sequences
+    /// `[sequence_begin, sequence_end)` of one size and label each state with the expert's
+    /// action.
+    Dagger {
+        /// The round, from 1.
+        round: u32,
+        /// The cuboid.
+        size: CuboidSize,
+        /// First sequence.
+        sequence_begin: u64,
+        /// One past the last sequence.
+        sequence_end: u64,
+    },
     /// Evaluate a policy on a size.
     Evaluate {
         /// The policy.
@@ -173,7 +193,8 @@ impl JobParams {
             JobParams::Transitions { .. } => v1::JobKind::Transitions,
             JobParams::Solve { .. } => v1::JobKind::Solve,
             JobParams::Rollouts { .. } => v1::JobKind::Rollouts,
-            JobParams::Train => v1::JobKind::Train,
+            JobParams::Train { .. } => v1::JobKind::Train,
+            JobParams::Dagger { .. } => v1::JobKind::Dagger,
             JobParams::Evaluate { .. } => v1::JobKind::Evaluate,
             JobParams::Report => v1::JobKind::Report,
             JobParams::Noop { .. } => v1::JobKind::Noop,
@@ -202,7 +223,14 @@ impl JobParams {
                 sequence_begin,
                 sequence_end,
             } => format!("shards/{size}/{sequence_begin:06}-{sequence_end:06}"),
-            JobParams::Train => "checkpoints".to_string(),
+            JobParams::Train { round: 0 } => "checkpoints".to_string(),
+            JobParams::Train { round } => format!("checkpoints/dagger-{round}"),
+            JobParams::Dagger {
+                round,
+                size,
+                sequence_begin,
+                sequence_end,
+            } => format!("shards/dagger-{round}/{size}/{sequence_begin:06}-{sequence_end:06}"),
             JobParams::Evaluate { policy, size, .. } => format!("eval/{}/{size}", policy.name()),
             JobParams::Report => "report".to_string(),
             JobParams::Noop { index } => format!("noop/{index:08}"),
@@ -239,7 +267,18 @@ impl JobParams {
                 sequence_begin,
                 sequence_end,
             }),
-            JobParams::Train => Params::Train(v1::TrainParams {}),
+            JobParams::Train { round } => Params::Train(v1::TrainParams { round }),
+            JobParams::Dagger {
+                round,
+                size,
+                sequence_begin,
+                sequence_end,
+            } => Params::Dagger(v1::DaggerParams {
+                round,
+                size: Some(size_to_proto(&size)),
+                sequence_begin,
+                sequence_end,
+            }),
             JobParams::Evaluate {
                 policy,
                 size,
@@ -274,7 +313,21 @@ impl JobParams {
                 sequence_begin: r.sequence_begin,
                 sequence_end: r.sequence_end,
             },
-            Some(Params::Train(_)) => JobParams::Train,
+            Some(Params::Train(t)) => JobParams::Train { round: t.round },
+            Some(Params::Dagger(d)) => {
+                if d.round == 0 {
+                    return Err(SpecError::new(
+                        "params.round",
+                        "a dagger job's round starts at 1",
+                    ));
+                }
+                JobParams::Dagger {
+                    round: d.round,
+                    size: size(&d.size)?,
+                    sequence_begin: d.sequence_begin,
+                    sequence_end: d.sequence_end,
+                }
+            }
             Some(Params::Evaluate(e)) => JobParams::Evaluate {
                 policy: v1::EvalPolicy::try_from(e.policy)
                     .ok()
@@ -321,7 +374,19 @@ mod tests {
         };
         assert_eq!(e.key_stem(), "eval/baseline/6.5x14");
         assert_eq!(e.stage(), "evaluate/baseline");
-        assert_eq!(JobParams::Train.key_stem(), "checkpoints");
+        assert_eq!(JobParams::Train { round: 0 }.key_stem(), "checkpoints");
+        assert_eq!(
+            JobParams::Train { round: 2 }.key_stem(),
+            "checkpoints/dagger-2"
+        );
+        let d = JobParams::Dagger {
+            round: 1,
+            size,
+            sequence_begin: 0,
+            sequence_end: 50,
+        };
+        assert_eq!(d.key_stem(), "shards/dagger-1/6x14/000000-000050");
+        assert_eq!(d.stage(), "dagger");
         assert_eq!(JobParams::Report.key_stem(), "report");
     }
 
@@ -340,7 +405,14 @@ mod tests {
                 sequence_begin: 0,
                 sequence_end: 25,
             },
-            JobParams::Train,
+            JobParams::Train { round: 0 },
+            JobParams::Train { round: 3 },
+            JobParams::Dagger {
+                round: 2,
+                size,
+                sequence_begin: 5,
+                sequence_end: 10,
+            },
             JobParams::Evaluate {
                 policy: v1::EvalPolicy::Learned,
                 size,

@@ -54,7 +54,7 @@ pub use client::{
 pub use job::{JobParams, campaign_prefix, derive_seed};
 pub use server::TlsFiles;
 pub use spec::{
-    CLASSIFICATION_VARIANT, CampaignSpec, EvalSpec, Head, LrSchedule, MdpSpec, PAPER_VARIANT,
-    PRESETS, Randomisation, RolloutSpec, SPEC_FEATURES, Shape, SpecError, SpecReadError, TrainSpec,
-    features_used,
+    CLASSIFICATION_VARIANT, CampaignSpec, DaggerSpec, EvalSpec, Head, LrSchedule, MdpSpec,
+    PAPER_VARIANT, PRESETS, Randomisation, RolloutSpec, SPEC_FEATURES, Shape, SpecError,
+    SpecReadError, TrainSpec, features_used,
 };

@@ -28,11 +28,20 @@
 //! (seed, size, i), never on how sequences are split into jobs. The initial scenes are those
 //! of the unrandomised data set, and with randomisation off the rollouts are exactly
 //! [`expert_rollout`]'s.
+//!
+//! [`RolloutPlan::learner_rollout`] is DAgger's data: another policy (the learned one) acts,
+//! through the evaluation harness's trial loop, and every state it visits is recorded with
+//! what the expert would have pushed there (action, state, Q-values) as the label. Its
+//! sequences use the plan's starts and conditions exactly as expert sequences do; a push the
+//! world refuses ends the sequence (it is the learner's error, not a fault), keeping the
+//! states recorded before it.
 
-use crate::camera::{DepthNoise, Observation, Renderer};
-use crate::evaluation::{initial_scene, sensor_noise_rng};
+use crate::camera::{DepthCamera, DepthNoise, Observation, Renderer};
+use crate::evaluation::{TrialResult, initial_scene, run_recorded_trial_seen_by, sensor_noise_rng};
+use crate::geometry::Body;
 use crate::geometry::{Vec2, in_goal_region};
 use crate::mdp::{ACTIONS, ExpertPolicy};
+use crate::policy::{Policy, PolicyError, PolicyStep};
 use crate::world::{PhysicsScale, PushWorld, SceneState, SimError};
 use pushgen_core::EvalProtocol;
 pub use pushgen_core::Randomisation;
@@ -241,5 +250,92 @@ impl RolloutPlan {
             self.max_steps,
             (!conditions.noise.is_none()).then_some(&mut noise),
         )
+    }
+
+    /// Sequence `sequence` with `learner` pushing and the plan's expert labelling (DAgger):
+    /// the same start, sensor and physics as [`RolloutPlan::rollout`]'s sequence, at most
+    /// the plan's `max_steps` pushes; each step records the observation the learner acted
+    /// on and the push, state and Q-values of the expert in that state. Also returns the
+    /// learner's trial (its success, pushes, travel and any refused push).
+    ///
+    /// # Errors
+    ///
+    /// When a drawn friction is outside the world's supported range.
+    pub fn learner_rollout<P: Policy>(
+        &self,
+        learner: &mut P,
+        sequence: u64,
+    ) -> Result<(Rollout, TrialResult), SimError> {
+        let conditions = self.conditions(sequence);
+        let world = PushWorld::new(
+            self.world.cuboid().scaled(&conditions.physics)?,
+            *self.world.physics(),
+        )?;
+        let camera = DepthCamera {
+            noise: conditions.noise,
+            ..DepthCamera::default()
+        };
+        let protocol = EvalProtocol {
+            push_budget: self.max_steps,
+            ..self.protocol
+        };
+        let mut labelled = LabelledByExpert {
+            learner,
+            expert: &self.expert,
+            body: self.world.cuboid().body(),
+            steps: Vec::new(),
+        };
+        let (trial, frames) = run_recorded_trial_seen_by(
+            &world,
+            &camera,
+            &mut labelled,
+            &protocol,
+            sequence as usize,
+        );
+        let rollout = Rollout {
+            steps: labelled.steps,
+            reached_goal: trial.success,
+            last: *frames.last().expect("a trial records its start"),
+        };
+        Ok((rollout, trial))
+    }
+}
+
+/// A policy that acts as `learner` does and records, for every state it is asked about,
+/// the observation and the expert's decision there.
+struct LabelledByExpert<'a, P> {
+    learner: &'a mut P,
+    expert: &'a ExpertPolicy,
+    body: Body,
+    steps: Vec<RolloutStep>,
+}
+
+impl<P: Policy> Policy for LabelledByExpert<'_, P> {
+    fn name(&self) -> &str {
+        self.learner.name()
+    }
+
+    fn needs_observation(&self) -> bool {
+        true
+    }
+
+    fn act(
+        &mut self,
+        observation: Option<&Observation>,
+        scene: &SceneState,
+    ) -> Result<PolicyStep, PolicyError> {
+        let observation = observation.ok_or_else(|| PolicyError::CannotAct {
+            policy: self.learner.name().to_string(),
+            reason: "no observation was rendered".into(),
+        })?;
+        let decision = self.expert.decide(scene);
+        self.steps.push(RolloutStep {
+            scene: *scene,
+            observation: observation.clone(),
+            action: decision.action.displacement(self.body, scene),
+            state_index: decision.state,
+            q_values: decision.q,
+        });
+        self.learner.act(Some(observation), scene)
     }
 }

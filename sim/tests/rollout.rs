@@ -4,7 +4,8 @@
 //! bounds the pushes. (`tests/evaluation.rs` checks full rollouts of a real expert.) And
 //! `RolloutPlan`, which campaigns roll sequences out with: without randomisation exactly
 //! `expert_rollout`, with it reproducible per sequence and seen and pushed under the sensor
-//! and friction drawn for that sequence.
+//! and friction drawn for that sequence; and its DAgger sequences (`learner_rollout`): another
+//! policy pushes, the expert labels every state it visits.
 
 use pushgen_sim::camera::DepthNoise;
 use pushgen_sim::evaluation::{EvalProtocol, initial_scene, sensor_noise_rng};
@@ -277,4 +278,85 @@ fn a_plan_refuses_a_range_out_of_bounds_naming_it() {
         .err()
         .unwrap();
     assert!(e.to_string().contains("fingertip_friction"), "{e}");
+}
+
+/// The expert as the learner: DAgger's sequence is then the expert's own rollout, step for
+/// step, with and without randomisation (the same start, sensor, noise stream and physics).
+#[test]
+fn a_learner_rollout_of_the_expert_is_the_experts_rollout() {
+    for randomisation in [Randomisation::NONE, RANDOMISED] {
+        let p = plan(randomisation, 6);
+        let mut r = p.renderer();
+        for sequence in 0..3 {
+            let expected = p.rollout(&mut r, sequence).unwrap();
+            let (got, trial) = p.learner_rollout(&mut expert(), sequence).unwrap();
+            assert_eq!(got, expected, "sequence {sequence}");
+            assert_eq!(trial.pushes, expected.steps.len());
+            assert_eq!(trial.success, expected.reached_goal);
+        }
+    }
+}
+
+/// A learner that always pushes 2 cm forward.
+struct PushForward;
+
+impl pushgen_sim::Policy for PushForward {
+    fn name(&self) -> &str {
+        "forward"
+    }
+    fn needs_observation(&self) -> bool {
+        true
+    }
+    fn act(
+        &mut self,
+        observation: Option<&pushgen_sim::Observation>,
+        _scene: &SceneState,
+    ) -> Result<pushgen_sim::PolicyStep, pushgen_sim::PolicyError> {
+        assert!(observation.is_some());
+        Ok(pushgen_sim::PolicyStep::push(Vec2::new(0.0, 0.02)))
+    }
+}
+
+/// Another learner: the world carries out its pushes, and every state it visits is labelled
+/// with the expert's decision there, seen by the camera as the learner saw it.
+#[test]
+fn a_learner_rollout_records_the_learners_states_with_the_experts_labels() {
+    let p = plan(Randomisation::NONE, 8);
+    let w = world();
+    let e = expert();
+    let mut r = renderer();
+    for sequence in 0..2 {
+        let (got, trial) = p.learner_rollout(&mut PushForward, sequence).unwrap();
+        assert!(!got.steps.is_empty());
+        assert_eq!(
+            got.steps.len(),
+            trial.pushes + trial.error.is_some() as usize
+        );
+        let protocol = EvalProtocol {
+            seed: 7,
+            ..EvalProtocol::default()
+        };
+        assert_eq!(
+            got.steps[0].scene,
+            initial_scene(&w, &protocol, sequence as usize)
+        );
+        for (i, step) in got.steps.iter().enumerate() {
+            let decision = e.decide(&step.scene);
+            assert_eq!(step.state_index, decision.state);
+            assert_eq!(step.q_values, decision.q);
+            assert_eq!(
+                step.action,
+                decision.action.displacement(cuboid().body(), &step.scene)
+            );
+            assert_eq!(step.observation, r.observe(&step.scene, None));
+            // The next state is the learner's push carried out, not the expert's.
+            let after = w.push(&step.scene, Vec2::new(0.0, 0.02));
+            match got.steps.get(i + 1) {
+                Some(next) => assert_eq!(next.scene, after.unwrap().after),
+                None if trial.error.is_none() => assert_eq!(got.last, after.unwrap().after),
+                None => assert!(after.is_err()),
+            }
+        }
+        assert_eq!(got.reached_goal, trial.success);
+    }
 }

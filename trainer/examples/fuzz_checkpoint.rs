@@ -90,6 +90,7 @@ fn meta() -> CheckpointMeta {
         checkpoint_every: 5,
         validate_every: 5,
         init_seed: 3,
+        first_step: 0,
     };
     let dataset = DatasetInfo {
         manifest_sha256: "0".repeat(64),

@@ -79,6 +79,15 @@ pub struct TrainSettings {
     pub validate_every: u64,
     /// Seed of the initial weights.
     pub init_seed: u64,
+    /// The step the run started from: its parent checkpoint's in a DAgger round, 0 for a run
+    /// from fresh weights (left out of the JSON then, so that such checkpoints keep their
+    /// bytes). The learning rate's schedule runs over `first_step..total_steps`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub first_step: u64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 /// What the checkpoint was trained on.
@@ -140,6 +149,10 @@ pub struct CheckpointMeta {
     pub weights_file: String,
     /// sha256 of the weights file.
     pub weights_sha256: String,
+    /// sha256 of the weights the run started from (a DAgger round's parent checkpoint); left
+    /// out for a run from fresh weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent_weights_sha256: Option<String>,
 }
 
 impl CheckpointMeta {
@@ -163,6 +176,7 @@ impl CheckpointMeta {
             pending_loss_steps: 0,
             weights_file: String::new(),
             weights_sha256: String::new(),
+            parent_weights_sha256: None,
         }
     }
 }
@@ -494,6 +508,7 @@ mod tests {
             checkpoint_every: 1,
             validate_every: 1,
             init_seed: 1,
+            first_step: 0,
         };
         let dataset = DatasetInfo {
             manifest_sha256: String::new(),

@@ -13,7 +13,7 @@ use crate::arch::ArchConfig;
 use crate::checkpoint::{Checkpoint, CheckpointStore, LossPoint};
 use crate::data::{DataConfig, ShardSource};
 use crate::policy::{EvalError, evaluate_checkpoint_seen_by};
-use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
+use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train_from};
 use pushgen_proto::{Head, LrSchedule};
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
 use pushgen_sim::{CuboidParams, DepthCamera};
@@ -48,6 +48,9 @@ pub struct TrainJobSpec {
     /// Seed of the weights, the split and the shuffle (derive it from the campaign seed and
     /// the job key).
     pub seed: u64,
+    /// The step of the parent checkpoint a DAgger round starts from (0: fresh weights);
+    /// `steps` counts from it.
+    pub first_step: u64,
 }
 
 impl Default for TrainJobSpec {
@@ -65,6 +68,7 @@ impl Default for TrainJobSpec {
             validation_fraction: data.validation_fraction,
             shuffle_buffer: data.shuffle_buffer,
             seed: 1,
+            first_step: 0,
         }
     }
 }
@@ -89,11 +93,12 @@ impl TrainJobSpec {
                 seed: self.seed,
                 ..DataConfig::default()
             },
-            total_steps: self.steps,
+            total_steps: self.first_step + self.steps,
             lr_schedule: self.lr_schedule,
             checkpoint_every: self.checkpoint_every,
             validate_every: self.validate_every,
             init_seed: self.seed,
+            first_step: self.first_step,
         };
         config.validate()?;
         Ok(config)
@@ -101,17 +106,19 @@ impl TrainJobSpec {
 }
 
 /// Runs a `train` job: trains on `shards`, checkpointing into `checkpoints` and resuming
-/// from its latest checkpoint. `progress` returning [`Control::Stop`] (lease lost, shutdown)
-/// ends the job without another checkpoint.
+/// from its latest checkpoint; with no checkpoint yet, a DAgger round's job starts from
+/// `parent` (its previous round's chosen checkpoint, at `spec.first_step`). `progress`
+/// returning [`Control::Stop`] (lease lost, shutdown) ends the job without another checkpoint.
 pub fn run_train_job(
     spec: &TrainJobSpec,
     shards: Arc<dyn ShardSource>,
     checkpoints: &mut dyn CheckpointStore,
     device: Device,
+    parent: Option<&Checkpoint>,
     progress: &mut dyn FnMut(&Progress) -> Control,
 ) -> Result<TrainOutcome, TrainError> {
     let config = spec.config()?;
-    train(&config, shards, checkpoints, device, progress)
+    train_from(&config, shards, checkpoints, device, parent, progress)
 }
 
 /// Which of a training run's checkpoints its learned policy is evaluated with: of the steps

@@ -909,7 +909,7 @@ fn train_cmd(a: TrainArgs, device: Device) -> anyhow::Result<()> {
     let manifest = source.manifest_path().to_path_buf();
     let mut store = DirCheckpointStore::new(&a.checkpoints);
     let t0 = std::time::Instant::now();
-    let outcome = run_train_job(&spec, source, &mut store, device, &mut |p| {
+    let outcome = run_train_job(&spec, source, &mut store, device, None, &mut |p| {
         if let Some(pt) = &p.loss_point {
             let validation = pt.validation.map_or("-".into(), |v| format!("{v:.4}"));
             eprintln!(

@@ -79,6 +79,11 @@ pub struct TrainConfig {
     pub validate_every: u64,
     /// Seed of the initial weights.
     pub init_seed: u64,
+    /// The step a run from a parent checkpoint starts at (the parent's step; see
+    /// [`train_from`]); 0 for a run from fresh weights. The schedule runs over
+    /// `first_step..total_steps`.
+    #[serde(default)]
+    pub first_step: u64,
 }
 
 impl TrainConfig {
@@ -100,6 +105,9 @@ impl TrainConfig {
         if !(self.adam.lr > 0.0 && self.adam.lr.is_finite()) {
             return bad("the learning rate must be positive");
         }
+        if self.first_step >= self.total_steps && self.first_step > 0 {
+            return bad("a run from a parent checkpoint must end after the parent's step");
+        }
         Ok(())
     }
 
@@ -113,6 +121,7 @@ impl TrainConfig {
             checkpoint_every: self.checkpoint_every,
             validate_every: self.validate_every,
             init_seed: self.init_seed,
+            first_step: self.first_step,
         }
     }
 }
@@ -253,7 +262,38 @@ pub fn train(
     device: Device,
     progress: &mut dyn FnMut(&Progress) -> Control,
 ) -> Result<TrainOutcome, TrainError> {
+    train_from(config, source, store, device, None, progress)
+}
+
+/// [`train`], starting (when `store` has no checkpoint yet) from `parent`'s weights, Adam
+/// moments, normalisation and loss curve instead of fresh weights: a DAgger round's training
+/// continues its parent's on more data. The parent's step must be `config.first_step`; the
+/// run's steps continue its count up to `config.total_steps`, and its data pass starts at
+/// epoch 0 of the new dataset. Without a parent this is [`train`].
+pub fn train_from(
+    config: &TrainConfig,
+    source: Arc<dyn ShardSource>,
+    store: &mut dyn CheckpointStore,
+    device: Device,
+    parent: Option<&Checkpoint>,
+    progress: &mut dyn FnMut(&Progress) -> Control,
+) -> Result<TrainOutcome, TrainError> {
     config.validate()?;
+    if let Some(p) = parent {
+        let step = p.meta.step;
+        if p.meta.architecture != config.architecture {
+            return Err(TrainError::Incompatible {
+                step,
+                reason: "its architecture differs from this run's".into(),
+            });
+        }
+        if step != config.first_step {
+            return Err(TrainError::Config(format!(
+                "the run starts at step {}, its parent checkpoint is at step {step}",
+                config.first_step
+            )));
+        }
+    }
     let scanned: DatasetScan = scan(&*source, &config.data)?;
     let dataset = DatasetInfo {
         manifest_sha256: scanned.dataset_sha256.clone(),
@@ -294,17 +334,29 @@ pub fn train(
             tracing::info!(step, epoch = ck.meta.epoch, "resuming from checkpoint");
             (net, adam, ck.meta, Some(step))
         }
-        None => {
-            let net = PushNet::new(
-                &config.architecture,
-                scanned.normalisation,
-                device,
-                config.init_seed,
-            )?;
-            let adam = Adam::new(config.adam, net.parameters());
-            let meta = CheckpointMeta::new(config.settings(), dataset.clone());
-            (net, adam, meta, None)
-        }
+        None => match parent {
+            Some(p) => {
+                // The parent's normalisation stays: its weights were fitted to it.
+                let (net, adam) = p.model_and_optimiser(device, config.adam)?;
+                let mut meta = CheckpointMeta::new(config.settings(), dataset.clone());
+                meta.step = p.meta.step;
+                meta.losses = p.meta.losses.clone();
+                meta.parent_weights_sha256 = Some(p.meta.weights_sha256.clone());
+                tracing::info!(step = meta.step, "starting from the parent checkpoint");
+                (net, adam, meta, None)
+            }
+            None => {
+                let net = PushNet::new(
+                    &config.architecture,
+                    scanned.normalisation,
+                    device,
+                    config.init_seed,
+                )?;
+                let adam = Adam::new(config.adam, net.parameters());
+                let meta = CheckpointMeta::new(config.settings(), dataset.clone());
+                (net, adam, meta, None)
+            }
+        },
     };
     let mut outcome = TrainOutcome {
         checkpoint: None,
@@ -327,7 +379,13 @@ pub fn train(
         let (x, y) = batch_tensors(&batch.images, &batch.actions, device);
         let labels = label_tensor(&batch.labels, device);
         // A pure function of the step, so a resumed run uses the same rates.
-        adam.set_lr(config.adam.lr * config.lr_schedule.factor(meta.step + 1, config.total_steps));
+        adam.set_lr(
+            config.adam.lr
+                * config.lr_schedule.factor(
+                    meta.step + 1 - config.first_step,
+                    config.total_steps - config.first_step,
+                ),
+        );
         let loss = train_step(&net, &mut adam, &x, &y, &labels);
         meta.step += 1;
         meta.epoch = batch.epoch;

@@ -193,6 +193,7 @@ fn a_tampered_campaign_shard_is_refused_with_its_key() {
         checkpoint_every: 3,
         validate_every: 3,
         init_seed: 1,
+        first_step: 0,
     };
     let mut store = pushgen_trainer::checkpoint::MemoryCheckpointStore::default();
     let e = train(

@@ -44,6 +44,7 @@ fn meta() -> CheckpointMeta {
         checkpoint_every: 1,
         validate_every: 1,
         init_seed: 11,
+        first_step: 0,
     };
     let dataset = DatasetInfo {
         manifest_sha256: "0".repeat(64),

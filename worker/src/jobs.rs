@@ -14,7 +14,7 @@ use pushgen_artifacts::keys::{
 use pushgen_artifacts::report::{LossPoint, losses_of_checkpoint_meta};
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, Provenance, RenderedReport,
-    ShardWriter, Table1, example_strips,
+    ShardWriter, Table1, example_strips, read_expert,
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
@@ -185,18 +185,7 @@ async fn load_expert(ctx: &JobContext, size: CuboidSize) -> Result<Solution, Job
             inputs.len()
         )));
     };
-    let bytes = ctx.store.get_verified(r).await?;
-    let solution = Solution::from_bytes(&bytes)
-        .with_context(|| format!("reading {}", r.key))
-        .map_err(JobError::Permanent)?;
-    let body = Body::new(ctx.spec.shape, size);
-    if !solution.is_for(body) {
-        return Err(JobError::permanent(format!(
-            "{} holds the expert of a {} cm {}, not a {size} cm {}",
-            r.key, solution.params.cuboid.size, solution.params.cuboid.shape, body.shape
-        )));
-    }
-    Ok(solution)
+    Ok(read_expert(&ctx.store, r, Body::new(ctx.spec.shape, size)).await?)
 }
 
 /// The nominal world of `body`.

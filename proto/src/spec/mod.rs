@@ -25,6 +25,11 @@
 //! push_budget = 30
 //! [train]            # absent: a data-only campaign
 //! steps = 200
+//! [dagger]           # absent: no DAgger rounds
+//! rounds = 1
+//! sequences_per_size = 8
+//! sequences_per_job = 4
+//! steps = 50
 //! ```
 //!
 //! Sections and fields left out take the defaults of [`MdpSpec::default`] etc.; unknown
@@ -33,8 +38,8 @@
 mod sections;
 
 pub use sections::{
-    CLASSIFICATION_VARIANT, EvalSpec, Head, LrSchedule, MAX_TRAIN_STEPS, MdpSpec, PAPER_VARIANT,
-    RolloutSpec, TrainSpec,
+    CLASSIFICATION_VARIANT, DaggerSpec, EvalSpec, Head, LrSchedule, MAX_DAGGER_ROUNDS,
+    MAX_TRAIN_STEPS, MdpSpec, PAPER_VARIANT, RolloutSpec, TrainSpec,
 };
 
 use crate::job::JobParams;
@@ -71,7 +76,7 @@ impl SpecError {
 
 /// The spec features a worker of this version understands ([`CampaignSpec::features`]):
 /// `RegisterWorkerRequest::spec_features` declares them.
-pub const SPEC_FEATURES: [&str; 2] = ["randomise", "shape"];
+pub const SPEC_FEATURES: [&str; 3] = ["randomise", "shape", "dagger"];
 
 /// The features of [`SPEC_FEATURES`] that the spec `p` uses: a worker must declare each to be
 /// given its jobs. A nominal (empty) randomisation and the cuboid use none: a worker that
@@ -88,6 +93,9 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     }
     if !(p.shape.is_empty() || p.shape == Shape::Cuboid.name()) {
         used.push("shape");
+    }
+    if p.dagger.is_some() {
+        used.push("dagger");
     }
     used
 }
@@ -131,6 +139,10 @@ pub struct CampaignSpec {
     /// Training; `None` is a data-only campaign.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub train: Option<TrainSpec>,
+    /// DAgger rounds after the first training; `None` (left out of a written spec): the
+    /// learned policy learns from the expert's rollouts only, as the paper's does.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dagger: Option<DaggerSpec>,
 }
 
 /// Errors reading a spec file or naming a preset.
@@ -194,6 +206,7 @@ impl CampaignSpec {
                 lr_schedule: LrSchedule::Constant,
                 head: Head::Regression,
             }),
+            dagger: None,
         }
     }
 
@@ -230,6 +243,7 @@ impl CampaignSpec {
                 lr_schedule: LrSchedule::Cosine,
                 head: Head::Regression,
             }),
+            dagger: None,
         }
     }
 
@@ -271,6 +285,7 @@ impl CampaignSpec {
                 lr_schedule: LrSchedule::Cosine,
                 head: Head::Regression,
             }),
+            dagger: None,
         }
     }
 
@@ -284,9 +299,10 @@ impl CampaignSpec {
         }
     }
 
-    /// The same spec without training: a data-only campaign.
+    /// The same spec without training (and so without DAgger): a data-only campaign.
     pub fn with_no_train(mut self) -> Self {
         self.train = None;
+        self.dagger = None;
         self
     }
 
@@ -334,6 +350,15 @@ impl CampaignSpec {
         if let Some(t) = &self.train {
             t.validate()?;
         }
+        if let Some(d) = &self.dagger {
+            if self.train.is_none() {
+                return Err(SpecError::new(
+                    "dagger",
+                    "DAgger rounds need a [train] section: they resume its training",
+                ));
+            }
+            d.validate()?;
+        }
         let jobs = self.job_count();
         if jobs > MAX_JOBS {
             let per_size_t = self.mdp.transitions_jobs_per_size();
@@ -358,10 +383,25 @@ impl CampaignSpec {
     /// for a data-only spec.
     pub fn learned_variant(&self) -> Option<String> {
         let train = self.train?.variant();
+        let recipe = match &self.dagger {
+            // DAgger is pushgen's, not the paper's, whatever the head.
+            Some(d) => format!(
+                "pushgen: {} + DAgger ({} round{} of {} learned-policy sequences a size, {} steps each)",
+                train
+                    .strip_prefix("paper: ")
+                    .or_else(|| train.strip_prefix("pushgen: "))
+                    .unwrap_or(train),
+                d.rounds,
+                if d.rounds == 1 { "" } else { "s" },
+                d.sequences_per_size,
+                d.steps
+            ),
+            None => train.to_string(),
+        };
         Some(match &self.rollouts.randomise {
-            Some(r) if !r.is_none() => format!("{train}, domain-randomised ({})", r.describe()),
+            Some(r) if !r.is_none() => format!("{recipe}, domain-randomised ({})", r.describe()),
             // An all-nominal section rolls out exactly the unrandomised data.
-            _ => train.to_string(),
+            _ => recipe,
         })
     }
 
@@ -383,7 +423,10 @@ impl CampaignSpec {
         let per_size =
             self.mdp.transitions_jobs_per_size() + 1 + self.rollouts.rollouts_jobs_per_size();
         let learned = if self.trains() { 1 + all } else { 0 };
-        t * per_size + all + t + learned + 1
+        let dagger = self
+            .dagger
+            .map_or(0, |d| d.rounds as usize * (t * d.jobs_per_size() + 1));
+        t * per_size + all + t + learned + dagger + 1
     }
 
     /// Every evaluate job's parameters, in DAG order: baseline on every size (training, then
@@ -471,6 +514,13 @@ impl CampaignSpec {
                     t.head.name().to_string()
                 },
             }),
+            dagger: self.dagger.map(|d| v1::DaggerSettings {
+                rounds: d.rounds,
+                sequences_per_size: d.sequences_per_size,
+                sequences_per_job: d.sequences_per_job,
+                steps: d.steps,
+                learning_rate: d.learning_rate.unwrap_or(0.0),
+            }),
         }
     }
 
@@ -544,6 +594,13 @@ impl CampaignSpec {
                     })
                 })
                 .transpose()?,
+            dagger: p.dagger.as_ref().map(|d| DaggerSpec {
+                rounds: d.rounds,
+                sequences_per_size: d.sequences_per_size,
+                sequences_per_job: d.sequences_per_job,
+                steps: d.steps,
+                learning_rate: (d.learning_rate != 0.0).then_some(d.learning_rate),
+            }),
         };
         spec.validate()?;
         Ok(spec)
@@ -644,6 +701,7 @@ mod sizes_cm {
 /// | --- | --- |
 /// | initial scene of rollout sequence `i` of a size | stream `i` of `derive_seed(seed, "shards/{size}")` |
 /// | evaluation trials of a size (every policy) | `derive_seed(seed, "eval/{size}")` |
+/// | start of learned-policy sequence `i` of a size in DAgger round `r` | stream `i` of `derive_seed(seed, "shards/dagger-{r}/{size}")` |
 impl CampaignSpec {
     /// The protocol of the initial scenes of `size`'s rollout sequences: sequence `i` starts
     /// from `initial_scene(world, &protocol, i)`, the evaluation's distribution with its own
@@ -652,6 +710,19 @@ impl CampaignSpec {
         pushgen_core::EvalProtocol {
             trials: self.rollouts.sequences_per_size as usize,
             seed: crate::derive_seed(self.seed, &format!("shards/{size}")),
+            push_budget: self.rollouts.max_steps as usize,
+            ..Default::default()
+        }
+    }
+
+    /// The protocol of the starts of `size`'s learned-policy sequences in DAgger round
+    /// `round`: sequence `i` starts from `initial_scene(world, &protocol, i)`, the
+    /// evaluation's distribution with the seed of the round and size, and ends after
+    /// `rollouts.max_steps` pushes as an expert rollout does.
+    pub fn dagger_protocol(&self, size: CuboidSize, round: u32) -> pushgen_core::EvalProtocol {
+        pushgen_core::EvalProtocol {
+            trials: self.dagger.map_or(0, |d| d.sequences_per_size as usize),
+            seed: crate::derive_seed(self.seed, &format!("shards/dagger-{round}/{size}")),
             push_budget: self.rollouts.max_steps as usize,
             ..Default::default()
         }
@@ -923,6 +994,19 @@ mod tests {
             read(include_str!("../../../docs/specs/paper-randomised.toml")),
             randomised
         );
+        let mut dagger = CampaignSpec::paper();
+        dagger.name = "paper-dagger".into();
+        dagger.dagger = Some(DaggerSpec {
+            rounds: 1,
+            sequences_per_size: 200,
+            sequences_per_job: 50,
+            steps: 3000,
+            learning_rate: Some(3e-4),
+        });
+        assert_eq!(
+            read(include_str!("../../../docs/specs/paper-dagger.toml")),
+            dagger
+        );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
         ellipsoid.shape = Shape::Ellipsoid;
@@ -930,6 +1014,78 @@ mod tests {
             read(include_str!("../../../docs/specs/quick-ellipsoid.toml")),
             ellipsoid
         );
+    }
+
+    #[test]
+    fn a_dagger_section_goes_through_toml_and_the_wire_and_is_checked() {
+        let plain = CampaignSpec::smoke();
+        assert!(!plain.to_toml().contains("dagger"));
+        assert_eq!(plain.features(), Vec::<&str>::new());
+        let text = format!(
+            "{}\n[dagger]\nrounds = 2\nsequences_per_size = 6\nsequences_per_job = 4\nsteps = 20\n",
+            plain.to_toml()
+        );
+        let s = CampaignSpec::from_toml(&text).unwrap();
+        let d = s.dagger.unwrap();
+        assert_eq!((d.rounds, d.sequences_per_size, d.steps), (2, 6, 20));
+        assert_eq!(d.learning_rate, None);
+        assert_eq!(d.learning_rate_or(1e-3), 1e-3);
+        assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        assert_eq!(CampaignSpec::from_toml(&s.to_toml()).unwrap(), s);
+        assert_eq!(s.features(), ["dagger"]);
+        // 2 rounds x (2 dagger jobs of the one training size + a train job).
+        assert_eq!(s.job_count(), plain.job_count() + 2 * (2 + 1));
+        assert_eq!(
+            s.learned_variant().unwrap(),
+            "pushgen: 2-D push regression (MSE) on expert rollouts + DAgger (2 rounds of 6 learned-policy sequences a size, 20 steps each)"
+        );
+        // Each round's starts have their own seed, apart from the expert's rollouts'.
+        let size = s.training_sizes[0];
+        let seeds = [
+            s.rollout_protocol(size).seed,
+            s.dagger_protocol(size, 1).seed,
+            s.dagger_protocol(size, 2).seed,
+        ];
+        assert!(seeds[0] != seeds[1] && seeds[1] != seeds[2] && seeds[0] != seeds[2]);
+        assert_eq!(s.dagger_protocol(size, 1).trials, 6);
+        assert_eq!(
+            s.dagger_protocol(size, 1).push_budget,
+            s.rollouts.max_steps as usize
+        );
+        // Refusals name the field.
+        for (bad, field) in [
+            ("rounds = 0", "dagger.rounds"),
+            ("rounds = 21", "dagger.rounds"),
+            ("sequences_per_size = 0", "dagger.sequences_per_size"),
+            ("sequences_per_job = 7", "dagger.sequences_per_job"),
+            ("steps = 0", "dagger.steps"),
+            ("learning_rate = 0.0", "dagger.learning_rate"),
+            ("learning_rate = 2.0", "dagger.learning_rate"),
+        ] {
+            let key = bad.split(' ').next().unwrap();
+            let fields: Vec<&str> = [
+                "rounds = 2",
+                "sequences_per_size = 6",
+                "sequences_per_job = 4",
+                "steps = 20",
+            ]
+            .into_iter()
+            .filter(|f| !f.starts_with(key))
+            .collect();
+            let spec = format!(
+                "{}\n[dagger]\n{}\n{bad}\n",
+                plain.to_toml(),
+                fields.join("\n")
+            );
+            match CampaignSpec::from_toml(&spec) {
+                Err(SpecReadError::Invalid(e)) => assert_eq!(e.field, field, "{bad}"),
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
+        let mut no_train = s.clone();
+        no_train.train = None;
+        assert_eq!(no_train.validate().unwrap_err().field, "dagger");
+        assert_eq!(s.with_no_train().dagger, None);
     }
 
     #[test]

@@ -424,6 +424,107 @@ impl TrainSpec {
     }
 }
 
+/// Most DAgger rounds a spec may ask for.
+pub const MAX_DAGGER_ROUNDS: u32 = 20;
+
+/// DAgger rounds after the first training (`[dagger]`; needs `[train]`). Round `r` rolls the
+/// learned policy of round `r - 1` out from `sequences_per_size` seeded starts of every
+/// training size, labels every state it visits with the expert's action (its own pushes are
+/// what the world carries out), adds the pairs as shards and trains `steps` more steps on
+/// every shard so far, starting from round `r - 1`'s checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaggerSpec {
+    /// Rounds, in [1, [`MAX_DAGGER_ROUNDS`]].
+    pub rounds: u32,
+    /// Learned-policy sequences per training size and round, in [1, 1000000].
+    pub sequences_per_size: u32,
+    /// Sequences per `dagger` job (one shard each), in [1, sequences_per_size].
+    pub sequences_per_job: u32,
+    /// Optimiser steps of each round's training, in [1, [`MAX_TRAIN_STEPS`]]; the learning
+    /// rate's schedule runs again over them.
+    pub steps: u64,
+    /// Adam's learning rate at a round's first step, in (0, 1]; left out (0 on the wire),
+    /// the `[train]` section's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+}
+
+impl Default for DaggerSpec {
+    fn default() -> Self {
+        Self {
+            rounds: 1,
+            sequences_per_size: 100,
+            sequences_per_job: 25,
+            steps: 1_000,
+            learning_rate: None,
+        }
+    }
+}
+
+impl DaggerSpec {
+    /// The sequence ranges of one size's `dagger` jobs in a round, in order.
+    pub fn sequence_ranges(&self) -> Vec<(u64, u64)> {
+        ranges(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
+    /// How many `dagger` jobs one size has in a round, without building them.
+    pub fn jobs_per_size(&self) -> usize {
+        range_count(
+            self.sequences_per_size as u64,
+            self.sequences_per_job as u64,
+        )
+    }
+
+    /// The learning rate of a round's first step, given the `[train]` section's.
+    pub fn learning_rate_or(&self, train: f64) -> f64 {
+        self.learning_rate.unwrap_or(train)
+    }
+
+    pub(super) fn validate(&self) -> Result<(), SpecError> {
+        let r = self.rounds;
+        if !(1..=MAX_DAGGER_ROUNDS).contains(&r) {
+            return Err(SpecError::new(
+                "dagger.rounds",
+                format!("{r} is outside [1, {MAX_DAGGER_ROUNDS}]"),
+            ));
+        }
+        let n = self.sequences_per_size;
+        if !(1..=1_000_000).contains(&n) {
+            return Err(SpecError::new(
+                "dagger.sequences_per_size",
+                format!("{n} is outside [1, 1000000]"),
+            ));
+        }
+        let j = self.sequences_per_job;
+        if !(1..=n).contains(&j) {
+            return Err(SpecError::new(
+                "dagger.sequences_per_job",
+                format!("{j} is outside [1, {n}] (at most sequences_per_size)"),
+            ));
+        }
+        let s = self.steps;
+        if !(1..=MAX_TRAIN_STEPS).contains(&s) {
+            return Err(SpecError::new(
+                "dagger.steps",
+                format!("{s} is outside [1, {MAX_TRAIN_STEPS}]"),
+            ));
+        }
+        if let Some(lr) = self.learning_rate
+            && !(lr.is_finite() && lr > 0.0 && lr <= 1.0)
+        {
+            return Err(SpecError::new(
+                "dagger.learning_rate",
+                format!("{lr} is outside (0, 1]"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The number of ranges [`ranges`] splits `total` into.
 fn range_count(total: u64, per: u64) -> usize {
     total.div_ceil(per.max(1)) as usize

@@ -96,6 +96,7 @@ pub fn config(steps: u64, checkpoint_every: u64) -> TrainConfig {
         checkpoint_every,
         validate_every: 25,
         init_seed: 3,
+        first_step: 0,
     }
 }
 

@@ -8,12 +8,14 @@
 #   scripts/analyse-failures.sh BIN_DIR CAMPAIGN_DIR EXPERTS_DIR OUT.jsonl [TRIALS [SEED]]
 #
 # CAMPAIGN_DIR is ARTIFACTS/campaigns/ID (its report/table1.json lists the sizes, its
-# checkpoint is the one the table's learned column names). TRIALS defaults to 500, SEED to 11.
+# checkpoint is the one the table's learned column names, unless FAILURES_CHECKPOINT names
+# another, e.g. a DAgger campaign's round-0 checkpoint). TRIALS defaults to 500, SEED to 11.
 # Summarise with scripts/summarise-failures.py OUT.jsonl.
 set -euo pipefail
 bin=$1 campaign=$2 experts=$3 out=$4 trials=${5:-500} seed=${6:-11}
 root=$(dirname "$(dirname "$campaign")")
-ckpt=$(python3 - "$campaign/report/table1.json" "$root" "$campaign" <<'PY'
+ckpt=${FAILURES_CHECKPOINT:-}
+[[ -n $ckpt ]] || ckpt=$(python3 - "$campaign/report/table1.json" "$root" "$campaign" <<'PY'
 import json, sys
 t = json.load(open(sys.argv[1]))
 c = [c for c in t["lineage"]["columns"] if c["policy"] == "learned"][0]

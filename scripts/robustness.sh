@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # How the shipped learned policy and the baseline hold up off their training world, as
 # BENCHMARKS.md ("Robustness") measured it: table friction, fingertip friction and mass scaled
-# one at a time (0.7x / 1.3x, 0.7x / 1.3x, 0.5x / 2x), a Kinect-like depth sensor (the learned
-# policy only: the baseline does not look), and the nominal world, on 4 training
+# one at a time (0.7x / 1.3x, 0.7x / 1.3x, 0.5x / 2x), the centre of mass shifted halfway to
+# an end or to a long side (`--com-shift 0.5,0` / `0,0.5`), a Kinect-like depth sensor (the
+# learned policy only: the baseline does not look), and the nominal world, on 4 training
 # and 4 novel sizes of the paper preset, 50 trials each with the paper's seed. One JSON object
 # per (policy, condition, size) is appended to OUT.jsonl; rows already there are skipped, so
 # an interrupted run resumes. Summarise with scripts/summarise-robustness.py OUT.jsonl.
@@ -15,12 +16,14 @@
 set -euo pipefail
 bin=$1 ckpt=$2 out=$3 trials=${4:-50} seed=${5:-1}
 touch "$out"
+# name:table friction:fingertip friction:mass:sensor:centre-of-mass shift
 conditions=(
-    "nominal:1:1:1:none"
-    "mu_table_0.7:0.7:1:1:none" "mu_table_1.3:1.3:1:1:none"
-    "mu_finger_0.7:1:0.7:1:none" "mu_finger_1.3:1:1.3:1:none"
-    "mass_0.5:1:1:0.5:none" "mass_2:1:1:2:none"
-    "kinect_noise:1:1:1:kinect"
+    "nominal:1:1:1:none:0,0"
+    "mu_table_0.7:0.7:1:1:none:0,0" "mu_table_1.3:1.3:1:1:none:0,0"
+    "mu_finger_0.7:1:0.7:1:none:0,0" "mu_finger_1.3:1:1.3:1:none:0,0"
+    "mass_0.5:1:1:0.5:none:0,0" "mass_2:1:1:2:none:0,0"
+    "com_along_0.5:1:1:1:none:0.5,0" "com_across_0.5:1:1:1:none:0,0.5"
+    "kinect_noise:1:1:1:kinect:0,0"
 )
 sizes=("training:4x10" "training:6x14" "training:8x14" "training:8x18"
        "novel:4x13" "novel:5x19" "novel:6x22" "novel:7x20")
@@ -32,7 +35,7 @@ if [[ ${ROBUSTNESS_SIZES:-} == all ]]; then
 fi
 policies=(${ROBUSTNESS_POLICIES:-learned baseline})
 for c in "${conditions[@]}"; do
-    IFS=: read -r name mt mf ms noise <<<"$c"
+    IFS=: read -r name mt mf ms noise com <<<"$c"
     if [[ -n ${ROBUSTNESS_CONDITIONS:-} && " $ROBUSTNESS_CONDITIONS " != *" $name "* ]]; then
         continue
     fi
@@ -46,7 +49,8 @@ for c in "${conditions[@]}"; do
                 continue
             fi
             flags=(--size "$size" --trials "$trials" --seed "$seed" --json
-                   --mu-table-scale "$mt" --mu-finger-scale "$mf" --mass-scale "$ms")
+                   --mu-table-scale "$mt" --mu-finger-scale "$mf" --mass-scale "$ms"
+                   --com-shift "$com")
             if [[ $policy == learned ]]; then
                 row=$("$bin/pushgen-trainer" --device cpu eval --checkpoint "$ckpt" "${flags[@]}" \
                     --sensor-noise "$noise")

@@ -7,7 +7,9 @@ use clap::{Args, ValueEnum};
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, evaluate};
 use pushgen_sim::mdp::ExpertPolicy;
-use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams, PhysicsScale, PushWorld, Shape};
+use pushgen_sim::{
+    Body, CuboidParams, CuboidSize, PhysicsParams, PhysicsPerturbation, PushWorld, Shape,
+};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -51,6 +53,11 @@ pub struct EvalArgs {
     /// Multiplies the cuboid's mass.
     #[arg(long, env = "PUSHGEN_MASS_SCALE", default_value_t = 1.0)]
     mass_scale: f64,
+    /// Shifts the centre of mass along the long axis and across it, as fractions of the
+    /// half-sides, each in [-0.8, 0.8] (e.g. `0.5,0`: halfway to one end).
+    #[arg(long, env = "PUSHGEN_COM_SHIFT", allow_hyphen_values = true, default_value = "0,0",
+          value_parser = pushgen_sim::world::parse_com_shift)]
+    com_shift: [f64; 2],
     /// Print one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
@@ -67,13 +74,14 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         (1..=1000).contains(&a.push_budget),
         "--push-budget must be between 1 and 1000"
     );
-    let scale = PhysicsScale {
+    let scale = PhysicsPerturbation {
         mu_table: a.mu_table_scale,
         mu_finger: a.mu_finger_scale,
         mass: a.mass_scale,
+        com_shift: a.com_shift,
     };
     let world = PushWorld::new(
-        CuboidParams::of(body).scaled(&scale)?,
+        CuboidParams::of(body).perturbed(&scale)?,
         PhysicsParams::default(),
     )?;
     let protocol = EvalProtocol {

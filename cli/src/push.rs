@@ -42,6 +42,14 @@ pub struct PushArgs {
     /// Fingertip-cuboid friction coefficient.
     #[arg(long, env = "PUSHGEN_MU_FINGER", default_value_t = DEFAULT_MU_FINGER)]
     mu_finger: f64,
+    /// Centre of mass from the footprint's centre, m, along the long axis and across it.
+    #[arg(
+        long,
+        env = "PUSHGEN_COM_OFFSET",
+        allow_hyphen_values = true,
+        default_value = "0,0"
+    )]
+    com_offset: String,
     /// Print one JSON object instead of text.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
@@ -77,6 +85,10 @@ pub fn run(a: PushArgs) -> anyhow::Result<()> {
         mass: a.mass,
         mu_table: a.mu_table,
         mu_finger: a.mu_finger,
+        com_offset_m: {
+            let offset = parse_pair(&a.com_offset, "com-offset")?;
+            [offset.x, offset.y]
+        },
     };
     let world = PushWorld::new(params, PhysicsParams::default())?;
     let before = SceneState {

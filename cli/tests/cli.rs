@@ -114,6 +114,66 @@ fn push_that_misses_reports_no_contact_and_no_motion() {
     assert!((v["fingertip_after"][0].as_f64().unwrap() + 0.28).abs() < 1e-12);
 }
 
+/// A centre push of a cuboid whose centre of mass lies towards one end turns it (the heavier
+/// end lags), the mirror shift the other way; shifts are refused beyond the object.
+#[test]
+fn an_off_centre_mass_turns_a_centre_push_and_eval_names_the_shift() {
+    let centre_push = |offset: &str| {
+        pushgen_json(&[
+            "push",
+            "--size",
+            "6x14",
+            "--ori",
+            "0",
+            "--fingertip",
+            "0,-0.0405",
+            "--dir",
+            "0,1",
+            "--dist",
+            "0.03",
+            "--com-offset",
+            offset,
+            "--json",
+        ])["after"]["ori_deg"]
+            .as_f64()
+            .unwrap()
+    };
+    let wrapped = |deg: f64| if deg > 90.0 { deg - 180.0 } else { deg };
+    let (right, left) = (
+        wrapped(centre_push("0.035,0")),
+        wrapped(centre_push("-0.035,0")),
+    );
+    assert!(right < -2.0 && left > 2.0, "{right} / {left} degrees");
+    let baseline_with_shift = |shift: &str| {
+        pushgen(&[
+            "eval",
+            "--policy",
+            "baseline",
+            "--size",
+            "6x14",
+            "--trials",
+            "3",
+            "--com-shift",
+            shift,
+            "--json",
+        ])
+    };
+    let out = baseline_with_shift("-0.5,0.25");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let eval: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        eval["physics_scale"]["com_shift"],
+        serde_json::json!([-0.5, 0.25])
+    );
+    let out = baseline_with_shift("0.9,0");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("com_shift"));
+}
+
 #[test]
 fn bad_input_gets_a_clear_error() {
     let out = pushgen(&[

@@ -17,6 +17,23 @@ pub struct Randomisation {
     pub table_friction: [f64; 2],
     /// Factor of the fingertip-cuboid friction coefficient, in [0.1, 3].
     pub fingertip_friction: [f64; 2],
+    /// Factor of the object's mass, in [0.25, 4] (this and the next field are written out only
+    /// when randomised, so earlier specs keep their bytes).
+    #[serde(skip_serializing_if = "is_unit_range")]
+    pub mass: [f64; 2],
+    /// The largest shift of the centre of mass along each axis (the long one and across it),
+    /// as a fraction of the half-side, in [0, 0.8]: each sequence's shifts are drawn
+    /// uniformly in [-s, s] (0: a uniform object).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub centre_of_mass_shift: f64,
+}
+
+fn is_unit_range(range: &[f64; 2]) -> bool {
+    *range == [1.0, 1.0]
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// The factors [`Randomisation::sensor_noise`] may range over.
@@ -25,12 +42,18 @@ pub const SENSOR_NOISE_BOUNDS: [f64; 2] = [0.0, 3.0];
 /// range over (`pushgen_sim`'s tests check that they keep the default cuboid's coefficients
 /// inside the simulator's supported range).
 pub const FRICTION_FACTOR_BOUNDS: [f64; 2] = [0.1, 3.0];
+/// The factors [`Randomisation::mass`] may range over.
+pub const MASS_FACTOR_BOUNDS: [f64; 2] = [0.25, 4.0];
+/// The largest [`Randomisation::centre_of_mass_shift`] (the simulator's own limit keeps the
+/// centre of mass inside the object).
+pub const MAX_CENTRE_OF_MASS_SHIFT: f64 = 0.8;
 
 /// A range out of its bounds: the field and what is allowed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {message}")]
 pub struct RandomisationError {
-    /// `sensor_noise`, `table_friction` or `fingertip_friction`.
+    /// `sensor_noise`, `table_friction`, `fingertip_friction`, `mass` or
+    /// `centre_of_mass_shift`.
     pub field: &'static str,
     /// What is wrong and what is allowed.
     pub message: String,
@@ -42,6 +65,8 @@ impl Randomisation {
         sensor_noise: [0.0, 0.0],
         table_friction: [1.0, 1.0],
         fingertip_friction: [1.0, 1.0],
+        mass: [1.0, 1.0],
+        centre_of_mass_shift: 0.0,
     };
 
     /// Whether every sequence gets the perfect sensor and the nominal physics.
@@ -63,6 +88,7 @@ impl Randomisation {
                 self.fingertip_friction,
                 FRICTION_FACTOR_BOUNDS,
             ),
+            ("mass", self.mass, MASS_FACTOR_BOUNDS),
         ] {
             if !(lo.is_finite() && hi.is_finite() && min <= lo && lo <= hi && hi <= max) {
                 return Err(RandomisationError {
@@ -71,11 +97,27 @@ impl Randomisation {
                 });
             }
         }
+        let s = self.centre_of_mass_shift;
+        if !(s.is_finite() && (0.0..=MAX_CENTRE_OF_MASS_SHIFT).contains(&s)) {
+            return Err(RandomisationError {
+                field: "centre_of_mass_shift",
+                message: format!("{s} must lie in [0, {MAX_CENTRE_OF_MASS_SHIFT}]"),
+            });
+        }
         Ok(())
     }
 
+    /// Whether the mass or the centre of mass is randomised (the spec feature
+    /// `randomise-mass`: a worker that knows only the sensor and friction ranges must not
+    /// run such rollouts).
+    pub fn randomises_mass(&self) -> bool {
+        self.mass != Self::NONE.mass || self.centre_of_mass_shift != 0.0
+    }
+
     /// A short description for reports: `"sensor noise x0-1.5, table friction x0.7-1.3,
-    /// fingertip friction x0.7-1.3"`.
+    /// fingertip friction x0.7-1.3"`, followed by `", mass x0.5-2, centre of mass shifted up
+    /// to 0.3 of the half-sides"` only where those are randomised (so the descriptions of
+    /// earlier campaigns are unchanged).
     pub fn describe(&self) -> String {
         let range = |[lo, hi]: [f64; 2]| {
             if lo == hi {
@@ -84,12 +126,20 @@ impl Randomisation {
                 format!("x{lo}-{hi}")
             }
         };
-        format!(
+        let mut described = format!(
             "sensor noise {}, table friction {}, fingertip friction {}",
             range(self.sensor_noise),
             range(self.table_friction),
             range(self.fingertip_friction)
-        )
+        );
+        if self.randomises_mass() {
+            described += &format!(
+                ", mass {}, centre of mass shifted up to {} of the half-sides",
+                range(self.mass),
+                self.centre_of_mass_shift
+            );
+        }
+        described
     }
 }
 
@@ -138,6 +188,34 @@ mod tests {
             }
             .describe(),
             "sensor noise x0-1.5, table friction x0.7-1.3, fingertip friction x1"
+        );
+        assert_eq!(
+            bad(Randomisation {
+                mass: [0.1, 1.0],
+                ..n
+            }),
+            "mass"
+        );
+        for shift in [-0.1, 0.9, f64::INFINITY] {
+            assert_eq!(
+                bad(Randomisation {
+                    centre_of_mass_shift: shift,
+                    ..n
+                }),
+                "centre_of_mass_shift"
+            );
+        }
+        let heavy = Randomisation {
+            mass: [0.5, 2.0],
+            centre_of_mass_shift: 0.3,
+            ..n
+        };
+        assert!(heavy.validate().is_ok() && heavy.randomises_mass());
+        assert!(!n.randomises_mass());
+        assert_eq!(
+            heavy.describe(),
+            "sensor noise x0, table friction x1, fingertip friction x1, mass x0.5-2, \
+             centre of mass shifted up to 0.3 of the half-sides"
         );
     }
 }

@@ -278,6 +278,8 @@ fn seed_specs() -> Vec<(&'static str, CampaignSpec)> {
         sensor_noise: [0.0, 1.5],
         table_friction: [0.7, 1.3],
         fingertip_friction: [0.7, 1.3],
+        mass: [0.5, 2.0],
+        centre_of_mass_shift: 0.3,
     });
     vec![
         ("smoke", CampaignSpec::smoke()),

@@ -17,6 +17,8 @@ pub mod navigation;
 pub mod point_cloud;
 pub mod policy;
 pub mod quasi_static;
+/// The ranges of domain randomisation and their bounds (`pushgen_core`'s, re-exported).
+pub use pushgen_core::randomisation;
 pub mod rollout;
 pub mod spheroid;
 pub mod workload;
@@ -28,5 +30,5 @@ pub use geometry::{Body, CuboidSize, Footprint, Pose2, Shape, Vec2};
 pub use navigation::{Navigator, Path};
 pub use policy::{Policy, PolicyError, PolicyStep};
 pub use world::{
-    CuboidParams, PhysicsParams, PhysicsScale, PushOutcome, PushWorld, SceneState, SimError,
+    CuboidParams, PhysicsParams, PhysicsPerturbation, PushOutcome, PushWorld, SceneState, SimError,
 };

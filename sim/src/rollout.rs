@@ -22,8 +22,10 @@
 //! [`RolloutPlan`] is a data set's rollouts: sequence `i` starts from the evaluation protocol's
 //! initial scene `i`. With [`Randomisation`] on (domain randomisation), each sequence is also
 //! seen through a sensor and pushed under physics drawn for it: the Kinect-like noise scaled
-//! by a factor, and the table's and fingertip's friction multiplied by factors, each uniform
-//! in its range. The draw uses stream `2^62 + i` of the protocol's seed and the sensor noise
+//! by a factor, the table's and fingertip's friction and the mass multiplied by factors, each
+//! uniform in its range, and the centre of mass shifted along each axis uniformly within the
+//! largest shift (drawn in that order; a fixed range draws nothing, so specs without the mass
+//! ranges draw exactly what they drew before those existed). The draw uses stream `2^62 + i` of the protocol's seed and the sensor noise
 //! stream `2^63 + i` (as an evaluation trial's does), so a sequence's data depends only on
 //! (seed, size, i), never on how sequences are split into jobs. The initial scenes are those
 //! of the unrandomised data set, and with randomisation off the rollouts are exactly
@@ -42,7 +44,7 @@ use crate::geometry::Body;
 use crate::geometry::{Vec2, in_goal_region};
 use crate::mdp::{ACTIONS, ExpertPolicy};
 use crate::policy::{Policy, PolicyError, PolicyStep};
-use crate::world::{PhysicsScale, PushWorld, SceneState, SimError};
+use crate::world::{PhysicsPerturbation, PushWorld, SceneState, SimError};
 use pushgen_core::EvalProtocol;
 pub use pushgen_core::Randomisation;
 use rand::{Rng, SeedableRng};
@@ -136,7 +138,7 @@ pub struct SequenceConditions {
     /// The sensor's errors.
     pub noise: DepthNoise,
     /// The physics' multipliers.
-    pub physics: PhysicsScale,
+    pub physics: PhysicsPerturbation,
 }
 
 /// The conditions of sequence `sequence` under `seed`, drawn from `randomisation` (stream
@@ -156,10 +158,17 @@ pub fn sequence_conditions(
         }
     };
     let noise = DepthNoise::KINECT.scaled(uniform(randomisation.sensor_noise));
-    let physics = PhysicsScale {
-        mu_table: uniform(randomisation.table_friction),
-        mu_finger: uniform(randomisation.fingertip_friction),
-        mass: 1.0,
+    let mu_table = uniform(randomisation.table_friction);
+    let mu_finger = uniform(randomisation.fingertip_friction);
+    let mass = uniform(randomisation.mass);
+    let s = randomisation.centre_of_mass_shift;
+    let along = uniform([-s, s]);
+    let across = uniform([-s, s]);
+    let physics = PhysicsPerturbation {
+        mu_table,
+        mu_finger,
+        mass,
+        com_shift: [along, across],
     };
     SequenceConditions { noise, physics }
 }
@@ -195,15 +204,20 @@ impl RolloutPlan {
                 name: e.field,
                 message: e.message,
             })?;
-        // Every friction a sequence can draw must be one the world accepts: refuse the plan
-        // now rather than fail a sequence halfway through a job.
+        // Every friction, mass and centre of mass a sequence can draw must be one the world
+        // accepts: refuse the plan now rather than fail a sequence halfway through a job.
+        // The accepted set is a box, so its corners decide.
+        let s = randomisation.centre_of_mass_shift;
         for mu_table in randomisation.table_friction {
             for mu_finger in randomisation.fingertip_friction {
-                world.cuboid().scaled(&PhysicsScale {
-                    mu_table,
-                    mu_finger,
-                    mass: 1.0,
-                })?;
+                for mass in randomisation.mass {
+                    world.cuboid().perturbed(&PhysicsPerturbation {
+                        mu_table,
+                        mu_finger,
+                        mass,
+                        com_shift: [s, s],
+                    })?;
+                }
             }
         }
         Ok(Self {
@@ -237,7 +251,7 @@ impl RolloutPlan {
         // exactly 1, so this is the nominal world and no noise generator: the same bytes.
         let conditions = self.conditions(sequence);
         let world = PushWorld::new(
-            self.world.cuboid().scaled(&conditions.physics)?,
+            self.world.cuboid().perturbed(&conditions.physics)?,
             *self.world.physics(),
         )?;
         renderer.set_noise(conditions.noise);
@@ -268,7 +282,7 @@ impl RolloutPlan {
     ) -> Result<(Rollout, TrialResult), SimError> {
         let conditions = self.conditions(sequence);
         let world = PushWorld::new(
-            self.world.cuboid().scaled(&conditions.physics)?,
+            self.world.cuboid().perturbed(&conditions.physics)?,
             *self.world.physics(),
         )?;
         let camera = DepthCamera {

@@ -29,6 +29,7 @@
 //! per-point model its physics was checked with.
 
 use crate::geometry::{Body, CuboidSize, Footprint, Pose2, Shape, Vec2};
+pub use pushgen_core::randomisation::MAX_CENTRE_OF_MASS_SHIFT;
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -56,6 +57,16 @@ pub struct CuboidParams {
     pub mu_table: f64,
     /// Coulomb friction coefficient between fingertip and cuboid (default 0.3).
     pub mu_finger: f64,
+    /// Where the centre of mass lies from the footprint's centre, m, along the long axis
+    /// and across it (default `[0, 0]`: a uniform object; written out only when it is not,
+    /// so the nominal object's serialised parameters stay as they were). The pose is still
+    /// the footprint's centre; the inertia is the uniform object's, about the shifted centre.
+    #[serde(default, skip_serializing_if = "is_zero_offset")]
+    pub com_offset_m: [f64; 2],
+}
+
+fn is_zero_offset(offset: &[f64; 2]) -> bool {
+    *offset == [0.0, 0.0]
 }
 
 /// Default cuboid height, m.
@@ -82,6 +93,7 @@ impl CuboidParams {
             mass: DEFAULT_MASS,
             mu_table: DEFAULT_MU_TABLE,
             mu_finger: DEFAULT_MU_FINGER,
+            com_offset_m: [0.0, 0.0],
         }
     }
 
@@ -102,6 +114,21 @@ impl CuboidParams {
         check_range("mass", self.mass, 0.005, 20.0)?;
         check_range("mu_table", self.mu_table, 0.05, 2.0)?;
         check_range("mu_finger", self.mu_finger, 0.0, 2.0)?;
+        for (name, offset, side) in [
+            (
+                "com_offset_m along the long axis",
+                self.com_offset_m[0],
+                self.size.long,
+            ),
+            (
+                "com_offset_m across it",
+                self.com_offset_m[1],
+                self.size.short,
+            ),
+        ] {
+            let limit = MAX_CENTRE_OF_MASS_SHIFT * side / 2.0;
+            check_range(name, offset, -limit, limit)?;
+        }
         CuboidSize::new(self.size.long, self.size.short)
             .map(|_| ())
             .map_err(|e| SimError::InvalidParameter {
@@ -122,24 +149,31 @@ impl CuboidParams {
     }
 }
 
-/// Multipliers of a cuboid's physical properties, to evaluate a policy off the world it was
-/// trained in (robustness tables); [`PhysicsScale::NONE`] is the training world.
+/// How an object's physics differs from the world a policy was trained in (robustness
+/// tables, domain randomisation): friction and mass multipliers and a centre-of-mass shift;
+/// [`PhysicsPerturbation::NONE`] is the training world.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct PhysicsScale {
+pub struct PhysicsPerturbation {
     /// Multiplies the table-cuboid friction coefficient.
     pub mu_table: f64,
     /// Multiplies the fingertip-cuboid friction coefficient.
     pub mu_finger: f64,
     /// Multiplies the mass.
     pub mass: f64,
+    /// Shifts the centre of mass along the long axis and across it, as fractions of the
+    /// half-sides, each in [-[`MAX_CENTRE_OF_MASS_SHIFT`], [`MAX_CENTRE_OF_MASS_SHIFT`]] (written out only when not
+    /// zero).
+    #[serde(default, skip_serializing_if = "is_zero_offset")]
+    pub com_shift: [f64; 2],
 }
 
-impl PhysicsScale {
+impl PhysicsPerturbation {
     /// No change.
-    pub const NONE: PhysicsScale = PhysicsScale {
+    pub const NONE: PhysicsPerturbation = PhysicsPerturbation {
         mu_table: 1.0,
         mu_finger: 1.0,
         mass: 1.0,
+        com_shift: [0.0, 0.0],
     };
 
     /// Whether this changes nothing.
@@ -148,31 +182,59 @@ impl PhysicsScale {
     }
 }
 
-impl Default for PhysicsScale {
+impl Default for PhysicsPerturbation {
     fn default() -> Self {
         Self::NONE
     }
 }
 
+/// Parses a centre-of-mass shift written `ALONG,ACROSS` (fractions of the half-sides, as
+/// the command-line flags take it); the range is checked where it is applied.
+pub fn parse_com_shift(text: &str) -> Result<[f64; 2], String> {
+    let parse = |s: &str| {
+        s.trim()
+            .parse::<f64>()
+            .map_err(|_| format!("{s:?} is not a number"))
+    };
+    match text.split_once(',') {
+        Some((along, across)) => Ok([parse(along)?, parse(across)?]),
+        None => Err(format!("expects two numbers ALONG,ACROSS, got {text:?}")),
+    }
+}
+
 impl CuboidParams {
-    /// These parameters with the friction coefficients and the mass multiplied by `scale`,
-    /// checked against the supported ranges.
-    pub fn scaled(self, scale: &PhysicsScale) -> Result<Self, SimError> {
+    /// These parameters with the friction coefficients and the mass multiplied by
+    /// `perturbation`'s factors and the centre of mass shifted by its shift (added to any
+    /// offset these already have), checked against the supported ranges.
+    pub fn perturbed(self, perturbation: &PhysicsPerturbation) -> Result<Self, SimError> {
         for (name, v) in [
-            ("mu_table scale", scale.mu_table),
-            ("mu_finger scale", scale.mu_finger),
-            ("mass scale", scale.mass),
+            ("mu_table scale", perturbation.mu_table),
+            ("mu_finger scale", perturbation.mu_finger),
+            ("mass scale", perturbation.mass),
         ] {
             check_range(name, v, 0.01, 100.0)?;
         }
-        let scaled = Self {
-            mu_table: self.mu_table * scale.mu_table,
-            mu_finger: self.mu_finger * scale.mu_finger,
-            mass: self.mass * scale.mass,
+        for shift in perturbation.com_shift {
+            check_range(
+                "com_shift",
+                shift,
+                -MAX_CENTRE_OF_MASS_SHIFT,
+                MAX_CENTRE_OF_MASS_SHIFT,
+            )?;
+        }
+        let [along, across] = perturbation.com_shift;
+        let perturbed = Self {
+            mu_table: self.mu_table * perturbation.mu_table,
+            mu_finger: self.mu_finger * perturbation.mu_finger,
+            mass: self.mass * perturbation.mass,
+            com_offset_m: [
+                self.com_offset_m[0] + along * self.size.long / 2.0,
+                self.com_offset_m[1] + across * self.size.short / 2.0,
+            ],
             ..self
         };
-        scaled.validate()?;
-        Ok(scaled)
+        perturbed.validate()?;
+        Ok(perturbed)
     }
 }
 
@@ -600,10 +662,24 @@ impl Scene {
             // Bodies of revolution lying on their side: see the module documentation.
             body = body.enabled_rotations(false, false, true);
         }
+        let object = ColliderBuilder::new(collider.clone());
+        let object = if is_zero_offset(&cuboid.com_offset_m) {
+            object.mass(cuboid.mass as f32)
+        } else {
+            // The uniform object's inertia, moved to the offset centre of mass (the collider's
+            // frame is the body's, so the pose stays the footprint's centre).
+            let mut mass = collider.mass_properties(1.0);
+            mass.set_mass(cuboid.mass as f32, true);
+            mass.local_com = Vector::new(
+                cuboid.com_offset_m[0] as f32,
+                cuboid.com_offset_m[1] as f32,
+                0.0,
+            );
+            object.mass_properties(mass)
+        };
         let (cuboid_body, cuboid_collider) = world.insert(
             body,
-            ColliderBuilder::new(collider.clone())
-                .mass(cuboid.mass as f32)
+            object
                 // The pair's friction is the smaller of the two coefficients: the cuboid's
                 // is set high so the table and the fingertip each decide their own pair.
                 .friction(10.0)

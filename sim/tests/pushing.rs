@@ -201,33 +201,83 @@ pub fn random_touching_scene(w: &PushWorld, rng: &mut ChaCha8Rng) -> SceneState 
     }
 }
 
+/// A centre push of an object whose centre of mass is shifted along its long axis: the
+/// support's pressure, and so its friction, gathers under the heavier end, the push passes
+/// beside that centre of friction, and the heavier end lags (as a push off centre the other
+/// way would turn it). Shifted across the long axis instead, the object stays symmetric about
+/// the push and does not turn.
+#[test]
+fn a_centre_push_turns_an_object_with_an_off_centre_mass_its_heavier_end_lagging() {
+    use pushgen_sim::PhysicsPerturbation;
+    let push = |com_shift: [f64; 2]| {
+        let params = CuboidParams::new(size_6x14())
+            .perturbed(&PhysicsPerturbation {
+                com_shift,
+                ..PhysicsPerturbation::NONE
+            })
+            .unwrap();
+        push_along_long_side(
+            &PushWorld::new(params, PhysicsParams::default()).unwrap(),
+            0.5,
+        )
+    };
+    let (heavy_right, heavy_left) = (push([0.5, 0.0]), push([-0.5, 0.0]));
+    // Heavier at +x: the push at the centre is left of the centre of friction, clockwise.
+    assert!(heavy_right.theta < -2f64.to_radians(), "{heavy_right:?}");
+    assert!(heavy_left.theta > 2f64.to_radians(), "{heavy_left:?}");
+    assert!(
+        (heavy_right.theta + heavy_left.theta).abs() < 1f64.to_radians(),
+        "not mirror images: {heavy_right:?} vs {heavy_left:?}"
+    );
+    // The pose is still the footprint's centre, pushed forward with the fingertip.
+    assert!(
+        heavy_right.y > 0.02 && heavy_right.x.abs() < 0.02,
+        "{heavy_right:?}"
+    );
+    let across = push([0.0, 0.5]);
+    assert!(across.theta.to_degrees().abs() < 2.0, "{across:?}");
+    assert!(across.y > 0.025, "{across:?}");
+    // A shift that would put the centre of mass outside the object is refused by name.
+    let e = CuboidParams::new(size_6x14())
+        .perturbed(&PhysicsPerturbation {
+            com_shift: [0.9, 0.0],
+            ..PhysicsPerturbation::NONE
+        })
+        .unwrap_err();
+    assert!(e.to_string().contains("com_shift"), "{e}");
+}
+
 #[test]
 fn a_scaled_world_has_the_scaled_physics_and_refuses_what_it_cannot_simulate() {
-    use pushgen_sim::PhysicsScale;
+    use pushgen_sim::PhysicsPerturbation;
     let nominal = CuboidParams::new(size_6x14());
-    let scale = PhysicsScale {
+    let scale = PhysicsPerturbation {
         mu_table: 0.7,
         mu_finger: 1.3,
         mass: 2.0,
+        com_shift: [0.0, 0.0],
     };
-    let scaled = nominal.scaled(&scale).unwrap();
+    let scaled = nominal.perturbed(&scale).unwrap();
     assert!((scaled.mu_table - 0.7 * nominal.mu_table).abs() < 1e-12);
     assert!((scaled.mu_finger - 1.3 * nominal.mu_finger).abs() < 1e-12);
     assert!((scaled.mass - 2.0 * nominal.mass).abs() < 1e-12);
-    assert_eq!(nominal.scaled(&PhysicsScale::NONE).unwrap(), nominal);
+    assert_eq!(
+        nominal.perturbed(&PhysicsPerturbation::NONE).unwrap(),
+        nominal
+    );
     // A friction the simulator does not support is refused by name, as are silly scales.
     let e = nominal
-        .scaled(&PhysicsScale {
+        .perturbed(&PhysicsPerturbation {
             mu_table: 10.0,
-            ..PhysicsScale::NONE
+            ..PhysicsPerturbation::NONE
         })
         .unwrap_err();
     assert!(e.to_string().contains("mu_table"), "{e}");
     for bad in [0.0, -1.0, f64::NAN] {
         let e = nominal
-            .scaled(&PhysicsScale {
+            .perturbed(&PhysicsPerturbation {
                 mass: bad,
-                ..PhysicsScale::NONE
+                ..PhysicsPerturbation::NONE
             })
             .unwrap_err();
         assert!(e.to_string().contains("mass scale"), "{e}");
@@ -240,9 +290,9 @@ fn a_scaled_world_has_the_scaled_physics_and_refuses_what_it_cannot_simulate() {
         push_along_long_side(&w, 0.85).theta
     };
     let grippy = nominal
-        .scaled(&PhysicsScale {
+        .perturbed(&PhysicsPerturbation {
             mu_finger: 2.0,
-            ..PhysicsScale::NONE
+            ..PhysicsPerturbation::NONE
         })
         .unwrap();
     let (a, b) = (turn(nominal), turn(grippy));

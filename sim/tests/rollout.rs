@@ -130,6 +130,14 @@ const RANDOMISED: Randomisation = Randomisation {
     sensor_noise: [0.5, 1.5],
     table_friction: [0.7, 1.3],
     fingertip_friction: [0.7, 1.3],
+    ..Randomisation::NONE
+};
+
+/// [`RANDOMISED`] with the mass and the centre of mass randomised too.
+const RANDOMISED_MASS: Randomisation = Randomisation {
+    mass: [0.5, 2.0],
+    centre_of_mass_shift: 0.5,
+    ..RANDOMISED
 };
 
 #[test]
@@ -184,6 +192,44 @@ fn drawn_conditions_lie_in_their_ranges_differ_between_sequences_and_repeat_per_
     assert!(DepthNoise::KINECT.scaled(0.0).is_none());
 }
 
+/// The mass and centre-of-mass draws come after the sensor's and friction's, so a spec that
+/// randomises only those draws exactly what it drew before mass randomisation existed.
+#[test]
+fn mass_and_centre_of_mass_draws_lie_in_their_ranges_and_leave_the_other_draws_alone() {
+    for i in 0..20 {
+        let c = sequence_conditions(&RANDOMISED_MASS, 7, i);
+        let without = sequence_conditions(&RANDOMISED, 7, i);
+        assert_eq!(c.noise, without.noise);
+        assert_eq!(
+            (c.physics.mu_table, c.physics.mu_finger),
+            (without.physics.mu_table, without.physics.mu_finger)
+        );
+        assert_eq!(
+            (without.physics.mass, without.physics.com_shift),
+            (1.0, [0.0, 0.0])
+        );
+        assert!((0.5..=2.0).contains(&c.physics.mass), "{c:?}");
+        for shift in c.physics.com_shift {
+            assert!((-0.5..=0.5).contains(&shift), "{c:?}");
+        }
+    }
+    let shifts: Vec<_> = (0..20)
+        .map(|i| {
+            sequence_conditions(&RANDOMISED_MASS, 7, i)
+                .physics
+                .com_shift
+        })
+        .collect();
+    assert!(shifts.iter().any(|s| s[0] < 0.0) && shifts.iter().any(|s| s[0] > 0.0));
+    assert!(shifts.iter().any(|s| s[1] < 0.0) && shifts.iter().any(|s| s[1] > 0.0));
+    // A sequence under a heavier, off-centre object is pushed differently and repeats.
+    let p = plan(RANDOMISED_MASS, 20);
+    let first = p.rollout(&mut p.renderer(), 0).unwrap();
+    assert_eq!(p.rollout(&mut p.renderer(), 0).unwrap(), first);
+    let light = plan(RANDOMISED, 20).rollout(&mut renderer(), 0).unwrap();
+    assert_ne!(first, light);
+}
+
 #[test]
 fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats() {
     let p = plan(RANDOMISED, 20);
@@ -231,7 +277,7 @@ fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats
     );
     // Every push is the drawn friction's world's.
     let drawn = PushWorld::new(
-        cuboid().scaled(&c.physics).unwrap(),
+        cuboid().perturbed(&c.physics).unwrap(),
         PhysicsParams::default(),
     )
     .unwrap();
@@ -244,11 +290,15 @@ fn a_randomised_sequence_is_seen_and_pushed_under_its_own_conditions_and_repeats
 
 #[test]
 fn the_widest_ranges_fit_the_worlds_supported_friction_and_a_narrower_world_is_refused() {
-    use pushgen_core::randomisation::{FRICTION_FACTOR_BOUNDS, SENSOR_NOISE_BOUNDS};
+    use pushgen_core::randomisation::{
+        FRICTION_FACTOR_BOUNDS, MASS_FACTOR_BOUNDS, MAX_CENTRE_OF_MASS_SHIFT, SENSOR_NOISE_BOUNDS,
+    };
     let widest = Randomisation {
         sensor_noise: SENSOR_NOISE_BOUNDS,
         table_friction: FRICTION_FACTOR_BOUNDS,
         fingertip_friction: FRICTION_FACTOR_BOUNDS,
+        mass: MASS_FACTOR_BOUNDS,
+        centre_of_mass_shift: MAX_CENTRE_OF_MASS_SHIFT,
     };
     // The default cuboid: every spec the coordinator accepts can be rolled out.
     RolloutPlan::new(world(), expert(), EvalProtocol::default(), 4, widest).unwrap();

@@ -12,7 +12,7 @@ use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::failure::FailureMode;
 use pushgen_sim::mdp::{ExpertPolicy, Solution, StateSpace};
 use pushgen_sim::point_cloud::Segmentation;
-use pushgen_sim::{Body, CuboidParams, CuboidSize, DepthCamera, PhysicsScale, Shape};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, DepthCamera, PhysicsPerturbation, Shape};
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
 use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
@@ -114,11 +114,20 @@ struct EvalArgs {
     #[command(flatten)]
     client: ClientArgs,
     #[command(flatten)]
-    physics: PhysicsScaleArgs,
+    physics: PhysicsPerturbationArgs,
     /// The depth sensor's errors: none (the simulator's perfect camera, as in training) or
     /// kinect (`DepthNoise::KINECT`), drawn per trial from the seed.
     #[arg(long, env = "PUSHGEN_SENSOR_NOISE", value_enum, default_value_t = SensorNoise::None)]
     sensor_noise: SensorNoise,
+    /// Multiplies every figure of the kinect noise (`DepthNoise::scaled`), in [0, 3]: 0.5
+    /// is a sensor half as noisy, 2 one twice as noisy.
+    #[arg(
+        long,
+        env = "PUSHGEN_SENSOR_NOISE_SCALE",
+        default_value_t = 1.0,
+        requires = "sensor_noise"
+    )]
+    sensor_noise_scale: f64,
 }
 
 #[derive(Clone, Copy, PartialEq, ValueEnum)]
@@ -129,7 +138,7 @@ enum SensorNoise {
 
 /// The cuboid's physics off its training world (robustness evaluations).
 #[derive(Args)]
-struct PhysicsScaleArgs {
+struct PhysicsPerturbationArgs {
     /// Multiplies the table-cuboid friction coefficient.
     #[arg(long, env = "PUSHGEN_MU_TABLE_SCALE", default_value_t = 1.0)]
     mu_table_scale: f64,
@@ -139,14 +148,20 @@ struct PhysicsScaleArgs {
     /// Multiplies the cuboid's mass.
     #[arg(long, env = "PUSHGEN_MASS_SCALE", default_value_t = 1.0)]
     mass_scale: f64,
+    /// Shifts the centre of mass along the long axis and across it, as fractions of the
+    /// half-sides, each in [-0.8, 0.8] (e.g. `0.5,0`: halfway to one end).
+    #[arg(long, env = "PUSHGEN_COM_SHIFT", allow_hyphen_values = true, default_value = "0,0",
+          value_parser = pushgen_sim::world::parse_com_shift)]
+    com_shift: [f64; 2],
 }
 
-impl PhysicsScaleArgs {
-    fn scale(&self) -> PhysicsScale {
-        PhysicsScale {
+impl PhysicsPerturbationArgs {
+    fn scale(&self) -> PhysicsPerturbation {
+        PhysicsPerturbation {
             mu_table: self.mu_table_scale,
             mu_finger: self.mu_finger_scale,
             mass: self.mass_scale,
+            com_shift: self.com_shift,
         }
     }
 }
@@ -507,11 +522,17 @@ fn read_checkpoint(path: &Path) -> anyhow::Result<Checkpoint> {
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let (body, protocol) = trial_inputs(&a.trials)?;
     let scale = a.physics.scale();
-    let cuboid = CuboidParams::of(body).scaled(&scale)?;
+    let cuboid = CuboidParams::of(body).perturbed(&scale)?;
+    let [lo, hi] = pushgen_sim::randomisation::SENSOR_NOISE_BOUNDS;
+    ensure!(
+        (lo..=hi).contains(&a.sensor_noise_scale),
+        "--sensor-noise-scale must lie in [{lo}, {hi}], got {}",
+        a.sensor_noise_scale
+    );
     let camera = DepthCamera {
         noise: match a.sensor_noise {
             SensorNoise::None => DepthNoise::NONE,
-            SensorNoise::Kinect => DepthNoise::KINECT,
+            SensorNoise::Kinect => DepthNoise::KINECT.scaled(a.sensor_noise_scale),
         },
         ..DepthCamera::default()
     };

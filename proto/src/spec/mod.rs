@@ -76,19 +76,20 @@ impl SpecError {
 
 /// The spec features a worker of this version understands ([`CampaignSpec::features`]):
 /// `RegisterWorkerRequest::spec_features` declares them.
-pub const SPEC_FEATURES: [&str; 3] = ["randomise", "shape", "dagger"];
+pub const SPEC_FEATURES: [&str; 4] = ["randomise", "shape", "dagger", "randomise-mass"];
 
 /// The features of [`SPEC_FEATURES`] that the spec `p` uses: a worker must declare each to be
 /// given its jobs. A nominal (empty) randomisation and the cuboid use none: a worker that
 /// does not know them runs such jobs exactly as they are meant.
 pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     let mut used = vec![];
-    let randomised = p
+    let randomisation = p
         .rollouts
         .as_ref()
         .and_then(|r| r.randomise.as_ref())
-        .is_some_and(|r| !randomisation_from_proto(r).is_none());
-    if randomised {
+        .map(randomisation_from_proto)
+        .unwrap_or(Randomisation::NONE);
+    if !randomisation.is_none() {
         used.push("randomise");
     }
     if !(p.shape.is_empty() || p.shape == Shape::Cuboid.name()) {
@@ -96,6 +97,9 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     }
     if p.dagger.is_some() {
         used.push("dagger");
+    }
+    if randomisation.randomises_mass() {
+        used.push("randomise-mass");
     }
     used
 }
@@ -105,6 +109,13 @@ fn randomisation_from_proto(r: &v1::Randomisation) -> Randomisation {
         sensor_noise: [r.sensor_noise_min, r.sensor_noise_max],
         table_friction: [r.table_friction_min, r.table_friction_max],
         fingertip_friction: [r.fingertip_friction_min, r.fingertip_friction_max],
+        // A client that predates mass randomisation leaves both ends 0: the nominal mass.
+        mass: if r.mass_min == 0.0 && r.mass_max == 0.0 {
+            Randomisation::NONE.mass
+        } else {
+            [r.mass_min, r.mass_max]
+        },
+        centre_of_mass_shift: r.centre_of_mass_shift,
     }
 }
 
@@ -485,6 +496,9 @@ impl CampaignSpec {
                     table_friction_max: r.table_friction[1],
                     fingertip_friction_min: r.fingertip_friction[0],
                     fingertip_friction_max: r.fingertip_friction[1],
+                    mass_min: r.mass[0],
+                    mass_max: r.mass[1],
+                    centre_of_mass_shift: r.centre_of_mass_shift,
                 }),
             }),
             eval: Some(v1::EvalSettings {
@@ -989,6 +1003,7 @@ mod tests {
             sensor_noise: [0.0, 1.5],
             table_friction: [0.7, 1.3],
             fingertip_friction: [0.7, 1.3],
+            ..Randomisation::NONE
         });
         assert_eq!(
             read(include_str!("../../../docs/specs/paper-randomised.toml")),
@@ -1006,6 +1021,18 @@ mod tests {
         assert_eq!(
             read(include_str!("../../../docs/specs/paper-dagger.toml")),
             dagger
+        );
+        let mut control = dagger.clone();
+        control.name = "paper-dagger-control".into();
+        if let Some(d) = control.dagger.as_mut() {
+            d.sequences_per_size = 1;
+            d.sequences_per_job = 1;
+        }
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-dagger-control.toml"
+            )),
+            control
         );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
@@ -1145,6 +1172,24 @@ mod tests {
         .unwrap();
         assert_eq!(empty.rollouts.randomise, Some(Randomisation::NONE));
         assert_eq!(empty.learned_variant().unwrap(), PAPER_VARIANT);
+        // The mass and the centre of mass: written only when randomised, through both forms.
+        assert!(!s.to_toml().contains("mass"), "{}", s.to_toml());
+        let heavy = CampaignSpec::from_toml(&format!(
+            "{text}mass = [0.5, 2.0]\ncentre_of_mass_shift = 0.3\n"
+        ))
+        .unwrap();
+        let r = heavy.rollouts.randomise.unwrap();
+        assert_eq!((r.mass, r.centre_of_mass_shift), ([0.5, 2.0], 0.3));
+        assert_eq!(CampaignSpec::from_toml(&heavy.to_toml()).unwrap(), heavy);
+        assert_eq!(CampaignSpec::from_proto(&heavy.to_proto()).unwrap(), heavy);
+        assert!(heavy.learned_variant().unwrap().contains("mass x0.5-2"));
+        let e =
+            CampaignSpec::from_toml(&format!("{text}centre_of_mass_shift = 0.95\n")).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("rollouts.randomise.centre_of_mass_shift"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -1187,6 +1232,11 @@ mod tests {
         assert_eq!(s.features(), ["randomise"]);
         s.shape = Shape::Capsule;
         assert_eq!(s.features(), ["randomise", "shape"]);
+        s.rollouts.randomise = Some(Randomisation {
+            mass: [0.5, 2.0],
+            ..Randomisation::NONE
+        });
+        assert_eq!(s.features(), ["randomise", "shape", "randomise-mass"]);
         s.rollouts.randomise = None;
         assert_eq!(s.features(), ["shape"]);
     }

@@ -371,7 +371,21 @@ impl Renderer {
             noise.is_none() || rng.is_some(),
             "depth noise is on: pass a seeded generator to draw it"
         );
-        let qp = self.world.query_pipeline();
+        // Each ray's nearest return among the three surfaces, a tie going to the earlier in
+        // this order (where the object meets the table, the sensor sees the object). Not the
+        // query pipeline: its answer to a tie followed its tree, and the tree the scenes the
+        // renderer had been moved through before, so one renderer could give two pictures
+        // of one scene (measured: 1 pixel of 163,754 in a paper-preset shard, rendered by two
+        // workers).
+        let surfaces = [
+            (SurfaceKind::Cuboid, self.cuboid_collider),
+            (SurfaceKind::Fingertip, self.fingertip),
+            (SurfaceKind::Table, self.table),
+        ]
+        .map(|(kind, handle)| {
+            let collider = &self.world.colliders[handle];
+            (kind, collider.shape(), *collider.position())
+        });
         let max = self.camera.max_range as f32;
         let cos_max_incidence = libm::cos(noise.max_incidence_deg.to_radians()) as f32;
         let grazing_matters = noise.max_incidence_deg < 90.0;
@@ -384,25 +398,26 @@ impl Renderer {
                 let ray = Ray::new(self.frame.eye, dir);
                 // Without the incidence rule the plain cast is used, so that a perfect
                 // sensor's returns stay the ones the golden digests pin.
-                let hit = if grazing_matters {
-                    qp.cast_ray_and_get_normal(&ray, max, true)
-                        .and_then(|(h, i)| {
-                            (i.normal.dot(dir).abs() >= cos_max_incidence)
-                                .then_some((h, i.time_of_impact))
-                        })
-                } else {
-                    qp.cast_ray(&ray, max, true)
-                };
-                let Some((handle, toi)) = hit else {
+                let mut nearest: Option<(SurfaceKind, f32, Option<Vector>)> = None;
+                for (kind, shape, pose) in &surfaces {
+                    let hit = if grazing_matters {
+                        shape
+                            .cast_ray_and_get_normal(pose, &ray, max, true)
+                            .map(|i| (i.time_of_impact, Some(i.normal)))
+                    } else {
+                        shape.cast_ray(pose, &ray, max, true).map(|t| (t, None))
+                    };
+                    if let Some((toi, normal)) = hit
+                        && nearest.is_none_or(|(_, best, _)| toi < best)
+                    {
+                        nearest = Some((*kind, toi, normal));
+                    }
+                }
+                // A return too grazing for the sensor is no return (not the surface behind).
+                let Some((kind, toi, _)) = nearest.filter(|(_, _, normal)| {
+                    normal.is_none_or(|n| n.dot(dir).abs() >= cos_max_incidence)
+                }) else {
                     continue;
-                };
-                let kind = if handle == self.cuboid_collider {
-                    SurfaceKind::Cuboid
-                } else if handle == self.fingertip {
-                    SurfaceKind::Fingertip
-                } else {
-                    debug_assert_eq!(handle, self.table);
-                    SurfaceKind::Table
                 };
                 let along = dir.dot(self.frame.forward);
                 let (toi, depth) = match rng.as_deref_mut() {
@@ -495,8 +510,6 @@ impl Renderer {
             scene.fingertip.y as f32,
             (FINGERTIP_RADIUS + FINGERTIP_TABLE_GAP) as f32,
         ));
-        // The query pipeline reads the broad phase's tree, which only a collision pass refreshes.
-        self.world.detect_collisions(&(), &());
     }
 
     /// Inclusive pixel window (rows, cols) covering the cuboid's projected bounding box, or

@@ -143,6 +143,52 @@ fn no_table_or_fingertip_point_survives_segmentation_and_the_fingertip_occludes(
     assert!(finger.iter().any(|h| unoccluded.is_set(h.row, h.col)));
 }
 
+/// A renderer's picture of a scene does not depend on the scenes it rendered before. The
+/// scenes that matter are ties: a ray meeting the table exactly where the cuboid stands on
+/// it hits both at one distance, and a renderer once let its query tree, shaped by its
+/// history, pick between them (two workers rendered one scene of a shard one pixel apart).
+/// Here each scene puts a cuboid's edge on a ray's table point, and a renderer that has
+/// rendered every other scene before must give the fresh renderer's picture.
+#[test]
+fn a_scene_renders_the_same_whatever_the_renderer_rendered_before() {
+    use rand::Rng;
+    let cam = DepthCamera::default();
+    let p = params();
+    let h = p.size.half_extents();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let scenes: Vec<SceneState> = (0..300)
+        .map(|_| {
+            let (row, col) = (rng.random_range(20..80), rng.random_range(20..80));
+            let d = cam.pixel_ray(row, col);
+            let t = -cam.eye[2] / d[2] as f64;
+            let on_table = Vec2::new(cam.eye[0] + t * d[0] as f64, cam.eye[1] + t * d[1] as f64);
+            let theta: f64 = rng.random_range(0.0..std::f64::consts::PI);
+            // The centre half a short side away from that point, across the long axis: the
+            // point lies on a long side's bottom edge.
+            let across = Vec2::new(-theta.sin(), theta.cos()).scale(h.y);
+            let along =
+                Vec2::new(theta.cos(), theta.sin()).scale(rng.random_range(-0.8..0.8) * h.x);
+            let centre = on_table - across + along;
+            SceneState {
+                cuboid: Pose2::new(centre.x, centre.y, theta),
+                fingertip: centre + Vec2::new(0.0, -0.12),
+            }
+        })
+        .collect();
+    let mut warm = Renderer::new(cam, p);
+    for scene in &scenes {
+        warm.observe(scene, None);
+    }
+    for (i, scene) in scenes.iter().enumerate().rev() {
+        let fresh = Renderer::new(cam, p).observe(scene, None);
+        let again = warm.observe(scene, None);
+        let differing = (again.data.iter().zip(&fresh.data))
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(differing, 0, "scene {i} ({scene:?}): values differ");
+    }
+}
+
 #[test]
 fn a_cuboid_out_of_view_gives_an_empty_image() {
     let mut r = Renderer::new(DepthCamera::default(), params());

@@ -1,5 +1,6 @@
-//! The checkpoints shipped in `models/paper/` (paper-faithful) and `models/paper-randomised/`
-//! (trained on domain-randomised rollouts): each one's files are the bytes its provenance
+//! The checkpoints shipped in `models/paper/` (paper-faithful), `models/paper-randomised/`
+//! (trained on domain-randomised rollouts) and `models/paper-dagger/` (the paper's training
+//! plus a DAgger round, pushgen's best): each one's files are the bytes its provenance
 //! names (the campaign's spec, dataset and checkpoint sha256s), it loads, and evaluated here
 //! it reproduces the Table I rows recorded beside it within their Wilson intervals.
 
@@ -12,7 +13,7 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 
 /// The shipped models, by directory under `models/`.
-const MODELS: &[&str] = &["paper", "paper-randomised"];
+const MODELS: &[&str] = &["paper", "paper-randomised", "paper-dagger"];
 
 fn model_dir(model: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -32,7 +32,7 @@ order = ["nominal", "mu_table_0.7", "mu_table_1.3", "mu_finger_0.7", "mu_finger_
 print("| condition | policy | training sizes | novel sizes | change vs nominal (points) |")
 print("| --- | --- | --- | --- | --- |")
 for cond in order:
-    for policy in ["learned", "baseline"]:
+    for policy in ["learned", "expert", "baseline"]:
         if not any(cells[(cond, policy, sp)][1] for sp in ["training", "novel"]):
             continue
         out = []

@@ -1009,6 +1009,19 @@ mod tests {
             read(include_str!("../../../docs/specs/paper-randomised.toml")),
             randomised
         );
+        let mut heavy = CampaignSpec::paper();
+        heavy.name = "paper-randomised-mass".into();
+        heavy.rollouts.randomise = Some(Randomisation {
+            mass: [0.5, 2.0],
+            centre_of_mass_shift: 0.5,
+            ..Randomisation::NONE
+        });
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-randomised-mass.toml"
+            )),
+            heavy
+        );
         let mut dagger = CampaignSpec::paper();
         dagger.name = "paper-dagger".into();
         dagger.dagger = Some(DaggerSpec {

@@ -35,8 +35,9 @@
 //! through the evaluation harness's trial loop, and every state it visits is recorded with
 //! what the expert would have pushed there (action, state, Q-values) as the label. Its
 //! sequences use the plan's starts and conditions exactly as expert sequences do; a push the
-//! world refuses ends the sequence (it is the learner's error, not a fault), keeping the
-//! states recorded before it.
+//! world refuses ends the sequence (it is the learner's error, not a fault), keeping every
+//! state recorded up to it, the refused one included (with the expert's label: the state is
+//! real, only the learner's push was impossible).
 
 use crate::camera::{DepthCamera, DepthNoise, Observation, Renderer};
 use crate::evaluation::{TrialResult, initial_scene, run_recorded_trial_seen_by, sensor_noise_rng};

@@ -15,7 +15,7 @@ use crate::checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, CheckpointS
 use crate::data::{DataError, ShardInfo, ShardSource};
 use crate::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job, select_checkpoint};
 use crate::policy::LearnedPolicy;
-use crate::train::Control;
+use crate::train::{Control, TrainError};
 use pushgen_agent::{JobContext, JobError, JobExecutor, JobOutcome, split_of};
 use pushgen_artifacts::keys::{
     checkpoint_meta_key, checkpoint_weights_key, checkpoint_weights_key_of_meta,
@@ -359,6 +359,8 @@ async fn train_job(ctx: &JobContext, round: u32, device: Device) -> Result<JobOu
     };
     let reporter = ctx.clone();
     let lost = ctx.lost_flag();
+    // A DAgger round's steps continue its parent's count; its progress is its own steps'.
+    let first_step = spec.first_step;
     let outcome = tokio::task::spawn_blocking(move || {
         // The latest loss-curve point: what the coordinator shows until the next one.
         let mut point: Option<LossPoint> = None;
@@ -369,7 +371,9 @@ async fn train_job(ctx: &JobContext, round: u32, device: Device) -> Result<JobOu
             device,
             parent.as_ref(),
             &mut |p| {
-                reporter.set_progress(p.step as f64 / p.total_steps.max(1) as f64, p.step);
+                let done = p.step.saturating_sub(first_step);
+                let total = p.total_steps.saturating_sub(first_step).max(1);
+                reporter.set_progress(done as f64 / total as f64, p.step);
                 if p.loss_point.is_some() {
                     point = p.loss_point;
                 }
@@ -393,7 +397,14 @@ async fn train_job(ctx: &JobContext, round: u32, device: Device) -> Result<JobOu
     .await
     .map_err(|e| JobError::permanent(format!("training panicked: {e}")))?;
     let (result, checkpoints) = outcome;
-    let outcome = result.map_err(|e| JobError::Retryable(anyhow::Error::new(e)))?;
+    // A configuration or a parent checkpoint that does not fit fails the same way on every
+    // attempt: no retry, so that its error is the campaign's.
+    let outcome = result.map_err(|e| match e {
+        TrainError::Config(_) | TrainError::Incompatible { .. } => {
+            JobError::Permanent(anyhow::Error::new(e))
+        }
+        e => JobError::Retryable(anyhow::Error::new(e)),
+    })?;
     if outcome.stopped {
         return Err(JobError::LeaseLost);
     }

@@ -341,7 +341,7 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
         dataset_sha256: (dataset.shards > 0).then(|| partial.dataset_sha256()),
     };
     let table = Table1::build(&records, dataset, &provenance)?;
-    let losses = final_loss_curve(ctx, &inputs).await?;
+    let losses = final_loss_curve(ctx, &inputs, &records).await?;
     let batch_size = ctx.spec.train.map_or(0, |t| u64::from(t.batch_size));
     let rendered = RenderedReport::render(
         table,
@@ -369,20 +369,50 @@ async fn report(ctx: &JobContext) -> Result<JobOutcome, JobError> {
     })
 }
 
-/// The loss curve of the campaign's last checkpoint (the highest step), if it trained.
+/// The loss curve the report plots, if the campaign trained: that of the training run whose
+/// checkpoint the learned column evaluated, read from the run's last checkpoint. A run is the
+/// checkpoints of one `train` job, which share `training.first_step`; DAgger rounds write
+/// theirs beside round 0's, and a round that continued an early checkpoint can end below
+/// round 0's last step, so the highest step alone could be another round's. With no learned
+/// column, the highest step's.
 async fn final_loss_curve(
     ctx: &JobContext,
     inputs: &[ArtifactRef],
+    records: &[EvalRecord],
 ) -> Result<Option<Vec<LossPoint>>, JobError> {
-    let Some(meta) = inputs
+    let mut metas: Vec<&ArtifactRef> = inputs
         .iter()
         .filter(|r| r.kind == ArtifactKind::CheckpointMeta)
-        .max_by_key(|r| parse_checkpoint_key(&r.key))
-    else {
-        return Ok(None);
+        .collect();
+    metas.sort_by_key(|r| (parse_checkpoint_key(&r.key), r.key.clone()));
+    let first_step_of = |json: &[u8]| {
+        serde_json::from_slice::<serde_json::Value>(json)
+            .ok()
+            .and_then(|v| v["training"]["first_step"].as_u64())
+            .unwrap_or(0)
     };
-    let json = ctx.store.get_verified(meta).await?;
-    Ok(Some(losses_of_checkpoint_meta(&meta.key, &json)?))
+    let evaluated = records
+        .iter()
+        .filter(|r| r.summary.policy == "learned")
+        .flat_map(|r| &r.policy_artifacts)
+        .find(|a| a.kind == ArtifactKind::CheckpointMeta);
+    // Records name their artifacts below the campaign's prefix, the inputs in full.
+    let evaluated = evaluated.and_then(|e| {
+        metas
+            .iter()
+            .find(|m| pushgen_artifacts::keys::campaign_relative_key(&m.key) == e.key)
+    });
+    let run = match evaluated {
+        Some(e) => Some(first_step_of(&ctx.store.get_verified(e).await?)),
+        None => None,
+    };
+    for meta in metas.iter().rev() {
+        let json = ctx.store.get_verified(meta).await?;
+        if run.is_none_or(|r| first_step_of(&json) == r) {
+            return Ok(Some(losses_of_checkpoint_meta(&meta.key, &json)?));
+        }
+    }
+    Ok(None)
 }
 
 /// Deletes every object under the campaign's `checkpoints/` that no registered artifact

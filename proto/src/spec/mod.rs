@@ -372,9 +372,15 @@ impl CampaignSpec {
         }
         let jobs = self.job_count();
         if jobs > MAX_JOBS {
+            // Name the stage with the most jobs a size (DAgger's: over all its rounds).
             let per_size_t = self.mdp.transitions_jobs_per_size();
             let per_size_r = self.rollouts.rollouts_jobs_per_size();
-            let field = if per_size_t >= per_size_r {
+            let per_size_d = self
+                .dagger
+                .map_or(0, |d| d.rounds as usize * d.jobs_per_size());
+            let field = if per_size_d > per_size_t.max(per_size_r) {
+                "dagger.sequences_per_job"
+            } else if per_size_t >= per_size_r {
                 "mdp.states_per_job"
             } else {
                 "rollouts.sequences_per_job"
@@ -1125,6 +1131,19 @@ mod tests {
         let mut no_train = s.clone();
         no_train.train = None;
         assert_eq!(no_train.validate().unwrap_err().field, "dagger");
+        // Too many DAgger jobs: the error names DAgger's field, not another stage's.
+        let mut huge = CampaignSpec::smoke();
+        huge.dagger = Some(DaggerSpec {
+            rounds: 1,
+            sequences_per_size: 1_000_000,
+            sequences_per_job: 1,
+            steps: 10,
+            learning_rate: None,
+        });
+        assert_eq!(
+            huge.validate().unwrap_err().field,
+            "dagger.sequences_per_job"
+        );
         assert_eq!(s.with_no_train().dagger, None);
     }
 

@@ -124,6 +124,12 @@ pub enum Error {
         /// What was wrong.
         reason: String,
     },
+    /// A job that reads one expert was given none, or several.
+    #[error("expected one expert among the job's inputs, got {count}")]
+    ExpertInputs {
+        /// How many experts the inputs hold.
+        count: usize,
+    },
     /// A report could not be built or drawn.
     #[error("report: {reason}")]
     Report {

@@ -3,7 +3,7 @@
 //! verified against its recorded sha256 and checked to be the expert of the object the job
 //! pushes.
 
-use crate::{ArtifactRef, ArtifactStore, Error, Result};
+use crate::{ArtifactKind, ArtifactRef, ArtifactStore, Error, Result};
 use pushgen_sim::Body;
 use pushgen_sim::mdp::Solution;
 
@@ -27,4 +27,26 @@ pub async fn read_expert(store: &ArtifactStore, r: &ArtifactRef, body: Body) -> 
         )));
     }
     Ok(solution)
+}
+
+/// The one expert among a job's `inputs` (the others are skipped), read by [`read_expert`].
+///
+/// # Errors
+///
+/// [`Error::ExpertInputs`] unless exactly one input is an expert, else [`read_expert`]'s.
+pub async fn read_the_expert(
+    store: &ArtifactStore,
+    inputs: &[ArtifactRef],
+    body: Body,
+) -> Result<Solution> {
+    let experts: Vec<&ArtifactRef> = inputs
+        .iter()
+        .filter(|r| r.kind == ArtifactKind::Expert)
+        .collect();
+    let [expert] = experts[..] else {
+        return Err(Error::ExpertInputs {
+            count: experts.len(),
+        });
+    };
+    read_expert(store, expert, body).await
 }

@@ -16,7 +16,7 @@ pub mod store;
 
 pub use error::{Error, Result};
 pub use eval::{EvalRecord, Split};
-pub use expert::read_expert;
+pub use expert::{read_expert, read_the_expert};
 pub use manifest::{
     DatasetCounts, Manifest, ManifestEntry, VerifySummary, dataset_sha256, verify_manifest,
 };

@@ -22,7 +22,7 @@ use pushgen_artifacts::keys::{
     parse_checkpoint_key,
 };
 use pushgen_artifacts::{
-    ArtifactKind, ArtifactRef, ArtifactStore, EvalRecord, ShardWriter, read_expert,
+    ArtifactKind, ArtifactRef, ArtifactStore, EvalRecord, ShardWriter, read_the_expert,
 };
 use pushgen_proto::{JobParams, derive_seed, v1};
 use pushgen_sim::evaluation::TrialResult;
@@ -448,15 +448,8 @@ async fn dagger_job(
             d.sequences_per_size
         )));
     }
-    let experts = ctx.inputs(ArtifactKind::Expert)?;
-    let [expert_ref] = &experts[..] else {
-        return Err(JobError::permanent(format!(
-            "expected one expert among the inputs, got {}",
-            experts.len()
-        )));
-    };
     let body = pushgen_sim::Body::new(ctx.spec.shape, size);
-    let solution = Arc::new(read_expert(&ctx.store, expert_ref, body).await?);
+    let solution = Arc::new(read_the_expert(&ctx.store, &ctx.all_inputs()?, body).await?);
     let chosen = chosen_checkpoint(ctx).await?;
     let policy_key = chosen.meta.key.clone();
     let spec = ctx.spec.clone();

@@ -14,7 +14,7 @@ use pushgen_artifacts::keys::{
 use pushgen_artifacts::report::{LossPoint, losses_of_checkpoint_meta};
 use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, DatasetCounts, EvalRecord, Manifest, Provenance, RenderedReport,
-    ShardWriter, Table1, example_strips, read_expert,
+    ShardWriter, Table1, example_strips, read_the_expert,
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
@@ -178,14 +178,8 @@ async fn solve(ctx: &JobContext, size: CuboidSize) -> Result<JobOutcome, JobErro
 /// Loads the expert among the job's inputs and checks it is that of `size` (in the spec's
 /// shape).
 async fn load_expert(ctx: &JobContext, size: CuboidSize) -> Result<Solution, JobError> {
-    let inputs = ctx.inputs(ArtifactKind::Expert)?;
-    let [r] = &inputs[..] else {
-        return Err(JobError::permanent(format!(
-            "expected one expert among the inputs, got {}",
-            inputs.len()
-        )));
-    };
-    Ok(read_expert(&ctx.store, r, Body::new(ctx.spec.shape, size)).await?)
+    let inputs = ctx.all_inputs()?;
+    Ok(read_the_expert(&ctx.store, &inputs, Body::new(ctx.spec.shape, size)).await?)
 }
 
 /// The nominal world of `body`.

@@ -754,11 +754,12 @@ fn a_sigkilled_worker_is_restarted_and_the_campaign_keeps_its_bytes() {
         .trim_end_matches(')')
         .parse()
         .unwrap();
-    assert_eq!(
-        up.child_named("worker-0"),
-        Some(restarted),
-        "{}",
-        up.log_text()
+    // The launcher prints the pid as soon as the spawn returns; the child's command line can
+    // lag that by a moment on a loaded machine, so wait (bounded) for it to show.
+    wait_for(
+        "the restarted worker-0 among the children",
+        Duration::from_secs(10),
+        || (up.child_named("worker-0") == Some(restarted)).then_some(()),
     );
     assert_eq!(watch_json(&d, &id)["state"], "succeeded");
     // The coordinator and the other worker were never restarted.

@@ -28,7 +28,8 @@ for r in rows:
         c[2] += r["mean_travel_m"] * r["successes"]
         c[3] += r["successes"]
 order = ["nominal", "mu_table_0.7", "mu_table_1.3", "mu_finger_0.7", "mu_finger_1.3",
-         "mass_0.5", "mass_2", "com_along_0.5", "com_across_0.5", "kinect_noise"]
+         "mass_0.5", "mass_2", "com_along_0.5", "com_across_0.5", "kinect_noise",
+         "randomised", "randomised_with_sensor"]
 print("| condition | policy | training sizes | novel sizes | change vs nominal (points) |")
 print("| --- | --- | --- | --- | --- |")
 for cond in order:

@@ -5,11 +5,10 @@ use crate::expert;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use pushgen_sim::baseline::BaselinePolicy;
-use pushgen_sim::evaluation::{EvalProtocol, evaluate};
+use pushgen_sim::cli::PhysicsArgs;
+use pushgen_sim::evaluation::{EvalProtocol, evaluate_in};
 use pushgen_sim::mdp::ExpertPolicy;
-use pushgen_sim::{
-    Body, CuboidParams, CuboidSize, PhysicsParams, PhysicsPerturbation, PushWorld, Shape,
-};
+use pushgen_sim::{Body, CuboidSize, DepthCamera, Shape};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -44,20 +43,8 @@ pub struct EvalArgs {
     /// Directory of the expert (from `pushgen expert build`).
     #[arg(long, env = "PUSHGEN_EXPERT")]
     expert: Option<PathBuf>,
-    /// Multiplies the table-cuboid friction coefficient (robustness: off the training world).
-    #[arg(long, env = "PUSHGEN_MU_TABLE_SCALE", default_value_t = 1.0)]
-    mu_table_scale: f64,
-    /// Multiplies the fingertip-cuboid friction coefficient.
-    #[arg(long, env = "PUSHGEN_MU_FINGER_SCALE", default_value_t = 1.0)]
-    mu_finger_scale: f64,
-    /// Multiplies the cuboid's mass.
-    #[arg(long, env = "PUSHGEN_MASS_SCALE", default_value_t = 1.0)]
-    mass_scale: f64,
-    /// Shifts the centre of mass along the long axis and across it, as fractions of the
-    /// half-sides, each in [-0.8, 0.8] (e.g. `0.5,0`: halfway to one end).
-    #[arg(long, env = "PUSHGEN_COM_SHIFT", allow_hyphen_values = true, default_value = "0,0",
-          value_parser = pushgen_sim::world::parse_com_shift)]
-    com_shift: [f64; 2],
+    #[command(flatten)]
+    physics: PhysicsArgs,
     /// Print one JSON object.
     #[arg(long, env = "PUSHGEN_JSON")]
     json: bool,
@@ -74,16 +61,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         (1..=1000).contains(&a.push_budget),
         "--push-budget must be between 1 and 1000"
     );
-    let scale = PhysicsPerturbation {
-        mu_table: a.mu_table_scale,
-        mu_finger: a.mu_finger_scale,
-        mass: a.mass_scale,
-        com_shift: a.com_shift,
-    };
-    let world = PushWorld::new(
-        CuboidParams::of(body).perturbed(&scale)?,
-        PhysicsParams::default(),
-    )?;
+    let world = a.physics.world(body)?;
+    let worlds = a.physics.trial_worlds(&world, DepthCamera::default())?;
     let protocol = EvalProtocol {
         trials: a.trials,
         seed: a.seed,
@@ -91,21 +70,19 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         ..EvalProtocol::default()
     };
     let summary = match a.policy {
-        PolicyKind::Baseline => evaluate(&world, || BaselinePolicy::new(body), &protocol),
+        PolicyKind::Baseline => evaluate_in(&worlds, || BaselinePolicy::new(body), &protocol),
         PolicyKind::Expert => {
             let dir = a
                 .expert
                 .as_ref()
                 .context("--policy expert needs --expert DIR (from `pushgen expert build`)")?;
             let sol = Arc::new(expert::load(dir, body)?);
-            evaluate(&world, || ExpertPolicy::new(sol.clone()), &protocol)
+            evaluate_in(&worlds, || ExpertPolicy::new(sol.clone()), &protocol)
         }
     };
     if a.json {
         let mut json = summary.to_json();
-        if !scale.is_none() {
-            json["physics_scale"] = serde_json::to_value(scale)?;
-        }
+        a.physics.describe_in(&mut json);
         println!("{json}");
     } else {
         println!("{}", summary.table_row());

@@ -166,12 +166,60 @@ fn an_off_centre_mass_turns_a_centre_push_and_eval_names_the_shift() {
     );
     let eval: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(
-        eval["physics_scale"]["com_shift"],
+        eval["physics_perturbation"]["com_shift"],
         serde_json::json!([-0.5, 0.25])
     );
     let out = baseline_with_shift("0.9,0");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("com_shift"));
+}
+
+/// `--randomise` gives every trial physics of its own, drawn from the seed: the same command
+/// gives the same trials, the evaluation says what it drew from, and the trials differ from
+/// the nominal world's. A range the object cannot take is refused before any trial.
+#[test]
+fn eval_randomise_draws_each_trials_physics_from_the_seed() {
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval", "--policy", "baseline", "--size", "6x14", "--trials", "8", "--json",
+        ];
+        args.extend_from_slice(extra);
+        pushgen(&args)
+    };
+    let ranges = "table_friction = [0.3, 2.5], mass = [0.5, 2.0], centre_of_mass_shift = 0.7";
+    let randomised = eval(&["--randomise", ranges]);
+    assert!(
+        randomised.status.success(),
+        "{}",
+        String::from_utf8_lossy(&randomised.stderr)
+    );
+    assert_eq!(randomised.stdout, eval(&["--randomise", ranges]).stdout);
+    let json: serde_json::Value = serde_json::from_slice(&randomised.stdout).unwrap();
+    assert_eq!(
+        json["randomisation"]["table_friction"],
+        serde_json::json!([0.3, 2.5])
+    );
+    assert_eq!(json["randomisation"]["centre_of_mass_shift"], 0.7);
+    let nominal = eval(&[]);
+    assert!(nominal.status.success());
+    let nominal: serde_json::Value = serde_json::from_slice(&nominal.stdout).unwrap();
+    assert!(nominal.get("randomisation").is_none());
+    assert_ne!(json["mean_travel_m"], nominal["mean_travel_m"]);
+
+    let unknown = eval(&["--randomise", "friction = [0.7, 1.3]"]);
+    assert!(!unknown.status.success());
+    let err = String::from_utf8_lossy(&unknown.stderr);
+    assert!(err.contains("[rollouts.randomise]"), "{err}");
+    // A fixed shift of 0.5 plus draws of up to 0.5 could put the centre of mass outside.
+    let too_far = eval(&[
+        "--com-shift",
+        "0.5,0",
+        "--randomise",
+        "centre_of_mass_shift = 0.5",
+    ]);
+    assert!(!too_far.status.success());
+    let err = String::from_utf8_lossy(&too_far.stderr);
+    assert!(err.contains("com"), "{err}");
 }
 
 #[test]

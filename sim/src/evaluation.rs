@@ -23,15 +23,29 @@
 //! succeeds as soon as the cuboid's orientation is in the goal region after a push. An error
 //! from the policy or the world ends the trial as a failure and keeps the message. Travel is
 //! the approach length plus the push length, summed over the trial.
+//!
+//! # Per-trial conditions
+//!
+//! [`TrialWorlds`] runs each trial in a world of its own: with a [`Randomisation`], trial `i`
+//! is pushed under the physics and seen through the sensor noise that [`trial_conditions`]
+//! draws for index `i` (stream `2^62 + i` of the protocol's seed), exactly as sequence `i` of
+//! a randomised data set is (`crate::rollout`). The drawn friction and mass factors multiply,
+//! and the drawn centre-of-mass shift adds to, whatever the nominal world already has; the
+//! drawn sensor noise replaces the camera's own only where the sensor-noise range is not
+//! `[0, 0]`. The initial scenes do not depend on the draws.
 
-use crate::camera::{DepthCamera, Renderer};
+use crate::camera::{DepthCamera, DepthNoise, Renderer};
 use crate::geometry::{Footprint, Pose2, Shape, Vec2, in_goal_region};
 use crate::policy::Policy;
-use crate::world::{FINGERTIP_RADIUS, PushWorld, SceneState};
+use crate::world::{
+    CuboidParams, FINGERTIP_RADIUS, PhysicsPerturbation, PushWorld, SceneState, SimError,
+};
+pub use pushgen_core::Randomisation;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
 /// z of the two-sided 95% normal quantile, for the Wilson score interval.
 pub const Z95: f64 = 1.959964;
@@ -203,6 +217,160 @@ pub fn sensor_noise_rng(seed: u64, index: u64) -> ChaCha8Rng {
     rng
 }
 
+/// The sensor and physics one trial (or one sequence of a data set) runs under.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrialConditions {
+    /// The sensor's errors.
+    pub noise: DepthNoise,
+    /// The physics' multipliers and centre-of-mass shift.
+    pub physics: PhysicsPerturbation,
+}
+
+/// The conditions of trial (or sequence) `index` under `seed`, drawn from `randomisation`
+/// (stream `2^62 + index`): the sensor-noise factor, the table's and the fingertip's friction
+/// factors, the mass factor, then the centre-of-mass shift along and across, each uniform in
+/// its range. A fixed range draws nothing, so ranges added later leave earlier draws alone.
+pub fn trial_conditions(randomisation: &Randomisation, seed: u64, index: u64) -> TrialConditions {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream((1 << 62) | index);
+    let mut uniform = |[lo, hi]: [f64; 2]| {
+        if lo == hi {
+            lo
+        } else {
+            rng.random_range(lo..=hi)
+        }
+    };
+    let noise = DepthNoise::KINECT.scaled(uniform(randomisation.sensor_noise));
+    let mu_table = uniform(randomisation.table_friction);
+    let mu_finger = uniform(randomisation.fingertip_friction);
+    let mass = uniform(randomisation.mass);
+    let s = randomisation.centre_of_mass_shift;
+    let along = uniform([-s, s]);
+    let across = uniform([-s, s]);
+    let physics = PhysicsPerturbation {
+        mu_table,
+        mu_finger,
+        mass,
+        com_shift: [along, across],
+    };
+    TrialConditions { noise, physics }
+}
+
+/// Checks `randomisation`'s ranges and that every friction, mass and centre of mass it can
+/// draw is one the simulator accepts for `cuboid`, so that a plan or an evaluation is refused
+/// before its first trial rather than failing halfway. The accepted set is a box, so its
+/// corners decide.
+///
+/// # Errors
+///
+/// [`SimError::InvalidParameter`] naming the range out of bounds, or the parameter that a
+/// range's end would put outside the supported range.
+pub fn check_randomisation(
+    cuboid: &CuboidParams,
+    randomisation: &Randomisation,
+) -> Result<(), SimError> {
+    randomisation
+        .validate()
+        .map_err(|e| SimError::InvalidParameter {
+            name: e.field,
+            message: e.message,
+        })?;
+    let s = randomisation.centre_of_mass_shift;
+    for mu_table in randomisation.table_friction {
+        for mu_finger in randomisation.fingertip_friction {
+            for mass in randomisation.mass {
+                for along in [-s, s] {
+                    for across in [-s, s] {
+                        cuboid.perturbed(&PhysicsPerturbation {
+                            mu_table,
+                            mu_finger,
+                            mass,
+                            com_shift: [along, across],
+                        })?;
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The worlds an evaluation's trials run in: a nominal world and camera and, optionally, a
+/// [`Randomisation`] that gives each trial its own physics and sensor noise (see the module
+/// documentation).
+#[derive(Clone, Copy)]
+pub struct TrialWorlds<'a> {
+    nominal: &'a PushWorld,
+    camera: DepthCamera,
+    randomisation: Randomisation,
+}
+
+impl<'a> TrialWorlds<'a> {
+    /// Every trial in `world`, seen by `camera`.
+    pub fn fixed(world: &'a PushWorld, camera: DepthCamera) -> Self {
+        Self {
+            nominal: world,
+            camera,
+            randomisation: Randomisation::NONE,
+        }
+    }
+
+    /// Each trial in `world` under conditions drawn from `randomisation`.
+    ///
+    /// # Errors
+    ///
+    /// As [`check_randomisation`].
+    pub fn randomised(
+        world: &'a PushWorld,
+        camera: DepthCamera,
+        randomisation: Randomisation,
+    ) -> Result<Self, SimError> {
+        check_randomisation(world.cuboid(), &randomisation)?;
+        Ok(Self {
+            nominal: world,
+            camera,
+            randomisation,
+        })
+    }
+
+    /// The world every trial's conditions are applied to.
+    pub fn nominal(&self) -> &'a PushWorld {
+        self.nominal
+    }
+
+    /// The ranges each trial's conditions are drawn from.
+    pub fn randomisation(&self) -> &Randomisation {
+        &self.randomisation
+    }
+
+    /// The world and camera of trial `index` under `seed` (the nominal ones, borrowed, when
+    /// nothing is randomised).
+    ///
+    /// # Errors
+    ///
+    /// The world's error for a drawn condition it does not support (not reached for worlds
+    /// made by [`TrialWorlds::randomised`], which checked every corner).
+    pub fn trial(
+        &self,
+        seed: u64,
+        index: u64,
+    ) -> Result<(Cow<'a, PushWorld>, DepthCamera), SimError> {
+        if self.randomisation.is_none() {
+            return Ok((Cow::Borrowed(self.nominal), self.camera));
+        }
+        let conditions = trial_conditions(&self.randomisation, seed, index);
+        let world = PushWorld::new(
+            self.nominal.cuboid().perturbed(&conditions.physics)?,
+            *self.nominal.physics(),
+        )?;
+        let mut camera = self.camera;
+        if self.randomisation.sensor_noise != [0.0, 0.0] {
+            camera.noise = conditions.noise;
+        }
+        Ok((Cow::Owned(world), camera))
+    }
+}
+
 /// Whether `p` satisfies the protocol's initial fingertip rule for the footprint `fp`.
 fn start_is_valid(fp: &Footprint, protocol: &EvalProtocol, p: Vec2) -> bool {
     let gap = fp.distance_to_point(p) - FINGERTIP_RADIUS;
@@ -305,6 +473,32 @@ pub fn run_recorded_trial_seen_by<P: Policy>(
     (result, frames)
 }
 
+/// Trial `index` of `protocol` in its world of `worlds` ([`TrialWorlds::trial`]), recorded as
+/// [`run_recorded_trial_seen_by`] records it. A world that cannot be built for the trial ends
+/// it before its first push, as a failure carrying the world's error.
+pub fn run_recorded_trial_in<P: Policy>(
+    worlds: &TrialWorlds<'_>,
+    policy: &mut P,
+    protocol: &EvalProtocol,
+    index: usize,
+) -> (TrialResult, Vec<SceneState>) {
+    match worlds.trial(protocol.seed, index as u64) {
+        Ok((world, camera)) => run_recorded_trial_seen_by(&world, &camera, policy, protocol, index),
+        Err(e) => {
+            let scene = initial_scene(worlds.nominal(), protocol, index);
+            let result = TrialResult {
+                index,
+                success: false,
+                pushes: 0,
+                travel_m: 0.0,
+                final_ori_deg: scene.cuboid.ori_deg(),
+                error: Some(e.to_string()),
+            };
+            (result, vec![scene])
+        }
+    }
+}
+
 /// Runs every trial of `protocol` in parallel, each with its own policy from `make_policy`.
 ///
 /// Results are ordered by trial index and every trial depends only on (seed, index), so the
@@ -326,9 +520,20 @@ pub fn evaluate_seen_by<P: Policy, F: Fn() -> P + Sync>(
     make_policy: F,
     protocol: &EvalProtocol,
 ) -> EvalSummary {
+    evaluate_in(&TrialWorlds::fixed(world, *camera), make_policy, protocol)
+}
+
+/// [`evaluate`] with each trial in its world of `worlds` (per-trial physics and sensor noise
+/// when they are randomised; see the module documentation).
+pub fn evaluate_in<P: Policy, F: Fn() -> P + Sync>(
+    worlds: &TrialWorlds<'_>,
+    make_policy: F,
+    protocol: &EvalProtocol,
+) -> EvalSummary {
+    let world = worlds.nominal();
     let (results, mut frames): (Vec<TrialResult>, Vec<Vec<SceneState>>) = (0..protocol.trials)
         .into_par_iter()
-        .map(|i| run_recorded_trial_seen_by(world, camera, &mut make_policy(), protocol, i))
+        .map(|i| run_recorded_trial_in(worlds, &mut make_policy(), protocol, i))
         .unzip();
     let example = results
         .iter()

@@ -9,6 +9,8 @@
 pub mod actions;
 pub mod baseline;
 pub mod camera;
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod evaluation;
 pub mod failure;
 pub mod geometry;

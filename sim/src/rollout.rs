@@ -25,8 +25,10 @@
 //! by a factor, the table's and fingertip's friction and the mass multiplied by factors, each
 //! uniform in its range, and the centre of mass shifted along each axis uniformly within the
 //! largest shift (drawn in that order; a fixed range draws nothing, so specs without the mass
-//! ranges draw exactly what they drew before those existed). The draw uses stream `2^62 + i` of the protocol's seed and the sensor noise
-//! stream `2^63 + i` (as an evaluation trial's does), so a sequence's data depends only on
+//! ranges draw exactly what they drew before those existed). Sequence `i`'s world is trial
+//! `i`'s of a randomised evaluation ([`crate::evaluation::TrialWorlds`],
+//! [`crate::evaluation::trial_conditions`]): stream `2^62 + i` of the protocol's seed for the
+//! draw and `2^63 + i` for the sensor noise, so a sequence's data depends only on
 //! (seed, size, i), never on how sequences are split into jobs. The initial scenes are those
 //! of the unrandomised data set, and with randomisation off the rollouts are exactly
 //! [`expert_rollout`]'s.
@@ -39,16 +41,18 @@
 //! state recorded up to it, the refused one included (with the expert's label: the state is
 //! real, only the learner's push was impossible).
 
-use crate::camera::{DepthCamera, DepthNoise, Observation, Renderer};
-use crate::evaluation::{TrialResult, initial_scene, run_recorded_trial_seen_by, sensor_noise_rng};
+use crate::camera::{DepthCamera, Observation, Renderer};
+use crate::evaluation::{
+    TrialConditions, TrialResult, TrialWorlds, check_randomisation, initial_scene,
+    run_recorded_trial_seen_by, sensor_noise_rng, trial_conditions,
+};
 use crate::geometry::Body;
 use crate::geometry::{Vec2, in_goal_region};
 use crate::mdp::{ACTIONS, ExpertPolicy};
 use crate::policy::{Policy, PolicyError, PolicyStep};
-use crate::world::{PhysicsPerturbation, PushWorld, SceneState, SimError};
+use crate::world::{PushWorld, SceneState, SimError};
 use pushgen_core::EvalProtocol;
 pub use pushgen_core::Randomisation;
-use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// One recorded step of a rollout.
@@ -133,47 +137,6 @@ fn rollout_seen(
     })
 }
 
-/// The sensor and physics one sequence is rolled out under.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SequenceConditions {
-    /// The sensor's errors.
-    pub noise: DepthNoise,
-    /// The physics' multipliers.
-    pub physics: PhysicsPerturbation,
-}
-
-/// The conditions of sequence `sequence` under `seed`, drawn from `randomisation` (stream
-/// `2^62 + sequence`).
-pub fn sequence_conditions(
-    randomisation: &Randomisation,
-    seed: u64,
-    sequence: u64,
-) -> SequenceConditions {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream((1 << 62) | sequence);
-    let mut uniform = |[lo, hi]: [f64; 2]| {
-        if lo == hi {
-            lo
-        } else {
-            rng.random_range(lo..=hi)
-        }
-    };
-    let noise = DepthNoise::KINECT.scaled(uniform(randomisation.sensor_noise));
-    let mu_table = uniform(randomisation.table_friction);
-    let mu_finger = uniform(randomisation.fingertip_friction);
-    let mass = uniform(randomisation.mass);
-    let s = randomisation.centre_of_mass_shift;
-    let along = uniform([-s, s]);
-    let across = uniform([-s, s]);
-    let physics = PhysicsPerturbation {
-        mu_table,
-        mu_finger,
-        mass,
-        com_shift: [along, across],
-    };
-    SequenceConditions { noise, physics }
-}
-
 /// A data set's expert rollouts: the nominal world, the expert, the protocol whose initial
 /// scenes the sequences start from, the push limit and the randomisation (see the module
 /// documentation). Shared by the worker's `rollouts` jobs and `pushgen-trainer gen-data`.
@@ -199,28 +162,7 @@ impl RolloutPlan {
         max_steps: usize,
         randomisation: Randomisation,
     ) -> Result<Self, SimError> {
-        randomisation
-            .validate()
-            .map_err(|e| SimError::InvalidParameter {
-                name: e.field,
-                message: e.message,
-            })?;
-        // Every friction, mass and centre of mass a sequence can draw must be one the world
-        // accepts: refuse the plan now rather than fail a sequence halfway through a job.
-        // The accepted set is a box, so its corners decide.
-        let s = randomisation.centre_of_mass_shift;
-        for mu_table in randomisation.table_friction {
-            for mu_finger in randomisation.fingertip_friction {
-                for mass in randomisation.mass {
-                    world.cuboid().perturbed(&PhysicsPerturbation {
-                        mu_table,
-                        mu_finger,
-                        mass,
-                        com_shift: [s, s],
-                    })?;
-                }
-            }
-        }
+        check_randomisation(world.cuboid(), &randomisation)?;
         Ok(Self {
             world,
             expert,
@@ -236,8 +178,14 @@ impl RolloutPlan {
     }
 
     /// The conditions sequence `sequence` is rolled out under.
-    pub fn conditions(&self, sequence: u64) -> SequenceConditions {
-        sequence_conditions(&self.randomisation, self.protocol.seed, sequence)
+    pub fn conditions(&self, sequence: u64) -> TrialConditions {
+        trial_conditions(&self.randomisation, self.protocol.seed, sequence)
+    }
+
+    /// The worlds of this plan's sequences: sequence `i` is trial `i` of them.
+    fn worlds(&self) -> TrialWorlds<'_> {
+        TrialWorlds::randomised(&self.world, DepthCamera::default(), self.randomisation)
+            .expect("RolloutPlan::new checked the randomisation against this world")
     }
 
     /// Rolls sequence `sequence` out (with `renderer` from [`RolloutPlan::renderer`]).
@@ -248,14 +196,10 @@ impl RolloutPlan {
     /// world's supported range.
     pub fn rollout(&self, renderer: &mut Renderer, sequence: u64) -> Result<Rollout, SimError> {
         let start = initial_scene(&self.world, &self.protocol, sequence as usize);
-        // Without randomisation the conditions are the perfect sensor and friction factors of
-        // exactly 1, so this is the nominal world and no noise generator: the same bytes.
-        let conditions = self.conditions(sequence);
-        let world = PushWorld::new(
-            self.world.cuboid().perturbed(&conditions.physics)?,
-            *self.world.physics(),
-        )?;
-        renderer.set_noise(conditions.noise);
+        // Without randomisation this is the nominal world and the perfect sensor, with no
+        // noise generator: the same bytes as before randomisation existed.
+        let (world, camera) = self.worlds().trial(self.protocol.seed, sequence)?;
+        renderer.set_noise(camera.noise);
         let mut noise = sensor_noise_rng(self.protocol.seed, sequence);
         rollout_seen(
             &world,
@@ -263,7 +207,7 @@ impl RolloutPlan {
             &self.expert,
             start,
             self.max_steps,
-            (!conditions.noise.is_none()).then_some(&mut noise),
+            (!camera.noise.is_none()).then_some(&mut noise),
         )
     }
 
@@ -281,15 +225,7 @@ impl RolloutPlan {
         learner: &mut P,
         sequence: u64,
     ) -> Result<(Rollout, TrialResult), SimError> {
-        let conditions = self.conditions(sequence);
-        let world = PushWorld::new(
-            self.world.cuboid().perturbed(&conditions.physics)?,
-            *self.world.physics(),
-        )?;
-        let camera = DepthCamera {
-            noise: conditions.noise,
-            ..DepthCamera::default()
-        };
+        let (world, camera) = self.worlds().trial(self.protocol.seed, sequence)?;
         let protocol = EvalProtocol {
             push_budget: self.max_steps,
             ..self.protocol

@@ -284,3 +284,73 @@ fn a_noisy_sensor_is_drawn_per_trial_from_the_seed_and_a_perfect_one_changes_not
         "grazing and edge returns are dropped"
     );
 }
+
+/// Per-trial physics: trial `i` of a randomised evaluation is the nominal trial run in the
+/// world `trial_conditions` draws for `i`, so a trial alone equals the same trial inside the
+/// evaluation; different trials get different worlds; no randomisation is the fixed world;
+/// and a range that could draw an unsupported object is refused before any trial.
+#[test]
+fn randomised_trials_each_run_in_the_world_drawn_for_their_index() {
+    use pushgen_sim::DepthCamera;
+    use pushgen_sim::evaluation::{
+        Randomisation, TrialWorlds, evaluate_in, run_recorded_trial_in, run_recorded_trial_seen_by,
+        trial_conditions,
+    };
+    let w = world();
+    let p = protocol(6);
+    let camera = DepthCamera::default();
+    let ranges = Randomisation {
+        table_friction: [0.4, 2.0],
+        mass: [0.5, 2.0],
+        centre_of_mass_shift: 0.6,
+        ..Randomisation::NONE
+    };
+    let worlds = TrialWorlds::randomised(&w, camera, ranges).unwrap();
+    let make = || BaselinePolicy::new(size_6x14());
+    let summary = evaluate_in(&worlds, make, &p);
+    for i in [0, 4] {
+        let drawn = trial_conditions(&ranges, p.seed, i as u64);
+        let world_i =
+            PushWorld::new(w.cuboid().perturbed(&drawn.physics).unwrap(), *w.physics()).unwrap();
+        let alone = run_recorded_trial_seen_by(&world_i, &camera, &mut make(), &p, i);
+        assert_eq!(summary.results[i], alone.0);
+        assert_eq!(run_recorded_trial_in(&worlds, &mut make(), &p, i), alone);
+    }
+    let draws: Vec<_> = (0..6)
+        .map(|i| trial_conditions(&ranges, p.seed, i).physics)
+        .collect();
+    assert!(draws.windows(2).all(|d| d[0] != d[1]), "{draws:?}");
+    assert!(
+        draws
+            .iter()
+            .all(|d| (0.4..=2.0).contains(&d.mu_table) && d.com_shift[0].abs() <= 0.6)
+    );
+    let nominal = evaluate(&w, make, &p);
+    assert_ne!(summary.results, nominal.results);
+    let unrandomised = TrialWorlds::randomised(&w, camera, Randomisation::NONE).unwrap();
+    assert_eq!(evaluate_in(&unrandomised, make, &p), nominal);
+
+    let shifted = PushWorld::new(
+        w.cuboid()
+            .perturbed(&pushgen_sim::PhysicsPerturbation {
+                com_shift: [0.5, 0.0],
+                ..pushgen_sim::PhysicsPerturbation::NONE
+            })
+            .unwrap(),
+        *w.physics(),
+    )
+    .unwrap();
+    let too_far = Randomisation {
+        centre_of_mass_shift: 0.5,
+        ..Randomisation::NONE
+    };
+    assert!(TrialWorlds::randomised(&shifted, camera, too_far).is_err());
+    let bad_range = Randomisation {
+        mass: [2.0, 0.5],
+        ..Randomisation::NONE
+    };
+    let e = TrialWorlds::randomised(&w, camera, bad_range)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("mass"), "{e}");
+}

@@ -8,12 +8,13 @@
 //! policy pushes, the expert labels every state it visits.
 
 use pushgen_sim::camera::DepthNoise;
+use pushgen_sim::evaluation::trial_conditions;
 use pushgen_sim::evaluation::{EvalProtocol, initial_scene, sensor_noise_rng};
 use pushgen_sim::geometry::in_goal_region;
 use pushgen_sim::mdp::{
     ExpertPolicy, SolveParams, StateSpace, TransitionParams, estimate_transitions, value_iteration,
 };
-use pushgen_sim::rollout::{Randomisation, RolloutPlan, expert_rollout, sequence_conditions};
+use pushgen_sim::rollout::{Randomisation, RolloutPlan, expert_rollout};
 use pushgen_sim::{
     CuboidParams, CuboidSize, DepthCamera, PhysicsParams, Pose2, PushWorld, Renderer, SceneState,
     SimError, Vec2,
@@ -158,7 +159,7 @@ fn a_plan_without_randomisation_is_expert_rollout_from_the_protocols_starts() {
 #[test]
 fn drawn_conditions_lie_in_their_ranges_differ_between_sequences_and_repeat_per_seed() {
     let draws: Vec<_> = (0..20)
-        .map(|i| sequence_conditions(&RANDOMISED, 7, i))
+        .map(|i| trial_conditions(&RANDOMISED, 7, i))
         .collect();
     for c in &draws {
         assert!((0.7..=1.3).contains(&c.physics.mu_table), "{c:?}");
@@ -179,13 +180,13 @@ fn drawn_conditions_lie_in_their_ranges_differ_between_sequences_and_repeat_per_
         }
     }
     assert!(draws.windows(2).all(|w| w[0] != w[1]));
-    assert_eq!(sequence_conditions(&RANDOMISED, 7, 3), draws[3]);
-    assert_ne!(sequence_conditions(&RANDOMISED, 8, 3), draws[3]);
+    assert_eq!(trial_conditions(&RANDOMISED, 7, 3), draws[3]);
+    assert_ne!(trial_conditions(&RANDOMISED, 8, 3), draws[3]);
     let fixed = Randomisation {
         table_friction: [1.2, 1.2],
         ..Randomisation::NONE
     };
-    let c = sequence_conditions(&fixed, 7, 0);
+    let c = trial_conditions(&fixed, 7, 0);
     assert_eq!(c.physics.mu_table, 1.2);
     assert!(c.noise.is_none());
     assert_eq!(DepthNoise::KINECT.scaled(1.0), DepthNoise::KINECT);
@@ -197,8 +198,8 @@ fn drawn_conditions_lie_in_their_ranges_differ_between_sequences_and_repeat_per_
 #[test]
 fn mass_and_centre_of_mass_draws_lie_in_their_ranges_and_leave_the_other_draws_alone() {
     for i in 0..20 {
-        let c = sequence_conditions(&RANDOMISED_MASS, 7, i);
-        let without = sequence_conditions(&RANDOMISED, 7, i);
+        let c = trial_conditions(&RANDOMISED_MASS, 7, i);
+        let without = trial_conditions(&RANDOMISED, 7, i);
         assert_eq!(c.noise, without.noise);
         assert_eq!(
             (c.physics.mu_table, c.physics.mu_finger),
@@ -214,11 +215,7 @@ fn mass_and_centre_of_mass_draws_lie_in_their_ranges_and_leave_the_other_draws_a
         }
     }
     let shifts: Vec<_> = (0..20)
-        .map(|i| {
-            sequence_conditions(&RANDOMISED_MASS, 7, i)
-                .physics
-                .com_shift
-        })
+        .map(|i| trial_conditions(&RANDOMISED_MASS, 7, i).physics.com_shift)
         .collect();
     assert!(shifts.iter().any(|s| s[0] < 0.0) && shifts.iter().any(|s| s[0] > 0.0));
     assert!(shifts.iter().any(|s| s[1] < 0.0) && shifts.iter().any(|s| s[1] > 0.0));

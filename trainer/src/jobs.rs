@@ -12,10 +12,10 @@ use crate::adam::AdamConfig;
 use crate::arch::ArchConfig;
 use crate::checkpoint::{Checkpoint, CheckpointStore, LossPoint};
 use crate::data::{DataConfig, ShardSource};
-use crate::policy::{EvalError, evaluate_checkpoint_seen_by};
+use crate::policy::{EvalError, evaluate_checkpoint_in};
 use crate::train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train_from};
 use pushgen_proto::{Head, LrSchedule};
-use pushgen_sim::evaluation::{EvalProtocol, EvalSummary};
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, Randomisation};
 use pushgen_sim::{CuboidParams, DepthCamera};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -147,17 +147,18 @@ pub fn select_checkpoint(checkpoints: &[u64], curve: &[LossPoint]) -> Option<u64
 }
 
 /// Runs an `evaluate(learned, size)` job: `trials` seeded trials of the checkpoint's policy
-/// on `cuboid`, seen by `camera` (libtorch single-threaded per trial; trials in parallel on
-/// rayon's pool).
+/// on `cuboid`, seen by `camera`, each trial's conditions drawn from `randomisation`
+/// (libtorch single-threaded per trial; trials in parallel on rayon's pool).
 pub fn run_learned_eval_job(
     checkpoint: &Checkpoint,
     cuboid: CuboidParams,
     camera: &DepthCamera,
+    randomisation: &Randomisation,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
     let before = tch::get_num_threads();
     tch::set_num_threads(1);
-    let out = evaluate_checkpoint_seen_by(checkpoint, cuboid, camera, protocol);
+    let out = evaluate_checkpoint_in(checkpoint, cuboid, camera, randomisation, protocol);
     tch::set_num_threads(before);
     out
 }

@@ -8,11 +8,12 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use pushgen_artifacts::keys::manifest_key;
 use pushgen_proto::{Head, LrSchedule};
 use pushgen_sim::camera::DepthNoise;
+use pushgen_sim::cli::PhysicsArgs;
 use pushgen_sim::evaluation::EvalProtocol;
 use pushgen_sim::failure::FailureMode;
 use pushgen_sim::mdp::{ExpertPolicy, Solution, StateSpace};
 use pushgen_sim::point_cloud::Segmentation;
-use pushgen_sim::{Body, CuboidParams, CuboidSize, DepthCamera, PhysicsPerturbation, Shape};
+use pushgen_sim::{Body, CuboidSize, DepthCamera, Shape};
 use pushgen_trainer::arch::ArchConfig;
 use pushgen_trainer::bench::{BenchConfig, BenchResult, bench};
 use pushgen_trainer::jobs::{TrainJobSpec, run_learned_eval_job, run_train_job};
@@ -114,7 +115,7 @@ struct EvalArgs {
     #[command(flatten)]
     client: ClientArgs,
     #[command(flatten)]
-    physics: PhysicsPerturbationArgs,
+    physics: PhysicsArgs,
     /// The depth sensor's errors: none (the simulator's perfect camera, as in training) or
     /// kinect (`DepthNoise::KINECT`), drawn per trial from the seed.
     #[arg(long, env = "PUSHGEN_SENSOR_NOISE", value_enum, default_value_t = SensorNoise::None)]
@@ -134,36 +135,6 @@ struct EvalArgs {
 enum SensorNoise {
     None,
     Kinect,
-}
-
-/// The cuboid's physics off its training world (robustness evaluations).
-#[derive(Args)]
-struct PhysicsPerturbationArgs {
-    /// Multiplies the table-cuboid friction coefficient.
-    #[arg(long, env = "PUSHGEN_MU_TABLE_SCALE", default_value_t = 1.0)]
-    mu_table_scale: f64,
-    /// Multiplies the fingertip-cuboid friction coefficient.
-    #[arg(long, env = "PUSHGEN_MU_FINGER_SCALE", default_value_t = 1.0)]
-    mu_finger_scale: f64,
-    /// Multiplies the cuboid's mass.
-    #[arg(long, env = "PUSHGEN_MASS_SCALE", default_value_t = 1.0)]
-    mass_scale: f64,
-    /// Shifts the centre of mass along the long axis and across it, as fractions of the
-    /// half-sides, each in [-0.8, 0.8] (e.g. `0.5,0`: halfway to one end).
-    #[arg(long, env = "PUSHGEN_COM_SHIFT", allow_hyphen_values = true, default_value = "0,0",
-          value_parser = pushgen_sim::world::parse_com_shift)]
-    com_shift: [f64; 2],
-}
-
-impl PhysicsPerturbationArgs {
-    fn scale(&self) -> PhysicsPerturbation {
-        PhysicsPerturbation {
-            mu_table: self.mu_table_scale,
-            mu_finger: self.mu_finger_scale,
-            mass: self.mass_scale,
-            com_shift: self.com_shift,
-        }
-    }
 }
 
 /// The seeded trials of an evaluation.
@@ -521,8 +492,8 @@ fn read_checkpoint(path: &Path) -> anyhow::Result<Checkpoint> {
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let (body, protocol) = trial_inputs(&a.trials)?;
-    let scale = a.physics.scale();
-    let cuboid = CuboidParams::of(body).perturbed(&scale)?;
+    let cuboid = a.physics.cuboid(body)?;
+    let randomisation = a.physics.randomisation();
     let [lo, hi] = pushgen_sim::randomisation::SENSOR_NOISE_BOUNDS;
     ensure!(
         (lo..=hi).contains(&a.sensor_noise_scale),
@@ -537,13 +508,18 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
         ..DepthCamera::default()
     };
     let s = match (&a.checkpoint, &a.policy_endpoint) {
-        (Some(path), _) => {
-            run_learned_eval_job(&read_checkpoint(path)?, cuboid, &camera, &protocol)?
-        }
+        (Some(path), _) => run_learned_eval_job(
+            &read_checkpoint(path)?,
+            cuboid,
+            &camera,
+            &randomisation,
+            &protocol,
+        )?,
         (None, Some(endpoint)) => {
             ensure!(
-                a.sensor_noise == SensorNoise::None,
-                "--sensor-noise is for in-process evaluations; a policy server sees what it is sent"
+                a.sensor_noise == SensorNoise::None && randomisation.sensor_noise == [0.0, 0.0],
+                "--sensor-noise and a randomised sensor_noise are for in-process evaluations; \
+                 a policy server sees what it is sent"
             );
             let (token, tls) = a.client.token_and_tls()?;
             let rt = tokio::runtime::Builder::new_multi_thread()
@@ -559,6 +535,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
                 rt.handle().clone(),
                 a.policy_input,
                 cuboid,
+                &randomisation,
                 &protocol,
             )?
         }
@@ -566,9 +543,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     };
     if a.trials.json {
         let mut json = s.to_json();
-        if !scale.is_none() {
-            json["physics_scale"] = serde_json::to_value(scale)?;
-        }
+        a.physics.describe_in(&mut json);
         if !camera.noise.is_none() {
             json["sensor_noise"] = serde_json::to_value(camera.noise)?;
         }

@@ -5,7 +5,7 @@
 
 use crate::checkpoint::{Checkpoint, CheckpointError};
 use crate::model::PushNet;
-use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate_seen_by};
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, Randomisation, TrialWorlds, evaluate_in};
 use pushgen_sim::failure::{TrialDiagnosis, diagnose_failures};
 use pushgen_sim::mdp::ExpertPolicy;
 use pushgen_sim::{
@@ -104,19 +104,28 @@ pub fn evaluate_checkpoint(
     cuboid: CuboidParams,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
-    evaluate_checkpoint_seen_by(checkpoint, cuboid, &DepthCamera::default(), protocol)
+    evaluate_checkpoint_in(
+        checkpoint,
+        cuboid,
+        &DepthCamera::default(),
+        &Randomisation::NONE,
+        protocol,
+    )
 }
 
 /// [`evaluate_checkpoint`] with the observations rendered by `camera` (a noisy sensor, for
-/// example), its noise drawn per trial as `pushgen_sim::evaluation::evaluate_seen_by` says.
-pub fn evaluate_checkpoint_seen_by(
+/// example, its noise drawn per trial) and each trial's physics and sensor noise drawn from
+/// `randomisation`, as `pushgen_sim::evaluation::TrialWorlds` says.
+pub fn evaluate_checkpoint_in(
     checkpoint: &Checkpoint,
     cuboid: CuboidParams,
     camera: &DepthCamera,
+    randomisation: &Randomisation,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, EvalError> {
     let (world, make) = world_and_policies(checkpoint, cuboid)?;
-    Ok(evaluate_seen_by(&world, camera, make, protocol))
+    let worlds = TrialWorlds::randomised(&world, *camera, *randomisation)?;
+    Ok(evaluate_in(&worlds, make, protocol))
 }
 
 /// Every failed trial of `protocol` on `body`, diagnosed

@@ -11,7 +11,7 @@
 use pushgen_proto::AuthChannel;
 use pushgen_proto::policy_v1::push_policy_client::PushPolicyClient;
 use pushgen_proto::policy_v1::{self as wire, act_request::Observation as WireObservation};
-use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, evaluate};
+use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, Randomisation, TrialWorlds, evaluate_in};
 use pushgen_sim::point_cloud::{OpticalPose, optical_point_cloud};
 use pushgen_sim::{
     CuboidParams, CuboidSize, DepthCamera, Observation, PhysicsParams, Policy, PolicyError,
@@ -157,9 +157,11 @@ pub fn evaluate_remote(
     runtime: Handle,
     input: RemoteInput,
     cuboid: CuboidParams,
+    randomisation: &Randomisation,
     protocol: &EvalProtocol,
 ) -> Result<EvalSummary, RemoteEvalError> {
     let world = PushWorld::new(cuboid, PhysicsParams::default())?;
+    let worlds = TrialWorlds::randomised(&world, DepthCamera::default(), *randomisation)?;
     let errors = RemoteErrors::default();
     let make = || {
         RemotePolicy::new(
@@ -170,7 +172,7 @@ pub fn evaluate_remote(
             errors.clone(),
         )
     };
-    let summary = evaluate(&world, make, protocol);
+    let summary = evaluate_in(&worlds, make, protocol);
     match errors.first() {
         Some(status) => Err(RemoteEvalError::Call(status)),
         None => Ok(summary),

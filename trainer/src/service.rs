@@ -540,6 +540,7 @@ async fn learned_eval_job(
             &c,
             pushgen_sim::CuboidParams::of(pushgen_sim::Body::new(shape, size)),
             &pushgen_sim::DepthCamera::default(),
+            &pushgen_sim::evaluation::Randomisation::NONE,
             &protocol,
         )
         .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))

@@ -18,12 +18,12 @@ use pushgen_proto::policy_v1::act_request::Observation as WireObservation;
 use pushgen_proto::policy_v1::push_policy_client::PushPolicyClient;
 use pushgen_proto::policy_v1::{self as wire};
 use pushgen_proto::{AuthChannel, policy_client};
-use pushgen_sim::evaluation::EvalProtocol;
+use pushgen_sim::evaluation::{EvalProtocol, Randomisation};
 use pushgen_sim::point_cloud::{OpticalPose, Segmentation, optical_point_cloud};
 use pushgen_sim::{
     CuboidParams, CuboidSize, DepthCamera, Observation, Policy, Pose2, Renderer, SceneState, Vec2,
 };
-use pushgen_trainer::policy::evaluate_checkpoint;
+use pushgen_trainer::policy::{evaluate_checkpoint, evaluate_checkpoint_in};
 use pushgen_trainer::remote::{RemoteInput, bench_requests, evaluate_remote};
 use pushgen_trainer::serve::{ServePolicyConfig, run};
 use pushgen_trainer::{Checkpoint, LearnedPolicy};
@@ -465,11 +465,39 @@ fn an_evaluation_through_the_server_is_the_in_process_evaluation() {
         server.runtime.handle().clone(),
         RemoteInput::Image,
         CuboidParams::new(size),
+        &Randomisation::NONE,
         &protocol,
     )
     .unwrap();
     assert_eq!(remote.to_json(), local.to_json());
     assert!(local.successes > 0);
+
+    // With each trial's physics drawn from ranges, the two still run the same trials.
+    let randomised = Randomisation {
+        table_friction: [0.5, 1.5],
+        mass: [0.5, 2.0],
+        centre_of_mass_shift: 0.5,
+        ..Randomisation::NONE
+    };
+    let local_randomised = evaluate_checkpoint_in(
+        &ck,
+        CuboidParams::new(size),
+        &DepthCamera::default(),
+        &randomised,
+        &protocol,
+    )
+    .unwrap();
+    let remote_randomised = evaluate_remote(
+        server.client(TOKEN),
+        server.runtime.handle().clone(),
+        RemoteInput::Image,
+        CuboidParams::new(size),
+        &randomised,
+        &protocol,
+    )
+    .unwrap();
+    assert_eq!(remote_randomised.to_json(), local_randomised.to_json());
+    assert_ne!(local_randomised.to_json(), local.to_json());
 
     // A server that refuses the calls voids the evaluation instead of scoring failures.
     let e = evaluate_remote(
@@ -477,6 +505,7 @@ fn an_evaluation_through_the_server_is_the_in_process_evaluation() {
         server.runtime.handle().clone(),
         RemoteInput::Image,
         CuboidParams::new(size),
+        &Randomisation::NONE,
         &EvalProtocol {
             trials: 2,
             ..protocol

@@ -130,6 +130,7 @@ fn reproduces_its_table_rows(model: &str) {
             &ck,
             pushgen_sim::CuboidParams::new(size),
             &pushgen_sim::DepthCamera::default(),
+            &pushgen_sim::evaluation::Randomisation::NONE,
             &protocol,
         )
         .unwrap();

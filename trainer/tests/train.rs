@@ -267,6 +267,7 @@ fn the_learned_policy_runs_in_the_closed_loop_harness() {
         &ck,
         pushgen_sim::CuboidParams::new(size),
         &pushgen_sim::DepthCamera::default(),
+        &pushgen_sim::evaluation::Randomisation::NONE,
         &protocol,
     )
     .unwrap();

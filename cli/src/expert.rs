@@ -49,6 +49,11 @@ pub struct BuildArgs {
     /// Seed of the transition samples.
     #[arg(long, env = "PUSHGEN_SEED", default_value_t = 1)]
     seed: u64,
+    /// A robust expert: each transition sample is pushed under physics drawn from these
+    /// ranges, written as a `[rollouts.randomise]` table on one line without `sensor_noise`
+    /// (e.g. `centre_of_mass_shift = 0.5`); more `--samples` then cover the ranges better.
+    #[arg(long, env = "PUSHGEN_RANDOMISE", value_parser = pushgen_sim::cli::parse_randomisation)]
+    randomise: Option<pushgen_sim::evaluation::Randomisation>,
     /// Worker threads (default: all cores).
     #[arg(long, env = "PUSHGEN_THREADS")]
     threads: Option<usize>,
@@ -87,6 +92,7 @@ fn build(a: BuildArgs) -> anyhow::Result<()> {
         },
         samples: a.samples,
         seed: a.seed,
+        randomisation: a.randomise.unwrap_or_default(),
     };
     params.validate()?;
     let solve = SolveParams {

@@ -451,6 +451,7 @@ fn tiny_params() -> TransitionParams {
         },
         samples: 1,
         seed: 1,
+        randomisation: pushgen_sim::evaluation::Randomisation::NONE,
     }
 }
 

@@ -71,5 +71,6 @@ pub fn coarse_transition_params() -> crate::mdp::TransitionParams {
         },
         samples: 4,
         seed: 1,
+        randomisation: crate::evaluation::Randomisation::NONE,
     }
 }

@@ -111,6 +111,7 @@ fn forward_expert(size: CuboidSize) -> ExpertPolicy {
             space,
             samples: 1,
             seed: 0,
+            randomisation: pushgen_sim::evaluation::Randomisation::NONE,
         },
         values: vec![1.0; n],
         q,

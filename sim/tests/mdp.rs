@@ -22,6 +22,7 @@ fn tiny_params() -> TransitionParams {
         },
         samples: 1,
         seed: 0,
+        randomisation: pushgen_sim::evaluation::Randomisation::NONE,
     }
 }
 
@@ -146,6 +147,7 @@ fn small_real_params() -> TransitionParams {
         },
         samples: 2,
         seed: 9,
+        randomisation: pushgen_sim::evaluation::Randomisation::NONE,
     }
 }
 
@@ -228,4 +230,59 @@ fn bad_parameters_name_the_field() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("bounds"), "{err}");
+}
+
+/// A robust table (each sample under physics drawn from ranges): chunked estimation still
+/// merges to one run's bytes, the table differs from the uniform object's, its parameters
+/// survive the file, a uniform object's file carries no randomisation at all (old bytes), and
+/// ranges the table cannot use are refused by name.
+#[test]
+fn a_table_sampled_under_randomised_physics_is_deterministic_and_refuses_sensor_noise() {
+    use pushgen_sim::evaluation::Randomisation;
+    let nominal = small_real_params();
+    let p = TransitionParams {
+        randomisation: Randomisation {
+            centre_of_mass_shift: 0.6,
+            table_friction: [0.7, 1.3],
+            ..Randomisation::NONE
+        },
+        ..nominal
+    };
+    let n = p.space.len();
+    let whole = estimate_transitions(&p, 0..n, &|_| {}).unwrap();
+    let chunks = [0, 77, 250, n]
+        .windows(2)
+        .map(|w| estimate_transitions(&p, w[0]..w[1], &|_| {}).unwrap())
+        .collect();
+    assert_eq!(merge_chunks(chunks).unwrap().to_bytes(), whole.to_bytes());
+    let uniform = estimate_transitions(&nominal, 0..n, &|_| {}).unwrap();
+    assert_ne!(whole.next, uniform.next);
+    assert_eq!(
+        TransitionTable::from_bytes(&whole.to_bytes())
+            .unwrap()
+            .params,
+        p
+    );
+    let text = String::from_utf8_lossy(&uniform.to_bytes()).into_owned();
+    assert!(!text.contains("randomisation"));
+    assert!(String::from_utf8_lossy(&whole.to_bytes()).contains("centre_of_mass_shift"));
+
+    let with_sensor = TransitionParams {
+        randomisation: Randomisation {
+            sensor_noise: [0.0, 1.0],
+            ..Randomisation::NONE
+        },
+        ..nominal
+    };
+    let e = with_sensor.validate().unwrap_err().to_string();
+    assert!(e.contains("sensor_noise"), "{e}");
+    let too_far = TransitionParams {
+        randomisation: Randomisation {
+            centre_of_mass_shift: 0.9,
+            ..Randomisation::NONE
+        },
+        ..nominal
+    };
+    let e = too_far.validate().unwrap_err().to_string();
+    assert!(e.contains("centre_of_mass_shift"), "{e}");
 }

@@ -48,6 +48,7 @@ fn expert() -> ExpertPolicy {
             },
             samples: 1,
             seed: 1,
+            randomisation: pushgen_sim::evaluation::Randomisation::NONE,
         };
         let table = estimate_transitions(&params, 0..params.space.len(), &|_| {}).unwrap();
         Arc::new(value_iteration(&table, &SolveParams::default()).unwrap())

@@ -71,6 +71,7 @@ pub fn build_expert(
         space,
         samples,
         seed,
+        randomisation: pushgen_sim::evaluation::Randomisation::NONE,
     };
     params.validate()?;
     let table = mdp::estimate_transitions(&params, 0..space.len(), &|_| {})?;

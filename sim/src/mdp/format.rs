@@ -294,6 +294,7 @@ mod tests {
             space,
             samples: 1,
             seed: 1,
+            randomisation: crate::evaluation::Randomisation::NONE,
         }
     }
 

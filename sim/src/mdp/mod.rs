@@ -42,6 +42,7 @@ pub use solve::{Solution, value_iteration};
 pub use transitions::{TransitionTable, estimate_transitions, merge_chunks};
 
 use crate::actions::PushAction;
+use crate::evaluation::Randomisation;
 use crate::world::{CuboidParams, PhysicsParams, SimError};
 use serde::{Deserialize, Serialize};
 
@@ -179,6 +180,13 @@ pub struct TransitionParams {
     pub samples: usize,
     /// Seed of the samples.
     pub seed: u64,
+    /// The physics each sample is pushed under, drawn per sample from these ranges (a robust
+    /// expert: its table counts where a push leads across the ranges, so its plan is the one
+    /// that does best on average over them). The sensor-noise range must stay `[0, 0]`: the
+    /// table sees no camera. Written into the files only when randomised, so tables and
+    /// experts of a uniform object keep their bytes.
+    #[serde(default, skip_serializing_if = "Randomisation::is_none")]
+    pub randomisation: Randomisation,
 }
 
 impl TransitionParams {
@@ -187,6 +195,14 @@ impl TransitionParams {
         self.space.validate()?;
         self.cuboid.validate()?;
         self.physics.validate()?;
+        if self.randomisation.sensor_noise != [0.0, 0.0] {
+            return Err(InvalidParameter::new(
+                "randomisation.sensor_noise",
+                "a transition table sees no camera: leave the sensor-noise range at [0, 0]",
+            )
+            .into());
+        }
+        crate::evaluation::check_randomisation(&self.cuboid, &self.randomisation)?;
         if !(1..=1000).contains(&self.samples) {
             return Err(InvalidParameter::new(
                 "samples",

@@ -2,9 +2,15 @@
 //! states drawn inside the cell from a ChaCha8 stream keyed by (seed, state, action) alone are
 //! pushed in the physics world and their next cells counted; chunks over state ranges merge to
 //! exactly the table of one run.
+//!
+//! With [`TransitionParams::randomisation`] on, sample `j` of (state `s`, action `a`) is pushed
+//! under the physics `crate::evaluation::trial_conditions` draws for index
+//! `(s * ACTIONS + a) * samples + j` (stream `2^62 + index` of the seed, apart from the cells'
+//! streams), so a robust table too depends only on its parameters, never on the chunking.
 
 use super::{ACTIONS, MdpError, StateSpace, TransitionParams};
 use crate::actions::PushAction;
+use crate::evaluation::trial_conditions;
 use crate::geometry::{Pose2, Vec2};
 use crate::world::{FINGERTIP_RADIUS, PushWorld, SceneState};
 use rand::{Rng, SeedableRng};
@@ -97,7 +103,19 @@ fn state_transitions(
         let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
         rng.set_stream((s * ACTIONS + a) as u64);
         let mut nexts: Vec<u32> = Vec::with_capacity(params.samples);
-        for _ in 0..params.samples {
+        for j in 0..params.samples {
+            let drawn;
+            let world = if params.randomisation.is_none() {
+                world
+            } else {
+                let index = ((s * ACTIONS + a) * params.samples + j) as u64;
+                let conditions = trial_conditions(&params.randomisation, params.seed, index);
+                drawn = PushWorld::new(
+                    params.cuboid.perturbed(&conditions.physics)?,
+                    params.physics,
+                )?;
+                &drawn
+            };
             let Some((rel, theta)) = (0..MAX_REJECTIONS).find_map(|_| {
                 let (rel, theta) = sample_in_cell(space, s, &mut rng);
                 let fp = world.footprint(Pose2::new(0.0, 0.0, theta));

@@ -141,6 +141,18 @@ impl Randomisation {
         }
         described
     }
+
+    /// [`Randomisation::describe`] without the sensor, for what sees no camera (a robust
+    /// expert's transition table): `"table friction x0.7-1.3, fingertip friction x1, mass x1,
+    /// centre of mass shifted up to 0.5 of the half-sides"`.
+    pub fn describe_physics(&self) -> String {
+        let described = self.describe();
+        // `describe` always starts with the sensor.
+        match described.split_once(", ") {
+            Some((_sensor, physics)) => physics.to_string(),
+            None => described,
+        }
+    }
 }
 
 impl Default for Randomisation {

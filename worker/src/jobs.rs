@@ -305,7 +305,10 @@ async fn evaluate_job(
     };
     let spec = ctx.spec.clone();
     let summary = blocking(move || evaluate_sim_policy(&spec, size, expert)).await?;
-    let record = EvalRecord::new(split, summary).built_from(built_from);
+    let mut record = EvalRecord::new(split, summary).built_from(built_from);
+    if let (v1::EvalPolicy::Expert, Some(variant)) = (policy, ctx.spec.expert_variant()) {
+        record = record.with_variant(variant);
+    }
     let out = record.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         outputs: vec![out],

@@ -17,7 +17,7 @@ pub fn transition_params(spec: &CampaignSpec, size: CuboidSize) -> TransitionPar
         space: spec.mdp.state_space(),
         samples: spec.mdp.samples_per_state_action as usize,
         seed: derive_seed(spec.seed, &format!("transitions/{size}")),
-        randomisation: pushgen_sim::evaluation::Randomisation::NONE,
+        randomisation: spec.mdp.randomise.unwrap_or_default(),
     }
 }
 

@@ -76,7 +76,13 @@ impl SpecError {
 
 /// The spec features a worker of this version understands ([`CampaignSpec::features`]):
 /// `RegisterWorkerRequest::spec_features` declares them.
-pub const SPEC_FEATURES: [&str; 4] = ["randomise", "shape", "dagger", "randomise-mass"];
+pub const SPEC_FEATURES: [&str; 5] = [
+    "randomise",
+    "shape",
+    "dagger",
+    "randomise-mass",
+    "robust-expert",
+];
 
 /// The features of [`SPEC_FEATURES`] that the spec `p` uses: a worker must declare each to be
 /// given its jobs. A nominal (empty) randomisation and the cuboid use none: a worker that
@@ -101,7 +107,29 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     if randomisation.randomises_mass() {
         used.push("randomise-mass");
     }
+    let robust = p
+        .mdp
+        .as_ref()
+        .and_then(|m| m.randomise.as_ref())
+        .map(randomisation_from_proto);
+    if robust.is_some_and(|r| !r.is_none()) {
+        used.push("robust-expert");
+    }
     used
+}
+
+fn randomisation_to_proto(r: &Randomisation) -> v1::Randomisation {
+    v1::Randomisation {
+        sensor_noise_min: r.sensor_noise[0],
+        sensor_noise_max: r.sensor_noise[1],
+        table_friction_min: r.table_friction[0],
+        table_friction_max: r.table_friction[1],
+        fingertip_friction_min: r.fingertip_friction[0],
+        fingertip_friction_max: r.fingertip_friction[1],
+        mass_min: r.mass[0],
+        mass_max: r.mass[1],
+        centre_of_mass_shift: r.centre_of_mass_shift,
+    }
 }
 
 fn randomisation_from_proto(r: &v1::Randomisation) -> Randomisation {
@@ -196,6 +224,7 @@ impl CampaignSpec {
                 ori_bins: 12,
                 samples_per_state_action: 2,
                 states_per_job: 1728,
+                randomise: None,
             },
             rollouts: RolloutSpec {
                 sequences_per_size: 8,
@@ -415,11 +444,23 @@ impl CampaignSpec {
             ),
             None => train.to_string(),
         };
-        Some(match &self.rollouts.randomise {
+        let recipe = match &self.rollouts.randomise {
             Some(r) if !r.is_none() => format!("{recipe}, domain-randomised ({})", r.describe()),
             // An all-nominal section rolls out exactly the unrandomised data.
             _ => recipe,
+        };
+        Some(match self.expert_variant() {
+            Some(expert) => format!("{recipe}, labelled by an expert {expert}"),
+            None => recipe,
         })
+    }
+
+    /// The name reports give the expert's column when its transition table was sampled under
+    /// randomised physics (`[mdp.randomise]`): `"robust to table friction x0.7-1.3, ..."`;
+    /// `None` for the paper's expert of a uniform object.
+    pub fn expert_variant(&self) -> Option<String> {
+        let r = self.mdp.randomise.filter(|r| !r.is_none())?;
+        Some(format!("robust to {}", r.describe_physics()))
     }
 
     /// The features of [`SPEC_FEATURES`] this spec uses (see [`features_used`]).
@@ -490,22 +531,13 @@ impl CampaignSpec {
                 ori_bins: self.mdp.ori_bins,
                 samples_per_state_action: self.mdp.samples_per_state_action,
                 states_per_job: self.mdp.states_per_job,
+                randomise: self.mdp.randomise.map(|r| randomisation_to_proto(&r)),
             }),
             rollouts: Some(v1::RolloutSettings {
                 sequences_per_size: self.rollouts.sequences_per_size,
                 sequences_per_job: self.rollouts.sequences_per_job,
                 max_steps: self.rollouts.max_steps,
-                randomise: self.rollouts.randomise.map(|r| v1::Randomisation {
-                    sensor_noise_min: r.sensor_noise[0],
-                    sensor_noise_max: r.sensor_noise[1],
-                    table_friction_min: r.table_friction[0],
-                    table_friction_max: r.table_friction[1],
-                    fingertip_friction_min: r.fingertip_friction[0],
-                    fingertip_friction_max: r.fingertip_friction[1],
-                    mass_min: r.mass[0],
-                    mass_max: r.mass[1],
-                    centre_of_mass_shift: r.centre_of_mass_shift,
-                }),
+                randomise: self.rollouts.randomise.map(|r| randomisation_to_proto(&r)),
             }),
             eval: Some(v1::EvalSettings {
                 trials_per_size: self.eval.trials_per_size,
@@ -574,6 +606,7 @@ impl CampaignSpec {
                 ori_bins: mdp.ori_bins,
                 samples_per_state_action: mdp.samples_per_state_action,
                 states_per_job: mdp.states_per_job,
+                randomise: mdp.randomise.as_ref().map(randomisation_from_proto),
             },
             rollouts: RolloutSpec {
                 sequences_per_size: ro.sequences_per_size,
@@ -1028,6 +1061,17 @@ mod tests {
             )),
             heavy
         );
+        let mut robust = heavy.clone();
+        robust.name = "paper-robust-expert".into();
+        robust.mdp.samples_per_state_action = 16;
+        robust.mdp.randomise = Some(Randomisation {
+            centre_of_mass_shift: 0.5,
+            ..Randomisation::NONE
+        });
+        assert_eq!(
+            read(include_str!("../../../docs/specs/paper-robust-expert.toml")),
+            robust
+        );
         let mut dagger = CampaignSpec::paper();
         dagger.name = "paper-dagger".into();
         dagger.dagger = Some(DaggerSpec {
@@ -1220,6 +1264,50 @@ mod tests {
         assert!(
             e.to_string()
                 .contains("rollouts.randomise.centre_of_mass_shift"),
+            "{e}"
+        );
+    }
+
+    /// A robust expert (`[mdp.randomise]`): through TOML and the wire, named in both the
+    /// expert's and the learned policy's variants, a feature of its own, and a sensor range
+    /// refused (the table sees no camera).
+    #[test]
+    fn a_robust_expert_goes_through_toml_and_the_wire_and_names_its_variants() {
+        let paper = CampaignSpec::paper();
+        assert_eq!(paper.expert_variant(), None);
+        assert!(!paper.to_toml().contains("randomise"));
+        let text = paper.to_toml().replace(
+            "[rollouts]",
+            "[mdp.randomise]\ncentre_of_mass_shift = 0.5\n\n[rollouts]",
+        );
+        let robust = CampaignSpec::from_toml(&text).unwrap();
+        let r = robust.mdp.randomise.unwrap();
+        assert_eq!(r.centre_of_mass_shift, 0.5);
+        assert_eq!(r.table_friction, [1.0, 1.0]);
+        assert_eq!(CampaignSpec::from_toml(&robust.to_toml()).unwrap(), robust);
+        assert_eq!(
+            CampaignSpec::from_proto(&robust.to_proto()).unwrap(),
+            robust
+        );
+        assert_eq!(robust.features(), ["robust-expert"]);
+        let expert = robust.expert_variant().unwrap();
+        assert_eq!(
+            expert,
+            "robust to table friction x1, fingertip friction x1, mass x1, centre of mass \
+             shifted up to 0.5 of the half-sides"
+        );
+        assert_eq!(
+            robust.learned_variant().unwrap(),
+            format!("{PAPER_VARIANT}, labelled by an expert {expert}")
+        );
+        let e = CampaignSpec::from_toml(
+            &text.replace("centre_of_mass_shift = 0.5", "sensor_noise = [0.0, 1.0]"),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("mdp.randomise.sensor_noise"), "{e}");
+        let e = CampaignSpec::from_toml(&text.replace("= 0.5", "= 0.9")).unwrap_err();
+        assert!(
+            e.to_string().contains("mdp.randomise.centre_of_mass_shift"),
             "{e}"
         );
     }

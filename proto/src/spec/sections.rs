@@ -19,6 +19,12 @@ pub struct MdpSpec {
     pub samples_per_state_action: u32,
     /// States per `transitions` job, >= 1.
     pub states_per_job: u32,
+    /// A robust expert (`[mdp.randomise]`, the ranges of `[rollouts.randomise]` without
+    /// `sensor_noise`): each transition sample is pushed under physics drawn from these
+    /// ranges, so the expert plans for the whole range rather than the uniform object. Left
+    /// out, the TOML does not name it (earlier specs keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub randomise: Option<Randomisation>,
 }
 
 impl Default for MdpSpec {
@@ -32,6 +38,7 @@ impl Default for MdpSpec {
             ori_bins: s.ori_bins as u32,
             samples_per_state_action: 4,
             states_per_job: 16_384,
+            randomise: None,
         }
     }
 }
@@ -111,6 +118,17 @@ impl MdpSpec {
                 "mdp.states_per_job",
                 format!("0 is outside [1, {}]", u32::MAX),
             ));
+        }
+        if let Some(r) = &self.randomise {
+            if r.sensor_noise != [0.0, 0.0] {
+                return Err(SpecError::new(
+                    "mdp.randomise.sensor_noise",
+                    "the transition table sees no camera: leave it out (randomise the \
+                     rollouts' sensor in [rollouts.randomise])",
+                ));
+            }
+            r.validate()
+                .map_err(|e| SpecError::new(format!("mdp.randomise.{}", e.field), e.message))?;
         }
         Ok(())
     }

@@ -48,12 +48,13 @@ use crate::evaluation::{
 };
 use crate::geometry::Body;
 use crate::geometry::{Vec2, in_goal_region};
-use crate::mdp::{ACTIONS, ExpertPolicy};
+use crate::mdp::{ACTIONS, ExpertPolicy, Solution};
 use crate::policy::{Policy, PolicyError, PolicyStep};
-use crate::world::{PushWorld, SceneState, SimError};
+use crate::world::{PhysicsParams, PushWorld, SceneState, SimError};
 use pushgen_core::EvalProtocol;
 pub use pushgen_core::Randomisation;
 use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
 
 /// One recorded step of a rollout.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,6 +171,28 @@ impl RolloutPlan {
             max_steps,
             randomisation,
         })
+    }
+
+    /// The plan of the object `solution` was solved for, in the default physics, labelled by
+    /// that expert: what a campaign's `rollouts` and `dagger` jobs and `gen-data` roll out.
+    ///
+    /// # Errors
+    ///
+    /// As [`RolloutPlan::new`].
+    pub fn of_expert(
+        solution: Arc<Solution>,
+        protocol: EvalProtocol,
+        max_steps: usize,
+        randomisation: Randomisation,
+    ) -> Result<Self, SimError> {
+        let world = PushWorld::new(solution.params.cuboid, PhysicsParams::default())?;
+        Self::new(
+            world,
+            ExpertPolicy::new(solution),
+            protocol,
+            max_steps,
+            randomisation,
+        )
     }
 
     /// A renderer for this plan's rollouts (one per thread; its noise is set per sequence).

@@ -14,6 +14,7 @@ pub mod arch;
 pub mod bench;
 pub mod checkpoint;
 pub mod data;
+pub mod heap;
 pub mod jobs;
 pub mod model;
 pub mod policy;

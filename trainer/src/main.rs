@@ -370,6 +370,7 @@ struct TrainArgs {
 }
 
 fn main() -> anyhow::Result<()> {
+    pushgen_trainer::heap::restart_with_heap_settings();
     let cli = Cli::parse();
     // A service logs what it does; the one-shot commands only their warnings.
     let default_level = match cli.command {

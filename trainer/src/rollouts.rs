@@ -14,9 +14,9 @@
 use pushgen_artifacts::keys::size_label;
 use pushgen_artifacts::{ArtifactStore, Manifest, ShardWriter};
 use pushgen_sim::evaluation::EvalProtocol;
-use pushgen_sim::mdp::{self, ExpertPolicy, MdpError, Solution, StateSpace, TransitionParams};
+use pushgen_sim::mdp::{self, MdpError, Solution, StateSpace, TransitionParams};
 use pushgen_sim::rollout::{Randomisation, Rollout, RolloutPlan};
-use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, PushWorld, SimError};
+use pushgen_sim::{CuboidParams, CuboidSize, PhysicsParams, SimError};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::path::Path;
@@ -92,13 +92,7 @@ pub fn rollout_shard(
         seed,
         ..EvalProtocol::default()
     };
-    let plan = RolloutPlan::new(
-        PushWorld::new(cuboid, PhysicsParams::default())?,
-        ExpertPolicy::new(solution.clone()),
-        protocol,
-        max_steps,
-        Randomisation::NONE,
-    )?;
+    let plan = RolloutPlan::of_expert(solution.clone(), protocol, max_steps, Randomisation::NONE)?;
     let rollouts: Vec<Rollout> = (begin..end)
         .into_par_iter()
         .map_init(

@@ -26,7 +26,6 @@ use pushgen_artifacts::{
 };
 use pushgen_proto::{JobParams, derive_seed, v1};
 use pushgen_sim::evaluation::TrialResult;
-use pushgen_sim::mdp::ExpertPolicy;
 use pushgen_sim::rollout::{Randomisation, RolloutPlan};
 use rayon::prelude::*;
 use serde_json::json;
@@ -458,14 +457,8 @@ async fn dagger_job(
     let rolled = tokio::task::spawn_blocking(move || {
         let checkpoint = chosen.decode()?;
         let permanent = |e: pushgen_sim::SimError| JobError::Permanent(anyhow::Error::new(e));
-        let world = pushgen_sim::PushWorld::new(
-            pushgen_sim::CuboidParams::of(body),
-            pushgen_sim::PhysicsParams::default(),
-        )
-        .map_err(permanent)?;
-        let plan = RolloutPlan::new(
-            world,
-            ExpertPolicy::new(solution),
+        let plan = RolloutPlan::of_expert(
+            solution,
             spec.dagger_protocol(size, round),
             spec.rollouts.max_steps as usize,
             spec.rollouts.randomise.unwrap_or(Randomisation::NONE),

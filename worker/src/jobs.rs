@@ -196,9 +196,8 @@ pub fn rollouts_of(
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<Vec<Rollout>, JobError> {
     let size = solution.params.cuboid.size;
-    let plan = RolloutPlan::new(
-        world_of(solution.params.cuboid.body())?,
-        ExpertPolicy::new(solution),
+    let plan = RolloutPlan::of_expert(
+        solution,
         spec.rollout_protocol(size),
         spec.rollouts.max_steps as usize,
         spec.rollouts.randomise.unwrap_or(Randomisation::NONE),

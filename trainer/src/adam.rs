@@ -164,6 +164,8 @@ impl Adam {
             // exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
             let _ = v.g_mul_scalar_(c.beta2);
             let _ = v.addcmul_(&(&g * (1.0 - c.beta2)), &g);
+            flush_subnormals_to_zero(m);
+            flush_subnormals_to_zero(v);
             // param.addcdiv_(exp_avg, exp_avg_sq.sqrt() / bias2_sqrt + eps, value=-step_size)
             let mut denom = v.sqrt();
             let _ = denom.g_div_scalar_(bias2_sqrt);
@@ -174,9 +176,51 @@ impl Adam {
     }
 }
 
+/// Sets the subnormal floats of `t` (magnitude below `f32::MIN_POSITIVE`) to zero.
+///
+/// The moments of a parameter whose gradient stays zero (a ReLU unit that no batch turns on)
+/// decay by beta1 a step through the subnormal range, and CPU arithmetic on subnormals is
+/// many times slower than on normal floats: by step 4,000 of the paper preset, 141,517 of the
+/// network's 328,498 first moments were subnormal and a step took 1.6x as long as at its
+/// start (BENCHMARKS.md, "Subnormal moments"). torch's flush-to-zero mode would avoid them
+/// but tch does not expose it, and the workspace forbids `unsafe`. A subnormal moment moves
+/// its parameter by less than 1e-30, so zero changes nothing torch would notice
+/// (`tests/adam_matches_torch.rs`).
+fn flush_subnormals_to_zero(t: &mut Tensor) {
+    let subnormal = t.abs().lt(f64::from(f32::MIN_POSITIVE));
+    let _ = t.masked_fill_(&subnormal, 0.0);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One coordinate gets a gradient once, then never again (a dead unit): its first moment
+    /// decays by beta1 a step and would pass about 150 steps among the subnormal floats from
+    /// step 820 on.
+    #[test]
+    fn the_moments_of_a_parameter_that_stops_learning_never_go_subnormal() {
+        let x = Tensor::from_slice(&[1f32]).set_requires_grad(true);
+        let params = vec![("x".to_string(), x)];
+        let mut adam = Adam::new(AdamConfig::default(), &params);
+        for step in 0..1000 {
+            Adam::zero_grad(&params);
+            let slope = if step == 0 { 1.0 } else { 0.0 };
+            (&params[0].1 * slope).sum(tch::Kind::Float).backward();
+            adam.step(&params);
+            for (m, v) in &adam.moments {
+                for moment in [m, v] {
+                    let values: Vec<f32> = Vec::try_from(moment.detach()).unwrap();
+                    assert!(
+                        values.iter().all(|x| *x == 0.0 || x.is_normal()),
+                        "step {step}: {values:?}"
+                    );
+                }
+            }
+        }
+        let m: Vec<f32> = Vec::try_from(adam.moments[0].0.detach()).unwrap();
+        assert_eq!(m, [0.0], "the first moment decayed to zero");
+    }
 
     #[test]
     fn first_step_moves_by_lr_and_a_quadratic_is_minimised() {

@@ -8,7 +8,8 @@
 //! a step, 18% of the trainer's CPU time spent in the kernel, and 28% of its wall time
 //! (BENCHMARKS.md, "The trainer's page faults"). Serving blocks up to 32 MiB from the heap
 //! and trimming it only past 1 GiB of free top keeps those pages; the weights are the same
-//! to the bit.
+//! to the bit. One arena: the service trains on a blocking-pool thread, whose own arena
+//! would be made of 64 MiB heaps that glibc maps and unmaps whole, with the same faults.
 //!
 //! libtorch allocates through glibc's `malloc`, and the workspace forbids `unsafe` (so no
 //! `mallopt`): the settings are glibc tunables, which glibc reads only when a process starts.
@@ -16,13 +17,14 @@
 //! its environment.
 
 /// The tunables: blocks up to 32 MiB (glibc's upper limit for this setting on 64-bit systems)
-/// from the heap, and the heap's top trimmed only past 1 GiB free.
-pub const HEAP_TUNABLES: &str =
-    "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824";
+/// from the heap, the heap's top trimmed only past 1 GiB free, and every thread in the main
+/// arena.
+pub const HEAP_TUNABLES: &str = "glibc.malloc.mmap_threshold=33554432:\
+    glibc.malloc.trim_threshold=1073741824:glibc.malloc.arena_max=1";
 
 /// Replaces this process by the same program and arguments with [`HEAP_TUNABLES`] added to
-/// `GLIBC_TUNABLES`, unless its malloc thresholds are already set there (by that restart, or
-/// by the user, whose settings win). Returns only when nothing was to be done, or when the
+/// `GLIBC_TUNABLES`, unless a malloc tunable is already set there (by that restart, or by
+/// the user, whose settings win). Returns only when nothing was to be done, or when the
 /// restart failed (the process then runs with glibc's defaults). Call it first in `main`. On
 /// other C libraries it does nothing.
 pub fn restart_with_heap_settings() {
@@ -30,9 +32,7 @@ pub fn restart_with_heap_settings() {
     {
         use std::os::unix::process::CommandExt;
         let current = std::env::var("GLIBC_TUNABLES").unwrap_or_default();
-        if current.contains("glibc.malloc.mmap_threshold")
-            || current.contains("glibc.malloc.trim_threshold")
-        {
+        if current.contains("glibc.malloc.") {
             return;
         }
         let Ok(program) = std::env::current_exe() else {

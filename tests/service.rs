@@ -412,7 +412,8 @@ fn one_worker_and_one_trainer(dir: &Path) -> Up {
 
 /// The smoke campaign with training: a trainer process leases `train`, publishes checkpoints
 /// as it goes (the artifact list shows them before the campaign ends), and the report has the
-/// learned policy's rows next to the baseline's and the expert's.
+/// learned policy's rows next to the baseline's and the expert's. Its evaluations are
+/// randomised per trial (`[eval.randomise]`), which every policy's record and Table I name.
 #[test]
 fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     let dir = tempfile::tempdir().unwrap();
@@ -420,8 +421,16 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     let data = up.data.clone();
     let data_s = data.to_str().unwrap().to_string();
     let d = ["--data", data_s.as_str()];
-    let id = submit_and_watch(&d, &["--preset", "smoke"]);
-    let spec = CampaignSpec::smoke();
+    let mut spec = CampaignSpec::smoke();
+    let trial_worlds = pushgen_proto::Randomisation {
+        mass: [0.5, 2.0],
+        centre_of_mass_shift: 0.5,
+        ..pushgen_proto::Randomisation::NONE
+    };
+    spec.eval.randomise = Some(trial_worlds);
+    let spec_path = dir.path().join("smoke-randomised-eval.toml");
+    std::fs::write(&spec_path, spec.to_toml()).unwrap();
+    let id = submit_and_watch(&d, &["--spec", spec_path.to_str().unwrap()]);
     let train = spec.train.unwrap();
     let m = verified_manifest(&data.join("artifacts"), &id);
     // A checkpoint every `checkpoint_every` steps, weights and metadata each.
@@ -450,6 +459,22 @@ fn smoke_campaign_with_a_trainer_reports_the_learned_policy() {
     for r in learned {
         assert_eq!(r["trials"], spec.eval.trials_per_size);
     }
+    // Every policy's trials ran in the drawn worlds (Table I refuses records of two kinds).
+    assert_eq!(
+        serde_json::from_value::<pushgen_proto::Randomisation>(
+            report["trial_randomisation"].clone()
+        )
+        .unwrap(),
+        trial_worlds,
+        "{report:#}"
+    );
+    let policies: BTreeSet<&str> = report["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(policies, BTreeSet::from(["baseline", "expert", "learned"]));
     // Table I names the exact bytes it came from: the spec written beside it, the dataset
     // its checkpoints record, and the checkpoint every learned cell evaluated: the one of
     // lowest validation loss, here the last (of the smoke run's checkpoints at steps 50 and

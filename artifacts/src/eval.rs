@@ -9,6 +9,7 @@
 use crate::error::{Error, Result};
 use crate::keys::eval_key;
 use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore};
+use pushgen_core::Randomisation;
 use pushgen_sim::evaluation::EvalSummary;
 use pushgen_sim::geometry::CuboidSize;
 use serde::{Deserialize, Serialize};
@@ -57,6 +58,11 @@ pub struct EvalRecord {
     /// training recipe, `pushgen_proto::TrainSpec::variant`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub variant: Option<String>,
+    /// The ranges each trial's physics and sensor were drawn from (the spec's
+    /// `[eval.randomise]`); absent when every trial ran in the nominal world, so such records
+    /// keep their bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trial_randomisation: Option<Randomisation>,
 }
 
 impl EvalRecord {
@@ -67,7 +73,15 @@ impl EvalRecord {
             split,
             policy_artifacts: Vec::new(),
             variant: None,
+            trial_randomisation: None,
         }
+    }
+
+    /// The record of trials whose conditions were drawn from `randomisation` (nothing is
+    /// recorded for [`Randomisation::NONE`]: the nominal world).
+    pub fn in_worlds(mut self, randomisation: &Randomisation) -> Self {
+        self.trial_randomisation = (!randomisation.is_none()).then_some(*randomisation);
+        self
     }
 
     /// The record with the artifacts its policy was built from (kept sorted by key).

@@ -8,6 +8,7 @@ use pushgen_artifacts::{
     ArtifactKind, ArtifactRef, ArtifactStore, DatasetCounts, EvalRecord, LossPoint, Provenance,
     RenderedReport, Split, Table1, example_strips, render_rollout_strip, sha256_hex,
 };
+use pushgen_core::Randomisation;
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalProtocol, EvalSummary, TrialResult, evaluate, wilson_interval};
 use pushgen_sim::geometry::in_goal_region;
@@ -386,6 +387,52 @@ fn a_table_of_another_shape_names_it_and_one_of_two_shapes_is_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("two shapes"), "{e}");
+}
+
+/// Evaluations randomised per trial (`[eval.randomise]`): the table says in what worlds its
+/// trials ran, and refuses to mix them with trials of the nominal world.
+#[test]
+fn a_table_of_randomised_trials_names_their_ranges_and_one_of_two_kinds_is_refused() {
+    let nominal = Table1::build(&campaign_records(true), dataset(), &provenance()).unwrap();
+    assert_eq!(nominal.trial_randomisation, None);
+    assert!(!nominal.to_markdown().contains("world of its own"));
+    assert!(
+        !serde_json::to_string(&nominal)
+            .unwrap()
+            .contains("randomisation")
+    );
+    let ranges = Randomisation {
+        mass: [0.5, 2.0],
+        centre_of_mass_shift: 0.5,
+        ..Randomisation::NONE
+    };
+    let mut records: Vec<EvalRecord> = campaign_records(true)
+        .into_iter()
+        .map(|r| r.in_worlds(&ranges))
+        .collect();
+    let t = Table1::build(&records, dataset(), &provenance()).unwrap();
+    assert_eq!(t.trial_randomisation, Some(ranges));
+    let md = t.to_markdown();
+    assert!(
+        md.contains(
+            "Every trial ran in a world of its own (the campaign spec's `[eval.randomise]`): \
+             sensor noise x0, table friction x1, fingertip friction x1, mass x0.5-2, centre of \
+             mass shifted up to 0.5 of the half-sides"
+        ),
+        "{md}"
+    );
+    let back: Table1 = serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
+    assert_eq!(back, t);
+    // A nominal range records nothing: the same record as one never randomised.
+    let mut plain = campaign_records(true).remove(0);
+    assert_eq!(plain.clone().in_worlds(&Randomisation::NONE), plain);
+    plain = plain.in_worlds(&Randomisation::NONE);
+    records[3] = plain;
+    let e = Table1::build(&records, dataset(), &provenance())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("two kinds of worlds"), "{e}");
+    assert!(e.contains("the nominal world"), "{e}");
 }
 
 /// Pixels of `png` exactly of colour (r, g, b).

@@ -69,6 +69,9 @@ pub struct RolloutStep {
     pub state_index: usize,
     /// The expert's Q-values of the state.
     pub q_values: [f32; ACTIONS],
+    /// Whether the scene lay off the expert's state grid ([`crate::mdp::ExpertDecision::clamped`]): its
+    /// label is the nearest edge cell's action.
+    pub off_grid: bool,
 }
 
 /// A whole rollout.
@@ -127,6 +130,7 @@ fn rollout_seen(
             action,
             state_index: decision.state,
             q_values: decision.q,
+            off_grid: decision.clamped,
         });
         scene = outcome.after;
         reached_goal = in_goal_region(scene.cuboid.ori_deg());
@@ -309,6 +313,7 @@ impl<P: Policy> Policy for LabelledByExpert<'_, P> {
             action: decision.action.displacement(self.body, scene),
             state_index: decision.state,
             q_values: decision.q,
+            off_grid: decision.clamped,
         });
         self.learner.act(Some(observation), scene)
     }

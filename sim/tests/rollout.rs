@@ -120,6 +120,37 @@ fn max_steps_bounds_the_pushes_and_every_step_is_a_push_the_world_made() {
     }
 }
 
+/// A fingertip farther from the cuboid than the grid's bound is labelled by the nearest edge
+/// cell, and the decision says so; one inside the grid is not clamped, and neither is any
+/// state an expert rollout from the protocol's starts visits.
+#[test]
+fn a_fingertip_off_the_state_grid_is_clamped_and_the_decision_says_so() {
+    let e = expert();
+    let bound = StateSpace::default().x_max;
+    let cuboid = Pose2::new(0.0, 0.0, 0.3);
+    let at = |x: f64, y: f64| SceneState {
+        cuboid,
+        fingertip: Vec2::new(x, y),
+    };
+    let inside = e.decide(&at(0.0, -0.1));
+    assert!(!inside.clamped);
+    let beyond = e.decide(&at(0.0, -(bound + 0.05)));
+    assert!(beyond.clamped);
+    let edge = e.decide(&at(0.0, -(bound - 0.01)));
+    assert!(!edge.clamped);
+    assert_eq!(
+        beyond.state, edge.state,
+        "clamped to the edge cell below it"
+    );
+    assert!(e.decide(&at(bound + 0.3, 0.0)).clamped);
+    let w = world();
+    for trial in 0..4 {
+        let start = initial_scene(&w, &EvalProtocol::default(), trial);
+        let r = expert_rollout(&w, &mut renderer(), &e, start, 20).unwrap();
+        assert!(r.steps.iter().all(|s| !s.off_grid), "trial {trial}");
+    }
+}
+
 fn plan(randomisation: Randomisation, max_steps: usize) -> RolloutPlan {
     let protocol = EvalProtocol {
         seed: 7,
@@ -392,6 +423,7 @@ fn a_learner_rollout_records_the_learners_states_with_the_experts_labels() {
             let decision = e.decide(&step.scene);
             assert_eq!(step.state_index, decision.state);
             assert_eq!(step.q_values, decision.q);
+            assert_eq!(step.off_grid, decision.clamped);
             assert_eq!(
                 step.action,
                 decision.action.displacement(cuboid().body(), &step.scene)

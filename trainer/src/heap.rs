@@ -14,7 +14,12 @@
 //! libtorch allocates through glibc's `malloc`, and the workspace forbids `unsafe` (so no
 //! `mallopt`): the settings are glibc tunables, which glibc reads only when a process starts.
 //! [`restart_with_heap_settings`] therefore executes the trainer again, once, with them in
-//! its environment.
+//! its environment. Programs the trainer starts get the environment it was started with
+//! ([`with_inherited_heap_settings`]): the PyTorch of `bench --compare-python` runs as a user
+//! would run it, not with settings it never asked for.
+
+/// Where the restart keeps the `GLIBC_TUNABLES` the trainer was started with (empty: unset).
+const INHERITED: &str = "PUSHGEN_INHERITED_GLIBC_TUNABLES";
 
 /// The tunables: blocks up to 32 MiB (glibc's upper limit for this setting on 64-bit systems)
 /// from the heap, the heap's top trimmed only past 1 GiB free, and every thread in the main
@@ -49,6 +54,23 @@ pub fn restart_with_heap_settings() {
             command.arg0(name);
         }
         // `exec` returns only if it failed; then run on as we are.
-        let _failed = command.args(args).env("GLIBC_TUNABLES", tunables).exec();
+        let _failed = command
+            .args(args)
+            .env("GLIBC_TUNABLES", tunables)
+            .env(INHERITED, current)
+            .exec();
     }
+}
+
+/// `command` with the `GLIBC_TUNABLES` this process was started with, before
+/// [`restart_with_heap_settings`] added its own (unchanged where no restart happened).
+pub fn with_inherited_heap_settings(
+    command: &mut std::process::Command,
+) -> &mut std::process::Command {
+    match std::env::var_os(INHERITED) {
+        Some(inherited) if inherited.is_empty() => command.env_remove("GLIBC_TUNABLES"),
+        Some(inherited) => command.env("GLIBC_TUNABLES", inherited),
+        None => command,
+    }
+    .env_remove(INHERITED)
 }

@@ -764,19 +764,21 @@ fn bench_cmd(a: BenchArgs, device: Device) -> anyhow::Result<()> {
         let r = bench(&arch, &config, device)?;
         rust.push(r.train_images_per_s);
         last_rust = Some(r);
-        let out = std::process::Command::new(&python)
-            .arg(&script)
-            .arg("--arch")
-            .arg(&arch_file)
-            .args([
-                "--batch",
-                &a.batch.to_string(),
-                "--steps",
-                &a.steps.to_string(),
-            ])
-            .args(["--threads", &tch::get_num_threads().to_string()])
-            .output()
-            .with_context(|| format!("running {} {}", python.display(), script.display()))?;
+        let out = pushgen_trainer::heap::with_inherited_heap_settings(
+            &mut std::process::Command::new(&python),
+        )
+        .arg(&script)
+        .arg("--arch")
+        .arg(&arch_file)
+        .args([
+            "--batch",
+            &a.batch.to_string(),
+            "--steps",
+            &a.steps.to_string(),
+        ])
+        .args(["--threads", &tch::get_num_threads().to_string()])
+        .output()
+        .with_context(|| format!("running {} {}", python.display(), script.display()))?;
         if !out.status.success() {
             bail!(
                 "{} failed: {}",

@@ -494,12 +494,17 @@ async fn dagger_job(
         for (sequence, (rollout, _)) in (begin..end).zip(&rolled) {
             writer.push_rollout(sequence, rollout)?;
         }
+        let off_grid = rolled
+            .iter()
+            .flat_map(|(rollout, _)| &rollout.steps)
+            .filter(|s| s.off_grid)
+            .count();
         let trials: Vec<TrialResult> = rolled.into_iter().map(|(_, t)| t).collect();
-        Ok::<_, JobError>((writer, trials))
+        Ok::<_, JobError>((writer, trials, off_grid))
     })
     .await
     .map_err(|e| JobError::permanent(format!("the DAgger rollouts panicked: {e}")))??;
-    let (writer, trials) = rolled;
+    let (writer, trials, off_grid) = rolled;
     let out = writer.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         summary_json: json!({
@@ -508,6 +513,7 @@ async fn dagger_job(
             "policy": policy_key,
             "learner_reached_goal": trials.iter().filter(|t| t.success).count(),
             "learner_refused_pushes": trials.iter().filter(|t| t.error.is_some()).count(),
+            "labels_off_the_expert_grid": off_grid,
         })
         .to_string(),
         outputs: vec![out],
@@ -527,13 +533,14 @@ async fn learned_eval_job(
         JobError::permanent("evaluate(learned) in a campaign that does not train")
     })?;
     let built_from = vec![chosen.meta.clone(), chosen.weights.clone()];
+    let randomisation = ctx.spec.eval.trial_randomisation();
     let summary = tokio::task::spawn_blocking(move || {
         let c = chosen.decode()?;
         run_learned_eval_job(
             &c,
             pushgen_sim::CuboidParams::of(pushgen_sim::Body::new(shape, size)),
             &pushgen_sim::DepthCamera::default(),
-            &pushgen_sim::evaluation::Randomisation::NONE,
+            &randomisation,
             &protocol,
         )
         .map_err(|e| JobError::Permanent(anyhow::Error::new(e)))
@@ -542,7 +549,8 @@ async fn learned_eval_job(
     .map_err(|e| JobError::permanent(format!("evaluation panicked: {e}")))??;
     let record = EvalRecord::new(split, summary)
         .built_from(built_from)
-        .with_variant(variant);
+        .with_variant(variant)
+        .in_worlds(&randomisation);
     let out = record.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         outputs: vec![out],

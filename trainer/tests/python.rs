@@ -127,3 +127,52 @@ fn rebuild_and_compare(python: &std::path::Path, head: Head) {
         assert!((rust[0] - rust[2]).abs() > 1e-6, "{rust:?}");
     }
 }
+
+/// `bench --compare-python` runs the PyTorch reference as its caller would run it: with the
+/// caller's `GLIBC_TUNABLES` (or none), not the heap settings the trainer restarted itself
+/// with (`pushgen_trainer::heap`), which would speed PyTorch up too and hide what a user of
+/// PyTorch gets. A stand-in Python records the environment it was given.
+#[test]
+fn the_pytorch_reference_runs_with_the_callers_heap_settings() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let seen = dir.path().join("seen");
+    let stand_in = dir.path().join("python");
+    std::fs::write(
+        &stand_in,
+        format!(
+            "#!/bin/sh\nprintf '%s' \"${{GLIBC_TUNABLES-unset}}\" > '{}'\n\
+             echo '{{\"train_images_per_s\": 100.0, \"infer_ms_batch1\": 1.0, \"torch_version\": \"stand-in\"}}'\n",
+            seen.display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&stand_in, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let callers = "glibc.rtld.optional_static_tls=4096";
+    for (given, expected) in [(None, "unset"), (Some(callers), callers)] {
+        let mut bench = Command::new(env!("CARGO_BIN_EXE_pushgen-trainer"));
+        bench
+            .args(["--threads", "1", "--device", "cpu", "bench"])
+            .args(["--batch", "4", "--steps", "2", "--rounds", "1", "--json"])
+            .arg("--compare-python")
+            .arg("--python")
+            .arg(&stand_in);
+        match given {
+            Some(t) => bench.env("GLIBC_TUNABLES", t),
+            None => bench.env_remove("GLIBC_TUNABLES"),
+        };
+        let out = bench.output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(report["python_train_images_per_s"], 100.0);
+        assert_eq!(
+            std::fs::read_to_string(&seen).unwrap(),
+            expected,
+            "{given:?}"
+        );
+    }
+}

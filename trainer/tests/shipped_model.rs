@@ -13,7 +13,12 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 
 /// The shipped models, by directory under `models/`.
-const MODELS: &[&str] = &["paper", "paper-randomised", "paper-dagger"];
+const MODELS: &[&str] = &[
+    "paper",
+    "paper-randomised",
+    "paper-dagger",
+    "paper-robust-expert",
+];
 
 fn model_dir(model: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -83,7 +88,14 @@ fn files_are_the_bytes_their_provenance_names(model: &str) {
         "{model}"
     );
     let expected = match model {
-        "paper" => pushgen_proto::CampaignSpec::paper(),
+        // Made when the preset trained 9,000 steps (models/README.md); it trains 12,000 since.
+        "paper" => {
+            let mut paper = pushgen_proto::CampaignSpec::paper();
+            if let Some(t) = paper.train.as_mut() {
+                t.steps = 9_000;
+            }
+            paper
+        }
         _ => pushgen_proto::CampaignSpec::from_toml(
             &std::fs::read_to_string(
                 Path::new(env!("CARGO_MANIFEST_DIR"))

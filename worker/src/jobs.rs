@@ -18,13 +18,13 @@ use pushgen_artifacts::{
 };
 use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
-use pushgen_sim::evaluation::{EvalSummary, evaluate};
+use pushgen_sim::evaluation::{EvalSummary, TrialWorlds, evaluate_in};
 use pushgen_sim::mdp::{
     ExpertPolicy, Solution, SolveParams, TransitionTable, estimate_transitions, merge_chunks,
     value_iteration,
 };
 use pushgen_sim::rollout::{Randomisation, Rollout, RolloutPlan};
-use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams, PushWorld};
+use pushgen_sim::{Body, CuboidParams, CuboidSize, DepthCamera, PhysicsParams, PushWorld};
 use rayon::prelude::*;
 use serde_json::json;
 use std::sync::Arc;
@@ -280,10 +280,16 @@ pub fn evaluate_sim_policy(
 ) -> Result<EvalSummary, JobError> {
     let body = Body::new(spec.shape, size);
     let world = world_of(body)?;
+    let worlds = TrialWorlds::randomised(
+        &world,
+        DepthCamera::default(),
+        spec.eval.trial_randomisation(),
+    )
+    .map_err(sim_error)?;
     let protocol = spec.evaluation_protocol(size);
     Ok(match expert {
-        Some(solution) => evaluate(&world, || ExpertPolicy::new(solution.clone()), &protocol),
-        None => evaluate(&world, || BaselinePolicy::new(body), &protocol),
+        Some(solution) => evaluate_in(&worlds, || ExpertPolicy::new(solution.clone()), &protocol),
+        None => evaluate_in(&worlds, || BaselinePolicy::new(body), &protocol),
     })
 }
 
@@ -304,7 +310,9 @@ async fn evaluate_job(
     };
     let spec = ctx.spec.clone();
     let summary = blocking(move || evaluate_sim_policy(&spec, size, expert)).await?;
-    let mut record = EvalRecord::new(split, summary).built_from(built_from);
+    let mut record = EvalRecord::new(split, summary)
+        .built_from(built_from)
+        .in_worlds(&ctx.spec.eval.trial_randomisation());
     if let (v1::EvalPolicy::Expert, Some(variant)) = (policy, ctx.spec.expert_variant()) {
         record = record.with_variant(variant);
     }
@@ -499,5 +507,37 @@ mod tests {
             assert_eq!(summary.shape, shape);
             assert_eq!(summary.trials, 2);
         }
+    }
+
+    /// `[eval.randomise]` puts each of a campaign's trials in the world drawn for its index:
+    /// the job's summary is the harness's in those worlds, not the nominal world's.
+    #[test]
+    fn the_spec_eval_randomisation_gives_each_trial_its_drawn_world() {
+        let mut spec = pushgen_proto::CampaignSpec::smoke();
+        spec.eval.trials_per_size = 6;
+        let size = spec.training_sizes[0];
+        let nominal = evaluate_sim_policy(&spec, size, None).unwrap();
+        let randomisation = Randomisation {
+            table_friction: [0.5, 1.5],
+            mass: [0.5, 2.0],
+            centre_of_mass_shift: 0.5,
+            ..Randomisation::NONE
+        };
+        spec.eval.randomise = Some(randomisation);
+        let randomised = evaluate_sim_policy(&spec, size, None).unwrap();
+        let body = Body::new(spec.shape, size);
+        let world = world_of(body).unwrap();
+        let worlds =
+            TrialWorlds::randomised(&world, DepthCamera::default(), randomisation).unwrap();
+        let expected = evaluate_in(
+            &worlds,
+            || BaselinePolicy::new(body),
+            &spec.evaluation_protocol(size),
+        );
+        assert_eq!(randomised, expected);
+        assert_ne!(
+            randomised.results, nominal.results,
+            "friction, mass and centre of mass drawn per trial change where the pushes lead"
+        );
     }
 }

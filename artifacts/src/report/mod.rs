@@ -34,6 +34,7 @@ use crate::eval::{EvalRecord, Split};
 use crate::keys::{report_key, size_label};
 use crate::manifest::DatasetCounts;
 use crate::store::{ArtifactKind, ArtifactRef, ArtifactStore, sha256_hex};
+use pushgen_core::Randomisation;
 use pushgen_sim::evaluation::wilson_interval;
 use pushgen_sim::geometry::{CuboidSize, Shape};
 use serde::{Deserialize, Serialize};
@@ -105,6 +106,10 @@ pub struct Table1 {
     /// so a cuboid campaign's `table1.json` is what it was before shapes).
     #[serde(default, skip_serializing_if = "Shape::is_cuboid")]
     pub shape: Shape,
+    /// The ranges every trial's physics and sensor were drawn from, when the evaluations were
+    /// randomised per trial (written out only then, so other tables keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trial_randomisation: Option<Randomisation>,
     /// Every cell, sizes first then "all" rows, per split (training, novel).
     pub rows: Vec<Table1Row>,
     /// How much training data the campaign produced.
@@ -141,7 +146,7 @@ fn fail(reason: String) -> Error {
 impl Table1 {
     /// Builds the table from a campaign's evaluation records. Refuses two records of the same
     /// (split, size, policy), a size that appears in both splits, two variants in one
-    /// column and records of two shapes.
+    /// column, records of two shapes and records whose trials ran in differently drawn worlds.
     pub fn build(
         records: &[EvalRecord],
         dataset: DatasetCounts,
@@ -153,6 +158,22 @@ impl Table1 {
             return Err(fail(format!(
                 "records of two shapes in one table: {shape} and {}",
                 other.summary.shape
+            )));
+        }
+        let trial_randomisation = records.first().and_then(|r| r.trial_randomisation);
+        if let Some(other) = records
+            .iter()
+            .find(|r| r.trial_randomisation != trial_randomisation)
+        {
+            let described = |r: Option<Randomisation>| {
+                r.map_or("the nominal world".to_string(), |r| r.describe())
+            };
+            return Err(fail(format!(
+                "records of trials in two kinds of worlds in one table: {} and {} ({} on {})",
+                described(trial_randomisation),
+                described(other.trial_randomisation),
+                other.summary.policy,
+                size_text(other.summary.size_cm)
             )));
         }
         let mut cells: Vec<Table1Row> = records
@@ -216,6 +237,7 @@ impl Table1 {
         }
         Ok(Self {
             shape,
+            trial_randomisation,
             rows,
             dataset,
             lineage,
@@ -270,6 +292,13 @@ impl Table1 {
             md.push_str(&format!(
                 "The pushed object is the {}, not the paper's cuboid (the campaign spec's `shape`).\n\n",
                 self.shape
+            ));
+        }
+        if let Some(r) = &self.trial_randomisation {
+            md.push_str(&format!(
+                "Every trial ran in a world of its own (the campaign spec's `[eval.randomise]`): {}, \
+                 drawn for the trial's index, so trial i of every policy and size met the same conditions.\n\n",
+                r.describe()
             ));
         }
         md.push_str(

@@ -76,12 +76,13 @@ impl SpecError {
 
 /// The spec features a worker of this version understands ([`CampaignSpec::features`]):
 /// `RegisterWorkerRequest::spec_features` declares them.
-pub const SPEC_FEATURES: [&str; 5] = [
+pub const SPEC_FEATURES: [&str; 6] = [
     "randomise",
     "shape",
     "dagger",
     "randomise-mass",
     "robust-expert",
+    "randomised-eval",
 ];
 
 /// The features of [`SPEC_FEATURES`] that the spec `p` uses: a worker must declare each to be
@@ -114,6 +115,14 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
         .map(randomisation_from_proto);
     if robust.is_some_and(|r| !r.is_none()) {
         used.push("robust-expert");
+    }
+    let trials = p
+        .eval
+        .as_ref()
+        .and_then(|e| e.randomise.as_ref())
+        .map(randomisation_from_proto);
+    if trials.is_some_and(|r| !r.is_none()) {
+        used.push("randomised-eval");
     }
     used
 }
@@ -235,6 +244,7 @@ impl CampaignSpec {
             eval: EvalSpec {
                 trials_per_size: 5,
                 push_budget: 30,
+                randomise: None,
             },
             train: Some(TrainSpec {
                 steps: 100,
@@ -269,6 +279,7 @@ impl CampaignSpec {
             eval: EvalSpec {
                 trials_per_size: 20,
                 push_budget: 50,
+                randomise: None,
             },
             // ~19k images of batch 32 (batches of 64 make libtorch's largest activations too
             // big for glibc's heap, and every step pays their page faults: BENCHMARKS.md,
@@ -310,13 +321,16 @@ impl CampaignSpec {
             eval: EvalSpec {
                 trials_per_size: 50,
                 push_budget: 50,
+                randomise: None,
             },
-            // 288k images (3.8 epochs) of batch 32 with a cosine-annealed rate, chosen from the
-            // learning curve of the paper's 25,000 steps of 64 at a constant rate, whose
-            // closed-loop success stopped rising after about 320k images (BENCHMARKS.md,
-            // "Training time"); the campaign evaluates the last checkpoint.
+            // 384k images (5 epochs) of batch 32 with a cosine-annealed rate. The learning curve
+            // of the paper's 25,000 steps of 64 at a constant rate stopped rising after about
+            // 320k images (BENCHMARKS.md, "Training time"); 9,000 steps (288k images) fell
+            // below that model's interval on the training split on some CPUs, 12,000 reach its
+            // 398/400 and 393/400 (BENCHMARKS.md, "The paper preset at 12,000 steps"). The
+            // campaign evaluates the checkpoint of lowest validation loss.
             train: Some(TrainSpec {
-                steps: 9_000,
+                steps: 12_000,
                 batch_size: 32,
                 learning_rate: 1e-3,
                 checkpoint_every: 1_000,
@@ -542,6 +556,7 @@ impl CampaignSpec {
             eval: Some(v1::EvalSettings {
                 trials_per_size: self.eval.trials_per_size,
                 push_budget: self.eval.push_budget,
+                randomise: self.eval.randomise.map(|r| randomisation_to_proto(&r)),
             }),
             shape: if self.shape.is_cuboid() {
                 String::new()
@@ -617,6 +632,7 @@ impl CampaignSpec {
             eval: EvalSpec {
                 trials_per_size: ev.trials_per_size,
                 push_budget: ev.push_budget,
+                randomise: ev.randomise.as_ref().map(randomisation_from_proto),
             },
             train: p
                 .train
@@ -1025,7 +1041,13 @@ mod tests {
 
     #[test]
     fn the_measured_specs_in_docs_are_a_preset_with_their_one_change() {
-        let paper = CampaignSpec::paper();
+        // They were measured when the preset trained 9,000 steps, which their [train] keeps.
+        let paper = CampaignSpec {
+            train: CampaignSpec::paper()
+                .train
+                .map(|t| TrainSpec { steps: 9_000, ..t }),
+            ..CampaignSpec::paper()
+        };
         let read = |text: &str| CampaignSpec::from_toml(text).unwrap();
         let mut classification = paper.clone();
         classification.name = "paper-classification".into();
@@ -1036,7 +1058,7 @@ mod tests {
             )),
             classification
         );
-        let mut randomised = paper;
+        let mut randomised = paper.clone();
         randomised.name = "paper-randomised".into();
         randomised.rollouts.randomise = Some(Randomisation {
             sensor_noise: [0.0, 1.5],
@@ -1048,7 +1070,7 @@ mod tests {
             read(include_str!("../../../docs/specs/paper-randomised.toml")),
             randomised
         );
-        let mut heavy = CampaignSpec::paper();
+        let mut heavy = paper.clone();
         heavy.name = "paper-randomised-mass".into();
         heavy.rollouts.randomise = Some(Randomisation {
             mass: [0.5, 2.0],
@@ -1072,7 +1094,7 @@ mod tests {
             read(include_str!("../../../docs/specs/paper-robust-expert.toml")),
             robust
         );
-        let mut dagger = CampaignSpec::paper();
+        let mut dagger = paper.clone();
         dagger.name = "paper-dagger".into();
         dagger.dagger = Some(DaggerSpec {
             rounds: 1,
@@ -1310,6 +1332,40 @@ mod tests {
             e.to_string().contains("mdp.randomise.centre_of_mass_shift"),
             "{e}"
         );
+    }
+
+    /// Per-trial conditions of the campaign's evaluations (`[eval.randomise]`): through TOML
+    /// and the wire, a feature of their own, a bad range named by its field, and nothing
+    /// written or used when left out.
+    #[test]
+    fn randomised_evaluations_go_through_toml_and_the_wire_as_a_feature() {
+        let paper = CampaignSpec::paper();
+        assert_eq!(paper.eval.trial_randomisation(), Randomisation::NONE);
+        let text = paper.to_toml().replace(
+            "push_budget = 50\n",
+            "push_budget = 50\n\n[eval.randomise]\nmass = [0.5, 2.0]\ncentre_of_mass_shift = 0.5\n",
+        );
+        let randomised = CampaignSpec::from_toml(&text).unwrap();
+        let r = randomised.eval.trial_randomisation();
+        assert_eq!((r.mass, r.centre_of_mass_shift), ([0.5, 2.0], 0.5));
+        assert_eq!(r.sensor_noise, [0.0, 0.0]);
+        assert_eq!(
+            CampaignSpec::from_toml(&randomised.to_toml()).unwrap(),
+            randomised
+        );
+        assert_eq!(
+            CampaignSpec::from_proto(&randomised.to_proto()).unwrap(),
+            randomised
+        );
+        assert_eq!(randomised.features(), ["randomised-eval"]);
+        // What is trained and how it is labelled are untouched: only the trials' worlds are.
+        assert_eq!(randomised.learned_variant(), paper.learned_variant());
+        let e = CampaignSpec::from_toml(&text.replace("mass = [0.5, 2.0]", "mass = [0.1, 2.0]"))
+            .unwrap_err();
+        assert!(e.to_string().contains("eval.randomise.mass"), "{e}");
+        let mut nominal = paper.clone();
+        nominal.eval.randomise = Some(Randomisation::NONE);
+        assert!(nominal.features().is_empty());
     }
 
     #[test]

@@ -218,6 +218,12 @@ pub struct EvalSpec {
     pub trials_per_size: u32,
     /// Pushes allowed per trial, in [1, 1000].
     pub push_budget: u32,
+    /// Per-trial conditions (`[eval.randomise]`, the ranges of `[rollouts.randomise]`): trial
+    /// i of every policy and size runs in the physics and is seen by the sensor drawn for its
+    /// index, as `pushgen eval --randomise` does. Left out, every trial runs in the nominal
+    /// world and the TOML does not name it (earlier specs keep their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub randomise: Option<Randomisation>,
 }
 
 impl Default for EvalSpec {
@@ -227,11 +233,18 @@ impl Default for EvalSpec {
         Self {
             trials_per_size: p.trials as u32,
             push_budget: p.push_budget as u32,
+            randomise: None,
         }
     }
 }
 
 impl EvalSpec {
+    /// The per-trial conditions of the campaign's evaluations: `[eval.randomise]`, or
+    /// [`Randomisation::NONE`] (every trial in the nominal world) when it is left out.
+    pub fn trial_randomisation(&self) -> Randomisation {
+        self.randomise.unwrap_or(Randomisation::NONE)
+    }
+
     pub(super) fn validate(&self) -> Result<(), SpecError> {
         let t = self.trials_per_size;
         if !(1..=100_000).contains(&t) {
@@ -246,6 +259,10 @@ impl EvalSpec {
                 "eval.push_budget",
                 format!("{b} is outside [1, 1000]"),
             ));
+        }
+        if let Some(r) = &self.randomise {
+            r.validate()
+                .map_err(|e| SpecError::new(format!("eval.randomise.{}", e.field), e.message))?;
         }
         Ok(())
     }

@@ -15,6 +15,10 @@ pub struct ExpertDecision {
     pub action: PushAction,
     /// Q-values of the state, in [`PushAction::ALL`] order.
     pub q: [f32; ACTIONS],
+    /// Whether the fingertip lay outside the state grid (farther than its bound from the
+    /// cuboid) and was clamped to the nearest edge cell: the action is that cell's, which the
+    /// transition table learned only from pushes that started inside the grid.
+    pub clamped: bool,
 }
 
 /// The MDP expert as a policy: discretise the simulator state, look the action up.
@@ -36,7 +40,7 @@ impl ExpertPolicy {
     /// The expert's decision in `scene`: its discrete state, the action and the Q-values.
     pub fn decide(&self, scene: &SceneState) -> ExpertDecision {
         let rel = scene.fingertip - scene.cuboid.centre();
-        let (s, _) = self
+        let (s, clamped) = self
             .solution
             .params
             .space
@@ -47,6 +51,7 @@ impl ExpertPolicy {
             state: s,
             action: PushAction::ALL[self.solution.policy[s] as usize],
             q,
+            clamped,
         }
     }
 

@@ -29,4 +29,4 @@ pub use checkpoint::{Checkpoint, CheckpointMeta, CheckpointStore, DirCheckpointS
 pub use data::{DataConfig, DirShardSource, ShardInfo, ShardSource};
 pub use model::{Normalisation, PushNet};
 pub use policy::LearnedPolicy;
-pub use train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train};
+pub use train::{Control, Progress, TrainConfig, TrainError, TrainOutcome, train, train_from};

@@ -409,7 +409,10 @@ pub fn train_from(
             checkpoint: None,
             images_per_s: images as f64 / started.elapsed().as_secs_f64().max(1e-9),
         };
-        if meta.step % config.validate_every == 0 || last {
+        // Periods count from the run's first step, so that a DAgger round whose parent
+        // stopped between two periods still validates and checkpoints every period of its own.
+        let into_run = meta.step - config.first_step;
+        if into_run.is_multiple_of(config.validate_every) || last {
             let v = (!scanned.validation.is_empty())
                 .then(|| validation_loss(&net, &scanned.validation, config.data.batch_size));
             let train = window_sum / window_n as f64;
@@ -425,7 +428,7 @@ pub fn train_from(
             (window_sum, window_n) = (0.0, 0);
             tracing::info!(step = meta.step, train, validation = ?v, "validation");
         }
-        if meta.step % config.checkpoint_every == 0 || last {
+        if into_run.is_multiple_of(config.checkpoint_every) || last {
             (meta.pending_loss_sum, meta.pending_loss_steps) = (window_sum, window_n);
             let ck = Checkpoint::capture(&net, Some(&adam), meta.clone())?;
             store.save(&ck)?;

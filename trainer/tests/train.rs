@@ -10,7 +10,7 @@ use pushgen_trainer::checkpoint::{Checkpoint, MemoryCheckpointStore};
 use pushgen_trainer::data::{DataError, DirShardSource, ShardSource, read_verified};
 use pushgen_trainer::model::IMAGE_LEN;
 use pushgen_trainer::{
-    CheckpointStore, Control, DirCheckpointStore, TrainConfig, TrainError, train,
+    CheckpointStore, Control, DirCheckpointStore, TrainConfig, TrainError, train, train_from,
 };
 use std::sync::Arc;
 use tch::Device;
@@ -120,6 +120,55 @@ fn stop_and_resume(schedule: LrSchedule) -> String {
     assert_eq!(again.step, 40);
     assert_eq!(again.checkpoint.unwrap().meta.step, 40);
     a.meta.weights_sha256
+}
+
+/// A continued run (a DAgger round, `train_from` a parent) validates and checkpoints every
+/// period counted from its own first step, not at multiples of the absolute step: a parent
+/// that stopped at step 30 with periods of 20 gets its children's checkpoints at 50 and 70,
+/// each with a validation loss for the campaign's checkpoint rule.
+#[test]
+fn a_continued_run_counts_its_periods_from_its_first_step() {
+    let data = common::dataset();
+    let mut parents = MemoryCheckpointStore::default();
+    let parent = train(
+        &common::config(30, 20),
+        source(data),
+        &mut parents,
+        Device::Cpu,
+        &mut |_| Control::Continue,
+    )
+    .unwrap()
+    .checkpoint
+    .unwrap();
+    assert_eq!(parent.meta.step, 30);
+    let config = TrainConfig {
+        first_step: 30,
+        validate_every: 20,
+        ..common::config(70, 20)
+    };
+    let mut store = MemoryCheckpointStore::default();
+    let out = train_from(
+        &config,
+        source(data),
+        &mut store,
+        Device::Cpu,
+        Some(&parent),
+        &mut |_| Control::Continue,
+    )
+    .unwrap();
+    assert_eq!(out.step, 70);
+    let steps: Vec<u64> = store.saved.iter().map(|c| c.meta.step).collect();
+    assert_eq!(steps, [50, 70]);
+    let validated: Vec<u64> = out
+        .checkpoint
+        .unwrap()
+        .meta
+        .losses
+        .iter()
+        .filter(|p| p.step > 30 && p.validation.is_some())
+        .map(|p| p.step)
+        .collect();
+    assert_eq!(validated, [50, 70]);
 }
 
 #[test]

@@ -1119,6 +1119,14 @@ mod tests {
             )),
             control
         );
+        // The DAgger round on today's preset (12,000 steps): not the 9,000-step `paper` above.
+        let mut dagger_12k = CampaignSpec::paper();
+        dagger_12k.name = "paper-12k-dagger".into();
+        dagger_12k.dagger = dagger.dagger;
+        assert_eq!(
+            read(include_str!("../../../docs/specs/paper-12k-dagger.toml")),
+            dagger_12k
+        );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
         ellipsoid.shape = Shape::Ellipsoid;

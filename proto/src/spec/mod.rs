@@ -89,14 +89,14 @@ pub const SPEC_FEATURES: [&str; 6] = [
 /// given its jobs. A nominal (empty) randomisation and the cuboid use none: a worker that
 /// does not know them runs such jobs exactly as they are meant.
 pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
+    // A section left out, or one with only nominal ranges, randomises nothing.
+    let ranges = |r: Option<&v1::Randomisation>| {
+        r.map(randomisation_from_proto)
+            .unwrap_or(Randomisation::NONE)
+    };
     let mut used = vec![];
-    let randomisation = p
-        .rollouts
-        .as_ref()
-        .and_then(|r| r.randomise.as_ref())
-        .map(randomisation_from_proto)
-        .unwrap_or(Randomisation::NONE);
-    if !randomisation.is_none() {
+    let rollouts = ranges(p.rollouts.as_ref().and_then(|r| r.randomise.as_ref()));
+    if !rollouts.is_none() {
         used.push("randomise");
     }
     if !(p.shape.is_empty() || p.shape == Shape::Cuboid.name()) {
@@ -105,23 +105,13 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     if p.dagger.is_some() {
         used.push("dagger");
     }
-    if randomisation.randomises_mass() {
+    if rollouts.randomises_mass() {
         used.push("randomise-mass");
     }
-    let robust = p
-        .mdp
-        .as_ref()
-        .and_then(|m| m.randomise.as_ref())
-        .map(randomisation_from_proto);
-    if robust.is_some_and(|r| !r.is_none()) {
+    if !ranges(p.mdp.as_ref().and_then(|m| m.randomise.as_ref())).is_none() {
         used.push("robust-expert");
     }
-    let trials = p
-        .eval
-        .as_ref()
-        .and_then(|e| e.randomise.as_ref())
-        .map(randomisation_from_proto);
-    if trials.is_some_and(|r| !r.is_none()) {
+    if !ranges(p.eval.as_ref().and_then(|e| e.randomise.as_ref())).is_none() {
         used.push("randomised-eval");
     }
     used

@@ -244,6 +244,15 @@ impl RolloutPlan {
     /// on and the push, state and Q-values of the expert in that state. Also returns the
     /// learner's trial (its success, pushes, travel and any refused push).
     ///
+    /// The labelled steps end before the first state off the expert's grid: the expert has
+    /// no decision there (its clamped cell's action labels another state), and a learner
+    /// that has left the grid has lost the cuboid. A regression network is piecewise linear,
+    /// and its input is the cuboid's points relative to the fingertip, so such a learner's
+    /// pushes can grow with its distance from the cuboid, each step longer than the last:
+    /// kept, those states put inputs of hundreds of kilometres into the data set. The
+    /// trial goes on to its end; its pushes (plus a refused one) less the steps recorded
+    /// are the states left unlabelled.
+    ///
     /// # Errors
     ///
     /// When a drawn friction is outside the world's supported range.
@@ -262,6 +271,7 @@ impl RolloutPlan {
             expert: &self.expert,
             body: self.world.cuboid().body(),
             steps: Vec::new(),
+            left_the_grid: false,
         };
         let (trial, frames) = run_recorded_trial_seen_by(
             &world,
@@ -279,13 +289,15 @@ impl RolloutPlan {
     }
 }
 
-/// A policy that acts as `learner` does and records, for every state it is asked about,
-/// the observation and the expert's decision there.
+/// A policy that acts as `learner` does and records, for every state it is asked about
+/// until the first one off the expert's grid, the observation and the expert's decision
+/// there.
 struct LabelledByExpert<'a, P> {
     learner: &'a mut P,
     expert: &'a ExpertPolicy,
     body: Body,
     steps: Vec<RolloutStep>,
+    left_the_grid: bool,
 }
 
 impl<P: Policy> Policy for LabelledByExpert<'_, P> {
@@ -307,14 +319,17 @@ impl<P: Policy> Policy for LabelledByExpert<'_, P> {
             reason: "no observation was rendered".into(),
         })?;
         let decision = self.expert.decide(scene);
-        self.steps.push(RolloutStep {
-            scene: *scene,
-            observation: observation.clone(),
-            action: decision.action.displacement(self.body, scene),
-            state_index: decision.state,
-            q_values: decision.q,
-            off_grid: decision.clamped,
-        });
+        self.left_the_grid |= decision.clamped;
+        if !self.left_the_grid {
+            self.steps.push(RolloutStep {
+                scene: *scene,
+                observation: observation.clone(),
+                action: decision.action.displacement(self.body, scene),
+                state_index: decision.state,
+                q_values: decision.q,
+                off_grid: false,
+            });
+        }
         self.learner.act(Some(observation), scene)
     }
 }

@@ -440,3 +440,47 @@ fn a_learner_rollout_records_the_learners_states_with_the_experts_labels() {
         assert_eq!(got.reached_goal, trial.success);
     }
 }
+
+/// A learner that always pushes 3 cm towards the robot, away from the cuboid's start.
+struct PushAway;
+
+impl pushgen_sim::Policy for PushAway {
+    fn name(&self) -> &str {
+        "away"
+    }
+    fn needs_observation(&self) -> bool {
+        true
+    }
+    fn act(
+        &mut self,
+        _observation: Option<&pushgen_sim::Observation>,
+        _scene: &SceneState,
+    ) -> Result<pushgen_sim::PolicyStep, pushgen_sim::PolicyError> {
+        Ok(pushgen_sim::PolicyStep::push(Vec2::new(0.0, -0.03)))
+    }
+}
+
+/// A learner that walks off the expert's state grid is labelled up to its last state on
+/// the grid and no further (the expert has no decision off it), while its trial runs to the
+/// push budget: the labels stop, the learner does not.
+#[test]
+fn a_learner_rollout_is_labelled_only_while_the_learner_is_on_the_experts_grid() {
+    let e = expert();
+    // 3 cm a push from the protocol's starts leaves the grid well within 40 pushes.
+    let p = plan(Randomisation::NONE, 40);
+    for sequence in 0..2 {
+        let (got, trial) = p.learner_rollout(&mut PushAway, sequence).unwrap();
+        assert!(!trial.success);
+        assert_eq!(trial.pushes, 40, "the learner pushes on to the budget");
+        assert!(!got.steps.is_empty() && got.steps.len() < trial.pushes);
+        assert!(
+            got.steps
+                .iter()
+                .all(|s| !s.off_grid && !e.decide(&s.scene).clamped)
+        );
+        // The step after the last labelled one is the first state off the grid.
+        let last = got.steps.last().unwrap().scene;
+        let next = world().push(&last, Vec2::new(0.0, -0.03)).unwrap().after;
+        assert!(e.decide(&next).clamped, "sequence {sequence}");
+    }
+}

@@ -494,17 +494,25 @@ async fn dagger_job(
         for (sequence, (rollout, _)) in (begin..end).zip(&rolled) {
             writer.push_rollout(sequence, rollout)?;
         }
+        // A learner's sequence is labelled up to the first state off the expert's grid.
         let off_grid = rolled
             .iter()
-            .flat_map(|(rollout, _)| &rollout.steps)
-            .filter(|s| s.off_grid)
+            .map(|(rollout, trial)| {
+                (trial.pushes + trial.error.is_some() as usize).saturating_sub(rollout.steps.len())
+            })
+            .sum::<usize>();
+        let left_the_grid = rolled
+            .iter()
+            .filter(|(rollout, trial)| {
+                rollout.steps.len() < trial.pushes + trial.error.is_some() as usize
+            })
             .count();
         let trials: Vec<TrialResult> = rolled.into_iter().map(|(_, t)| t).collect();
-        Ok::<_, JobError>((writer, trials, off_grid))
+        Ok::<_, JobError>((writer, trials, off_grid, left_the_grid))
     })
     .await
     .map_err(|e| JobError::permanent(format!("the DAgger rollouts panicked: {e}")))??;
-    let (writer, trials, off_grid) = rolled;
+    let (writer, trials, off_grid, left_the_grid) = rolled;
     let out = writer.write(&ctx.store, ctx.campaign_id()).await?;
     Ok(JobOutcome {
         summary_json: json!({
@@ -513,7 +521,8 @@ async fn dagger_job(
             "policy": policy_key,
             "learner_reached_goal": trials.iter().filter(|t| t.success).count(),
             "learner_refused_pushes": trials.iter().filter(|t| t.error.is_some()).count(),
-            "labels_off_the_expert_grid": off_grid,
+            "learner_left_the_expert_grid": left_the_grid,
+            "states_off_the_expert_grid_unlabelled": off_grid,
         })
         .to_string(),
         outputs: vec![out],

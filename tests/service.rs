@@ -810,7 +810,8 @@ fn a_sigkilled_worker_is_restarted_and_the_campaign_keeps_its_bytes() {
 }
 
 /// The smoke campaign with one DAgger round: 4 learned-policy sequences of its training
-/// size in 2 `dagger` jobs, then 20 more training steps.
+/// size and of one extra size (6x20, with its own expert) in 2 `dagger` jobs each, then 20
+/// more training steps.
 fn dagger_spec() -> CampaignSpec {
     let mut spec = CampaignSpec::smoke();
     spec.name = "smoke-dagger".into();
@@ -820,6 +821,7 @@ fn dagger_spec() -> CampaignSpec {
         sequences_per_job: 2,
         steps: 20,
         learning_rate: None,
+        extra_sizes: vec![pushgen_sim::CuboidSize::parse_cm("6x20").unwrap()],
     });
     spec
 }
@@ -859,33 +861,47 @@ fn a_dagger_round_adds_expert_labelled_learned_policy_pairs_and_reruns_to_the_sa
         dagger,
         [
             "shards/dagger-1/6x14/000000-000002.safetensors",
-            "shards/dagger-1/6x14/000002-000004.safetensors"
+            "shards/dagger-1/6x14/000002-000004.safetensors",
+            "shards/dagger-1/6x20/000000-000002.safetensors",
+            "shards/dagger-1/6x20/000002-000004.safetensors"
         ]
     );
+    // The extra size has an expert of its own and no expert rollouts or evaluations.
+    assert!(
+        shards
+            .keys()
+            .filter(|k| k.contains("6x20"))
+            .all(|k| k.starts_with("shards/dagger-1/"))
+    );
+    assert!(
+        m.artifacts
+            .iter()
+            .all(|e| !e.key.contains("/eval/") || !e.key.contains("6x20"))
+    );
 
-    // Every pair is labelled by the campaign's expert: the Q-values of its state and the
-    // push of its greedy action.
-    let size = spec.training_sizes[0];
+    // Every pair is labelled by its size's expert: the Q-values of its state and the push of
+    // its greedy action.
     let store = ArtifactStore::open(artifacts.to_str().unwrap()).unwrap();
-    let expert_entry = m
-        .of_kind(ArtifactKind::Expert)
-        .next()
-        .expect("the manifest lists the expert");
-    let expert = runtime()
-        .block_on(pushgen_artifacts::read_expert(
-            &store,
-            &expert_entry.artifact_ref(),
-            pushgen_sim::Body::new(spec.shape, size),
-        ))
-        .unwrap();
-    let world = pushgen_sim::PushWorld::new(
-        pushgen_sim::CuboidParams::of(pushgen_sim::Body::new(spec.shape, size)),
-        pushgen_sim::PhysicsParams::default(),
-    )
-    .unwrap();
     let mut departures = 0;
     let mut records = 0;
     for key in &dagger {
+        let size = pushgen_sim::CuboidSize::parse_cm(key.split('/').nth(2).unwrap()).unwrap();
+        let expert_entry = m
+            .of_kind(ArtifactKind::Expert)
+            .find(|e| e.key.contains(&format!("/experts/{size}/")))
+            .unwrap_or_else(|| panic!("the manifest lists no expert of {size}"));
+        let expert = runtime()
+            .block_on(pushgen_artifacts::read_expert(
+                &store,
+                &expert_entry.artifact_ref(),
+                pushgen_sim::Body::new(spec.shape, size),
+            ))
+            .unwrap();
+        let world = pushgen_sim::PushWorld::new(
+            pushgen_sim::CuboidParams::of(pushgen_sim::Body::new(spec.shape, size)),
+            pushgen_sim::PhysicsParams::default(),
+        )
+        .unwrap();
         let full = format!("campaigns/{id}/{key}");
         let shard =
             ShardReader::parse(&full, &std::fs::read(artifacts.join(&full)).unwrap()).unwrap();
@@ -949,7 +965,7 @@ fn a_dagger_round_adds_expert_labelled_learned_policy_pairs_and_reruns_to_the_sa
     assert_eq!(round1["parent_weights_sha256"], round0["weights_sha256"]);
     assert_eq!(round1["training"]["first_step"], 100);
     assert_eq!(round0["dataset"]["shards"], 2);
-    assert_eq!(round1["dataset"]["shards"], 4);
+    assert_eq!(round1["dataset"]["shards"], 6);
     assert_ne!(
         round1["dataset"]["manifest_sha256"],
         round0["dataset"]["manifest_sha256"]

@@ -134,6 +134,7 @@ pub fn bench_campaign(n: usize) -> NewCampaign {
                 }
             })
             .collect(),
+        spec_features: 0,
     }
 }
 

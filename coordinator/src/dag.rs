@@ -6,9 +6,12 @@
 //! - `rollouts(size, sequence range)` after its size's `solve`;
 //! - `evaluate(baseline, size)` for every size of both splits, no dependencies;
 //! - `evaluate(expert, size)` for every training size, after its `solve`;
+//! - `transitions` and `solve` as above for every `[dagger] extra_sizes` entry (an expert to
+//!   label DAgger's states; no rollouts, no evaluation);
 //! - if the spec trains: `train(0)` after every `rollouts`;
 //! - for each DAgger round `r` of the spec: `dagger(r, size, sequence range)` for every
-//!   training size after `train(r - 1)` and its size's `solve`, then `train(r)` after
+//!   training size, then every extra size, after `train(r - 1)` and its size's `solve`,
+//!   then `train(r)` after
 //!   `train(r - 1)`, every `rollouts` and every `dagger` job of rounds `1..=r` (those are its
 //!   inputs: the previous round's checkpoints and every shard so far);
 //! - `evaluate(learned, size)` for every size of both splits after the last `train`;
@@ -37,16 +40,15 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
         jobs.push(PlannedJob { params, deps });
         jobs.len() - 1
     };
-    let mut solve_of = Vec::new();
-    let mut rollouts = Vec::new();
-    for &size in &spec.training_sizes {
+    // The MDP expert of a size: its transitions chunks, then the solve; returns the solve.
+    let expert = |jobs: &mut Vec<PlannedJob>, size| {
         let transitions: Vec<usize> = spec
             .mdp
             .state_ranges()
             .into_iter()
             .map(|(state_begin, state_end)| {
                 push(
-                    &mut jobs,
+                    jobs,
                     JobParams::Transitions {
                         size,
                         state_begin,
@@ -56,7 +58,12 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
                 )
             })
             .collect();
-        let solve = push(&mut jobs, JobParams::Solve { size }, transitions);
+        push(jobs, JobParams::Solve { size }, transitions)
+    };
+    let mut solve_of = Vec::new();
+    let mut rollouts = Vec::new();
+    for &size in &spec.training_sizes {
+        let solve = expert(&mut jobs, size);
         solve_of.push((size.to_string(), solve));
         for (sequence_begin, sequence_end) in spec.rollouts.sequence_ranges() {
             rollouts.push(push(
@@ -70,13 +77,24 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
             ));
         }
     }
+    // DAgger's extra sizes: an expert to label the learned policy's states, no rollouts.
+    let extra_sizes = spec.dagger.as_ref().map_or(&[][..], |d| &d.extra_sizes[..]);
+    let mut dagger_sizes: Vec<_> = spec
+        .training_sizes
+        .iter()
+        .copied()
+        .zip(solve_of.iter().map(|(_, s)| *s))
+        .collect();
+    for &size in extra_sizes {
+        dagger_sizes.push((size, expert(&mut jobs, size)));
+    }
     let mut train = spec
         .trains()
         .then(|| push(&mut jobs, JobParams::Train { round: 0 }, rollouts.clone()));
     let mut shards = rollouts.clone();
-    if let (Some(dagger), Some(mut previous)) = (spec.dagger, train) {
+    if let (Some(dagger), Some(mut previous)) = (spec.dagger.as_ref(), train) {
         for round in 1..=dagger.rounds {
-            for (&size, (_, solve)) in spec.training_sizes.iter().zip(&solve_of) {
+            for &(size, solve) in &dagger_sizes {
                 for (sequence_begin, sequence_end) in dagger.sequence_ranges() {
                     shards.push(push(
                         &mut jobs,
@@ -86,7 +104,7 @@ pub fn plan(spec: &CampaignSpec) -> Vec<PlannedJob> {
                             sequence_begin,
                             sequence_end,
                         },
-                        vec![previous, *solve],
+                        vec![previous, solve],
                     ));
                 }
             }
@@ -177,17 +195,20 @@ pub fn lease_stages(kinds: &[v1::JobKind], policies: &[v1::EvalPolicy]) -> Vec<S
 mod tests {
     use super::*;
 
+    /// The index of the job with key stem `stem`.
+    fn position_of(jobs: &[PlannedJob], stem: &str) -> usize {
+        jobs.iter()
+            .position(|j| j.params.key_stem() == stem)
+            .unwrap_or_else(|| panic!("no job {stem}"))
+    }
+
     #[test]
     fn smoke_dag_has_the_contracts_shape() {
         let spec = CampaignSpec::smoke();
         let jobs = plan(&spec);
         assert_eq!(jobs.len(), spec.job_count());
         let key = |i: usize| jobs[i].params.key_stem();
-        let find = |stem: &str| {
-            jobs.iter()
-                .position(|j| j.params.key_stem() == stem)
-                .unwrap()
-        };
+        let find = |stem: &str| position_of(&jobs, stem);
         let solve = find("experts/6x14/expert");
         assert_eq!(jobs[solve].deps.len(), 4);
         assert!(
@@ -220,14 +241,11 @@ mod tests {
             sequences_per_job: 4,
             steps: 20,
             learning_rate: None,
+            extra_sizes: vec![],
         });
         let jobs = plan(&spec);
         assert_eq!(jobs.len(), spec.job_count());
-        let find = |stem: &str| {
-            jobs.iter()
-                .position(|j| j.params.key_stem() == stem)
-                .unwrap_or_else(|| panic!("no job {stem}"))
-        };
+        let find = |stem: &str| position_of(&jobs, stem);
         let (solve, train0) = (find("experts/6x14/expert"), find("checkpoints"));
         let (train1, train2) = (find("checkpoints/dagger-1"), find("checkpoints/dagger-2"));
         let d1 = [
@@ -262,6 +280,77 @@ mod tests {
         for (i, j) in jobs.iter().enumerate() {
             assert!(j.deps.iter().all(|&d| d < i));
         }
+    }
+
+    #[test]
+    fn dagger_extra_sizes_get_an_expert_and_dagger_jobs_but_no_rollouts_or_evaluations() {
+        let mut spec = CampaignSpec::smoke();
+        let extra = pushgen_proto::CuboidSize::parse_cm("6x20").unwrap();
+        spec.dagger = Some(pushgen_proto::DaggerSpec {
+            rounds: 1,
+            sequences_per_size: 6,
+            sequences_per_job: 4,
+            steps: 20,
+            learning_rate: None,
+            extra_sizes: vec![extra],
+        });
+        spec.validate().unwrap();
+        let jobs = plan(&spec);
+        assert_eq!(jobs.len(), spec.job_count());
+        let find = |stem: &str| position_of(&jobs, stem);
+        let key = |i: usize| jobs[i].params.key_stem();
+        let (solve, train0) = (find("experts/6x20/expert"), find("checkpoints"));
+        // Its own transitions chunks, as many as a training size's, and nothing waits on it
+        // before DAgger: train(0) needs only the training sizes' rollouts.
+        let chunks = &jobs[solve].deps;
+        assert_eq!(chunks.len(), jobs[find("experts/6x14/expert")].deps.len());
+        assert!(
+            chunks
+                .iter()
+                .all(|&d| key(d).starts_with("transitions/6x20/"))
+        );
+        assert!(!jobs[train0].deps.contains(&solve));
+        let d = [
+            find("shards/dagger-1/6x20/000000-000004"),
+            find("shards/dagger-1/6x20/000004-000006"),
+        ];
+        for i in d {
+            assert_eq!(jobs[i].deps, vec![train0, solve]);
+        }
+        // The round's training reads the extra size's shards; nobody rolls the expert out on
+        // it or evaluates anything there.
+        let train1 = find("checkpoints/dagger-1");
+        assert!(d.iter().all(|i| jobs[train1].deps.contains(i)));
+        for j in &jobs {
+            let stem = j.params.key_stem();
+            if stem.contains("6x20") {
+                assert!(
+                    stem.starts_with("transitions/")
+                        || stem.starts_with("experts/")
+                        || stem.starts_with("shards/dagger-1/"),
+                    "{stem}"
+                );
+            }
+        }
+        for (i, j) in jobs.iter().enumerate() {
+            assert!(j.deps.iter().all(|&d| d < i));
+        }
+        // Without the field, the plan is the one it always was, job for job.
+        let mut without = spec.clone();
+        without.dagger.as_mut().unwrap().extra_sizes.clear();
+        let before = plan(&without);
+        let kept: Vec<_> = jobs
+            .iter()
+            .filter(|j| !j.params.key_stem().contains("6x20"))
+            .map(|j| j.params.key_stem())
+            .collect();
+        assert_eq!(
+            kept,
+            before
+                .iter()
+                .map(|j| j.params.key_stem())
+                .collect::<Vec<_>>()
+        );
     }
 
     #[test]

@@ -54,6 +54,7 @@ conformance_suite!(
     claim_query_uses_the_ready_index,
     renewals_and_completions_look_jobs_up_by_id,
     stage_counts_of_many_campaigns,
+    claims_pass_over_jobs_whose_spec_features_a_worker_lacks,
 );
 
 /// The longest a case may take.
@@ -216,6 +217,7 @@ fn req(worker: &str, stages: &[&str], max: u32) -> LeaseRequest {
         stages: stages.iter().map(|c| c.to_string()).collect(),
         max,
         ttl_ms: TTL,
+        spec_features: pushgen_proto::feature_mask(&pushgen_proto::SPEC_FEATURES),
     }
 }
 
@@ -799,6 +801,47 @@ async fn claim_query_uses_the_ready_index(s: &TestStore) {
         }
         other => panic!("no plan check for backend {other}"),
     }
+}
+
+/// A worker is claimed only jobs of campaigns whose spec features its declared set covers,
+/// alone or in one batch with a worker that declares them, while such a campaign's jobs come
+/// first in id order; the campaign waits for a worker that can run it.
+async fn claims_pass_over_jobs_whose_spec_features_a_worker_lacks(s: &TestStore) {
+    let mut shaped = small();
+    shaped.shape = pushgen_proto::Shape::Ellipsoid;
+    assert_eq!(shaped.features(), ["shape"]);
+    let shaped_id = submit(s, &shaped, 1_000).await;
+    let plain_id = submit(s, &small(), 1_000).await;
+    let with = |worker: &str, features: &[&str], max: u32| LeaseRequest {
+        spec_features: pushgen_proto::feature_mask(features),
+        ..req(worker, &["transitions"], max)
+    };
+    // Another feature does not stand in for the one the campaign uses.
+    let old = || with("old", &["randomise"], 2);
+    let new = || with("new", &["shape"], 2);
+    let of = |leases: &[Lease]| -> Vec<String> {
+        leases.iter().map(|l| l.job.campaign_id.clone()).collect()
+    };
+    // One batch: each request gets the jobs it can run.
+    let got = s.lease(&[old(), new()], 2_000).await.unwrap();
+    assert_eq!(of(&got[0]), [plain_id.clone(), plain_id.clone()]);
+    assert_eq!(of(&got[1]), [shaped_id.clone(), shaped_id.clone()]);
+    // The smoke MDP has 4 transitions chunks a campaign: the old worker gets the cuboid
+    // campaign's other two and then nothing, though the ellipsoid's two are still ready.
+    let got = s.lease(&[old()], 2_000).await.unwrap();
+    assert_eq!(of(&got[0]), [plain_id.clone(), plain_id.clone()]);
+    assert!(s.lease(&[old()], 2_000).await.unwrap()[0].is_empty());
+    let left = s
+        .list_jobs(&shaped_id, Some(v1::JobState::Ready))
+        .await
+        .unwrap()
+        .iter()
+        .filter(|j| j.stage == "transitions")
+        .count();
+    assert_eq!(left, 2);
+    let got = s.lease(&[new()], 2_000).await.unwrap();
+    assert_eq!(of(&got[0]), [shaped_id.clone(), shaped_id.clone()]);
+    assert!(got[0].iter().all(|l| l.job.attempt == 1));
 }
 
 /// `stage_counts_of` (ListCampaigns' one query for every listed campaign) gives each campaign

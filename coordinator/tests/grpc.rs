@@ -636,9 +636,10 @@ async fn zombie(c: &mut CampaignsClient<AuthChannel>, w: &mut Workers, ep: &str)
     assert_eq!(lost[0].reason, v1::LeaseLoss::Cancelled as i32);
 }
 
-/// A worker too old to know a spec feature (it declares none) runs the cuboid campaigns but is
-/// given no job of a campaign that uses one, which a worker that declares it gets as a first
-/// attempt (the leases given back do not count).
+/// A worker too old to know a spec feature (it declares none) is given no job of a campaign
+/// that uses one, and runs a later cuboid campaign's jobs meanwhile (the claim passes over
+/// the jobs it cannot run rather than handing them out and taking them back); a worker that
+/// declares the feature gets that campaign's jobs as first attempts.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_without_a_spec_feature_gets_no_job_of_a_campaign_that_uses_it() {
     tokio::time::timeout(Duration::from_secs(60), async {
@@ -657,23 +658,6 @@ async fn a_worker_without_a_spec_feature_gets_no_job_of_a_campaign_that_uses_it(
             .await
             .unwrap()
             .into_inner();
-        let plain_id = c
-            .submit_campaign(submit(CampaignSpec::smoke()))
-            .await
-            .unwrap()
-            .into_inner()
-            .campaign_id;
-        let first = lease_one(&mut w, &old.worker_id, 2_000).await.unwrap();
-        assert_eq!(
-            first.campaign_id, plain_id,
-            "the old worker runs a cuboid campaign"
-        );
-        c.cancel_campaign(v1::CancelCampaignRequest {
-            campaign_id: plain_id,
-        })
-        .await
-        .unwrap();
-
         let mut shaped = CampaignSpec::smoke();
         shaped.shape = pushgen_proto::Shape::Ellipsoid;
         assert_eq!(shaped.features(), ["shape"]);
@@ -683,17 +667,34 @@ async fn a_worker_without_a_spec_feature_gets_no_job_of_a_campaign_that_uses_it(
             .unwrap()
             .into_inner()
             .campaign_id;
+        let plain_id = c
+            .submit_campaign(submit(CampaignSpec::smoke()))
+            .await
+            .unwrap()
+            .into_inner()
+            .campaign_id;
+        // The ellipsoid campaign's ready jobs come first in every stage; the old worker,
+        // asking for one job at a time, is handed the cuboid campaign's.
         for _ in 0..3 {
+            let j = lease_one(&mut w, &old.worker_id, 2_000).await.unwrap();
+            assert_eq!(
+                j.campaign_id, plain_id,
+                "the old worker runs the cuboid campaign"
+            );
+        }
+        c.cancel_campaign(v1::CancelCampaignRequest {
+            campaign_id: plain_id,
+        })
+        .await
+        .unwrap();
+        for _ in 0..2 {
             assert!(lease_one(&mut w, &old.worker_id, 200).await.is_none());
         }
         let new = register(&mut w, "new-worker").await;
         let j = lease_one(&mut w, &new.worker_id, 2_000).await.unwrap();
         assert_eq!(j.campaign_id, shaped_id);
         assert_eq!(j.spec.as_ref().unwrap().shape, "ellipsoid");
-        assert_eq!(
-            j.attempt, first.attempt,
-            "leases given back count no attempt"
-        );
+        assert_eq!(j.attempt, 1, "no lease of it was taken and given back");
     })
     .await
     .expect("the test took over 60 s");

@@ -52,9 +52,11 @@ pub use client::{
     connect_workers, policy_client, workers_client,
 };
 pub use job::{JobParams, campaign_prefix, derive_seed};
+/// The size type of the spec's size lists ([`DaggerSpec::extra_sizes`] and the splits).
+pub use pushgen_core::CuboidSize;
 pub use server::TlsFiles;
 pub use spec::{
     CLASSIFICATION_VARIANT, CampaignSpec, DaggerSpec, EvalSpec, Head, LrSchedule, MdpSpec,
     PAPER_VARIANT, PRESETS, Randomisation, RolloutSpec, SPEC_FEATURES, Shape, SpecError,
-    SpecReadError, TrainSpec, features_used,
+    SpecReadError, TrainSpec, feature_mask, features_used,
 };

@@ -116,11 +116,12 @@ fn dagger_round_of(
     round: u32,
 ) -> Result<pushgen_proto::DaggerSpec, JobError> {
     spec.dagger
+        .clone()
         .filter(|d| (1..=d.rounds).contains(&round))
         .ok_or_else(|| {
             JobError::permanent(format!(
                 "DAgger round {round} is not in the campaign spec ({} rounds)",
-                spec.dagger.map_or(0, |d| d.rounds)
+                spec.dagger.as_ref().map_or(0, |d| d.rounds)
             ))
         })
 }
@@ -592,6 +593,7 @@ mod tests {
             sequences_per_job: 2,
             steps: 30,
             learning_rate: Some(2e-4),
+            extra_sizes: vec![],
         });
         let t = train_job_spec(&spec, 2).unwrap();
         assert_eq!(t.steps, 30);

@@ -37,10 +37,12 @@ pub fn new_campaign(id: &str, spec: &CampaignSpec) -> NewCampaign {
             deps: j.deps,
         })
         .collect();
+    let wire = spec.to_proto();
     NewCampaign {
         id: id.to_string(),
         name: spec.name.clone(),
-        spec: spec.to_proto().encode_to_vec(),
+        spec_features: pushgen_proto::feature_mask(&pushgen_proto::features_used(&wire)),
+        spec: wire.encode_to_vec(),
         jobs,
     }
 }

@@ -24,7 +24,7 @@ pub const MAX_LEASE_TOKEN_BYTES: usize = 64;
 pub const MAX_WORKER_NAME_CHARS: usize = 128;
 /// Most entries of a `kinds` or `eval_policies` list (there are 7 kinds and 3 policies).
 pub const MAX_CAPABILITIES: usize = 16;
-/// Most entries of a `spec_features` list (this version knows 2).
+/// Most entries of a `spec_features` list (this version knows `pushgen_proto::SPEC_FEATURES`).
 pub const MAX_SPEC_FEATURES: usize = 32;
 /// The longest name in a `spec_features` list.
 pub const MAX_SPEC_FEATURE_CHARS: usize = 64;

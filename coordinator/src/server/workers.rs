@@ -134,6 +134,7 @@ impl Workers for WorkersService {
             stages: dag::lease_stages(&kinds, &policies),
             max: r.max_jobs.max(1),
             ttl_ms: ttl.as_millis() as i64,
+            spec_features: pushgen_proto::feature_mask(&info.spec_features),
         };
         let deadline = Instant::now() + Duration::from_millis(u64::from(r.wait_ms));
         let leases = loop {
@@ -167,9 +168,11 @@ impl Workers for WorkersService {
                 jobs.push(job);
                 continue;
             }
-            // An older worker would drop the fields it does not know and run the job as if
-            // they were not there: give the lease back at once (the attempt does not count)
-            // for a worker that knows them.
+            // The claim passes over jobs whose spec features the worker does not declare;
+            // a job stored before the store kept those (0 there) can still come here. An
+            // older worker would drop the fields it does not know and run the job as if they
+            // were not there: give the lease back at once (the attempt does not count) for a
+            // worker that knows them.
             tracing::warn!(worker = %r.worker_id, job = job.job_id, campaign = %job.campaign_id,
                 ?missing, "lease given back: the worker does not declare the campaign's spec features");
             // Best effort: a lease that cannot be given back (its campaign was cancelled in

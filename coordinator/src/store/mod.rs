@@ -124,6 +124,9 @@ pub struct NewCampaign {
     pub spec: Vec<u8>,
     /// Its jobs, dependencies first.
     pub jobs: Vec<NewJob>,
+    /// The spec features it uses, as `pushgen_proto::feature_mask` gives them: its jobs go
+    /// only to workers whose [`LeaseRequest::spec_features`] covers every bit.
+    pub spec_features: u64,
 }
 
 /// A stored campaign.
@@ -247,6 +250,9 @@ pub struct LeaseRequest {
     pub max: u32,
     /// Lease time to live, ms.
     pub ttl_ms: i64,
+    /// The mask of the spec features the worker declared (`pushgen_proto::feature_mask`):
+    /// it is leased only jobs of campaigns whose features all lie in it.
+    pub spec_features: u64,
 }
 
 /// A granted lease.

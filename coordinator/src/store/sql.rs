@@ -24,7 +24,7 @@ pub(crate) const INSERT_CAMPAIGN: &str = "INSERT INTO campaigns (id, name, spec,
 /// The head of a multi-row job insert (the rows are pushed with `QueryBuilder::push_values`,
 /// then [`INSERT_JOBS_RETURNING`]).
 pub(crate) const INSERT_JOBS: &str = "INSERT INTO jobs (campaign_id, key, kind, stage, params, \
-     state, deps_left, n_deps, n_dependants, created_ms) ";
+     state, deps_left, n_deps, n_dependants, created_ms, spec_features) ";
 
 /// The tail of [`INSERT_JOBS`]: each new job's id by its key.
 pub(crate) const INSERT_JOBS_RETURNING: &str = " RETURNING id, key";

@@ -176,7 +176,8 @@ where
                     .push_bind(deps)
                     .push_bind(deps)
                     .push_bind(dependants[*i])
-                    .push_bind(now);
+                    .push_bind(now)
+                    .push_bind(c.spec_features as i64);
             });
             qb.push(sql::INSERT_JOBS_RETURNING);
             for r in qb.build().fetch_all(&mut *tx).await? {
@@ -321,18 +322,30 @@ where
             let takers: Vec<usize> = (0..requests.len())
                 .filter(|&i| requests[i].stages.contains(stage) && room[i] > 0)
                 .collect();
-            let want: i64 = takers.iter().map(|&i| room[i]).sum();
-            if want <= 0 {
-                continue;
-            }
-            let owners = round_robin(&takers, &room, want);
-            for (owner, lease) in
-                Self::claim(&mut tx, requests, &owners, stage, now + ttl, now).await?
-            {
-                if !campaigns.contains(&lease.job.campaign_id) {
-                    campaigns.push(lease.job.campaign_id.clone());
+            // One claim per set of declared spec features among them (one set, where every
+            // worker runs the same version): each claims only jobs that set covers.
+            let mut masks: Vec<u64> = takers.iter().map(|&i| requests[i].spec_features).collect();
+            masks.sort_unstable();
+            masks.dedup();
+            for mask in masks {
+                let takers: Vec<usize> = takers
+                    .iter()
+                    .copied()
+                    .filter(|&i| requests[i].spec_features == mask)
+                    .collect();
+                let want: i64 = takers.iter().map(|&i| room[i]).sum();
+                if want <= 0 {
+                    continue;
                 }
-                out[owner].push(lease);
+                let owners = round_robin(&takers, &room, want);
+                for (owner, lease) in
+                    Self::claim(&mut tx, requests, &owners, stage, mask, now + ttl, now).await?
+                {
+                    if !campaigns.contains(&lease.job.campaign_id) {
+                        campaigns.push(lease.job.campaign_id.clone());
+                    }
+                    out[owner].push(lease);
+                }
             }
         }
         campaigns.retain(|c| !self.running().contains_key(c));
@@ -692,8 +705,13 @@ where
         let explain = format!("{} {sql}", DB::EXPLAIN);
         let query = sqlx::query(sqlx::AssertSqlSafe(explain)).bind(0i64);
         let query = match statement {
-            // A 16-job `noop` lease.
-            HotStatement::Claim => query.bind("[]").bind(0i64).bind("noop").bind(16i64),
+            // A 16-job `noop` lease by a worker that declares every spec feature.
+            HotStatement::Claim => query
+                .bind("[]")
+                .bind(0i64)
+                .bind("noop")
+                .bind(16i64)
+                .bind(pushgen_proto::feature_mask(&pushgen_proto::SPEC_FEATURES) as i64),
             HotStatement::Renew => query.bind(r#"[{"jid":1,"tok":"t","p":0.5,"s":0}]"#),
             HotStatement::Complete => query.bind(r#"[{"jid":1,"tok":"t","summ":""}]"#),
         };

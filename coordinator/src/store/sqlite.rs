@@ -33,7 +33,8 @@ const CLAIM: &str = concat!(
      started_ms = $3, progress = 0, samples = 0 \
      FROM (SELECT pid, row_number() OVER (ORDER BY pid) AS rn FROM \
            (SELECT id AS pid FROM jobs WHERE state = 'ready' AND stage = $4 \
-            AND run_after_ms <= $3 ORDER BY id LIMIT $5)) AS p \
+            AND run_after_ms <= $3 AND (spec_features & ~CAST($6 AS BIGINT)) = 0 \
+            ORDER BY id LIMIT $5)) AS p \
      WHERE jobs.id = p.pid \
      RETURNING ",
     job_columns!(),

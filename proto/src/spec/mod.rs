@@ -30,6 +30,7 @@
 //! sequences_per_size = 8
 //! sequences_per_job = 4
 //! steps = 50
+//! extra_sizes = ["6x20"]   # absent: DAgger rolls out on the training sizes only
 //! ```
 //!
 //! Sections and fields left out take the defaults of [`MdpSpec::default`] etc.; unknown
@@ -76,14 +77,28 @@ impl SpecError {
 
 /// The spec features a worker of this version understands ([`CampaignSpec::features`]):
 /// `RegisterWorkerRequest::spec_features` declares them.
-pub const SPEC_FEATURES: [&str; 6] = [
+///
+/// The order is part of the job store's format: a feature's index is its bit in the stores'
+/// `spec_features` masks (`feature_mask`), so a new feature is appended, never inserted.
+pub const SPEC_FEATURES: [&str; 7] = [
     "randomise",
     "shape",
     "dagger",
     "randomise-mass",
     "robust-expert",
     "randomised-eval",
+    "dagger-extra-sizes",
 ];
+
+/// The mask of `names` over [`SPEC_FEATURES`]: bit `i` set where `SPEC_FEATURES[i]` is
+/// named. Names this version does not know set no bit: no spec it decodes can use them.
+pub fn feature_mask<S: AsRef<str>>(names: &[S]) -> u64 {
+    SPEC_FEATURES
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| names.iter().any(|n| n.as_ref() == **f))
+        .fold(0, |mask, (i, _)| mask | 1 << i)
+}
 
 /// The features of [`SPEC_FEATURES`] that the spec `p` uses: a worker must declare each to be
 /// given its jobs. A nominal (empty) randomisation and the cuboid use none: a worker that
@@ -113,6 +128,9 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     }
     if !ranges(p.eval.as_ref().and_then(|e| e.randomise.as_ref())).is_none() {
         used.push("randomised-eval");
+    }
+    if p.dagger.as_ref().is_some_and(|d| !d.extra_sizes.is_empty()) {
+        used.push("dagger-extra-sizes");
     }
     used
 }
@@ -402,6 +420,24 @@ impl CampaignSpec {
                 ));
             }
             d.validate()?;
+            validate_sizes("dagger.extra_sizes", &d.extra_sizes, 0)?;
+            for (i, s) in d.extra_sizes.iter().enumerate() {
+                let (label, field) = (s.to_string(), format!("dagger.extra_sizes[{i}]"));
+                if self.training_sizes.iter().any(|t| t.to_string() == label) {
+                    return Err(SpecError::new(
+                        field,
+                        format!("{s} is a training size: DAgger rolls out on those already"),
+                    ));
+                }
+                if self.novel_sizes.iter().any(|t| t.to_string() == label) {
+                    return Err(SpecError::new(
+                        field,
+                        format!(
+                            "{s} is a novel size: the novel split measures sizes the policy never learned from"
+                        ),
+                    ));
+                }
+            }
         }
         let jobs = self.job_count();
         if jobs > MAX_JOBS {
@@ -410,6 +446,7 @@ impl CampaignSpec {
             let per_size_r = self.rollouts.rollouts_jobs_per_size();
             let per_size_d = self
                 .dagger
+                .as_ref()
                 .map_or(0, |d| d.rounds as usize * d.jobs_per_size());
             let field = if per_size_d > per_size_t.max(per_size_r) {
                 "dagger.sequences_per_job"
@@ -436,7 +473,7 @@ impl CampaignSpec {
         let recipe = match &self.dagger {
             // DAgger is pushgen's, not the paper's, whatever the head.
             Some(d) => format!(
-                "pushgen: {} + DAgger ({} round{} of {} learned-policy sequences a size, {} steps each)",
+                "pushgen: {} + DAgger ({} round{} of {} learned-policy sequences a size{}, {} steps each)",
                 train
                     .strip_prefix("paper: ")
                     .or_else(|| train.strip_prefix("pushgen: "))
@@ -444,6 +481,18 @@ impl CampaignSpec {
                 d.rounds,
                 if d.rounds == 1 { "" } else { "s" },
                 d.sequences_per_size,
+                if d.extra_sizes.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " on the training sizes and {}",
+                        d.extra_sizes
+                            .iter()
+                            .map(|s| s.to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )
+                },
                 d.steps
             ),
             None => train.to_string(),
@@ -485,9 +534,12 @@ impl CampaignSpec {
         let per_size =
             self.mdp.transitions_jobs_per_size() + 1 + self.rollouts.rollouts_jobs_per_size();
         let learned = if self.trains() { 1 + all } else { 0 };
-        let dagger = self
-            .dagger
-            .map_or(0, |d| d.rounds as usize * (t * d.jobs_per_size() + 1));
+        // Each extra DAgger size has an MDP expert: its transitions and a solve.
+        let dagger = self.dagger.as_ref().map_or(0, |d| {
+            let extra = d.extra_sizes.len();
+            extra * (self.mdp.transitions_jobs_per_size() + 1)
+                + d.rounds as usize * ((t + extra) * d.jobs_per_size() + 1)
+        });
         t * per_size + all + t + learned + dagger + 1
     }
 
@@ -571,12 +623,13 @@ impl CampaignSpec {
                     t.head.name().to_string()
                 },
             }),
-            dagger: self.dagger.map(|d| v1::DaggerSettings {
+            dagger: self.dagger.as_ref().map(|d| v1::DaggerSettings {
                 rounds: d.rounds,
                 sequences_per_size: d.sequences_per_size,
                 sequences_per_job: d.sequences_per_job,
                 steps: d.steps,
                 learning_rate: d.learning_rate.unwrap_or(0.0),
+                extra_sizes: d.extra_sizes.iter().map(size_to_proto).collect(),
             }),
         }
     }
@@ -653,13 +706,20 @@ impl CampaignSpec {
                     })
                 })
                 .transpose()?,
-            dagger: p.dagger.as_ref().map(|d| DaggerSpec {
-                rounds: d.rounds,
-                sequences_per_size: d.sequences_per_size,
-                sequences_per_job: d.sequences_per_job,
-                steps: d.steps,
-                learning_rate: (d.learning_rate != 0.0).then_some(d.learning_rate),
-            }),
+            dagger: p
+                .dagger
+                .as_ref()
+                .map(|d| {
+                    Ok::<_, SpecError>(DaggerSpec {
+                        rounds: d.rounds,
+                        sequences_per_size: d.sequences_per_size,
+                        sequences_per_job: d.sequences_per_job,
+                        steps: d.steps,
+                        learning_rate: (d.learning_rate != 0.0).then_some(d.learning_rate),
+                        extra_sizes: sizes("dagger.extra_sizes", &d.extra_sizes)?,
+                    })
+                })
+                .transpose()?,
         };
         spec.validate()?;
         Ok(spec)
@@ -727,7 +787,7 @@ pub fn size_from_proto(s: Option<&v1::CuboidSize>, field: &str) -> Result<Cuboid
 }
 
 /// Serde for `Vec<CuboidSize>` as `["6x14", ...]`.
-mod sizes_cm {
+pub(crate) mod sizes_cm {
     use pushgen_core::CuboidSize;
     use serde::{Deserialize, Deserializer, Serializer, de::Error, ser::SerializeSeq};
 
@@ -780,7 +840,10 @@ impl CampaignSpec {
     /// `rollouts.max_steps` pushes as an expert rollout does.
     pub fn dagger_protocol(&self, size: CuboidSize, round: u32) -> pushgen_core::EvalProtocol {
         pushgen_core::EvalProtocol {
-            trials: self.dagger.map_or(0, |d| d.sequences_per_size as usize),
+            trials: self
+                .dagger
+                .as_ref()
+                .map_or(0, |d| d.sequences_per_size as usize),
             seed: crate::derive_seed(self.seed, &format!("shards/dagger-{round}/{size}")),
             push_budget: self.rollouts.max_steps as usize,
             ..Default::default()
@@ -1092,6 +1155,7 @@ mod tests {
             sequences_per_job: 50,
             steps: 3000,
             learning_rate: Some(3e-4),
+            extra_sizes: vec![],
         });
         assert_eq!(
             read(include_str!("../../../docs/specs/paper-dagger.toml")),
@@ -1112,10 +1176,22 @@ mod tests {
         // The DAgger round on today's preset (12,000 steps): not the 9,000-step `paper` above.
         let mut dagger_12k = CampaignSpec::paper();
         dagger_12k.name = "paper-12k-dagger".into();
-        dagger_12k.dagger = dagger.dagger;
+        dagger_12k.dagger = dagger.dagger.clone();
         assert_eq!(
             read(include_str!("../../../docs/specs/paper-12k-dagger.toml")),
             dagger_12k
+        );
+        // Its round rolling out on eight more sizes as well, none in either split.
+        let mut extra = dagger_12k.clone();
+        extra.name = "paper-12k-dagger-extra".into();
+        extra.dagger.as_mut().unwrap().extra_sizes = sizes(&[
+            "5x15", "5x21", "6x17", "6x20", "6x24", "7x17", "7x22", "8x21",
+        ]);
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-12k-dagger-extra.toml"
+            )),
+            extra
         );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
@@ -1136,8 +1212,10 @@ mod tests {
             plain.to_toml()
         );
         let s = CampaignSpec::from_toml(&text).unwrap();
-        let d = s.dagger.unwrap();
+        let d = s.dagger.clone().unwrap();
         assert_eq!((d.rounds, d.sequences_per_size, d.steps), (2, 6, 20));
+        assert!(d.extra_sizes.is_empty());
+        assert!(!s.to_toml().contains("extra_sizes"));
         assert_eq!(d.learning_rate, None);
         assert_eq!(d.learning_rate_or(1e-3), 1e-3);
         assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
@@ -1203,12 +1281,88 @@ mod tests {
             sequences_per_job: 1,
             steps: 10,
             learning_rate: None,
+            extra_sizes: vec![],
         });
         assert_eq!(
             huge.validate().unwrap_err().field,
             "dagger.sequences_per_job"
         );
         assert_eq!(s.with_no_train().dagger, None);
+    }
+
+    #[test]
+    fn dagger_extra_sizes_go_through_toml_and_the_wire_as_a_feature_and_no_split_size_is_one() {
+        let plain = CampaignSpec::smoke();
+        let dagger =
+            "[dagger]\nrounds = 1\nsequences_per_size = 6\nsequences_per_job = 4\nsteps = 20";
+        let with = |extra: &str| {
+            CampaignSpec::from_toml(&format!(
+                "{}\n{dagger}\nextra_sizes = [{extra}]\n",
+                plain.to_toml()
+            ))
+        };
+        let s = with("\"20x6\", \"5x21\"").unwrap();
+        let extra: Vec<String> = s
+            .dagger
+            .as_ref()
+            .unwrap()
+            .extra_sizes
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        assert_eq!(extra, ["6x20", "5x21"]);
+        assert_eq!(CampaignSpec::from_proto(&s.to_proto()).unwrap(), s);
+        assert_eq!(CampaignSpec::from_toml(&s.to_toml()).unwrap(), s);
+        // An older worker knows DAgger but would roll out on the training sizes only, which
+        // would be another data set under the same report: a feature of its own.
+        assert_eq!(s.features(), ["dagger", "dagger-extra-sizes"]);
+        // Each extra size: the smoke MDP's 4 transitions chunks and a solve, then 2 dagger
+        // jobs in the one round.
+        let mut without = s.clone();
+        without.dagger.as_mut().unwrap().extra_sizes.clear();
+        assert_eq!(without.features(), ["dagger"]);
+        assert_eq!(s.job_count(), without.job_count() + 2 * (4 + 1 + 2));
+        assert!(s.learned_variant().unwrap().contains(
+            "6 learned-policy sequences a size on the training sizes and 6x20, 5x21, 20 steps each"
+        ));
+        for (extra, field, says) in [
+            ("\"6x14\"", "dagger.extra_sizes[0]", "is a training size"),
+            (
+                "\"6x20\", \"5x13\"",
+                "dagger.extra_sizes[1]",
+                "is a novel size",
+            ),
+            (
+                "\"6x20\", \"20x6\"",
+                "dagger.extra_sizes[1]",
+                "listed twice",
+            ),
+            ("\"6.001x20\"", "dagger.extra_sizes[0]", "0.01 cm"),
+        ] {
+            match with(extra) {
+                Err(SpecReadError::Invalid(e)) => {
+                    assert_eq!(e.field, field, "{extra}");
+                    assert!(e.message.contains(says), "{extra}: {e}");
+                }
+                other => panic!("{extra}: {other:?}"),
+            }
+        }
+        assert!(with("\"2x20\"").is_err(), "a size the simulator refuses");
+    }
+
+    #[test]
+    fn feature_masks_give_each_known_feature_its_index_as_a_bit() {
+        // The indices are stored in job stores: these must never change.
+        assert_eq!(feature_mask(&["randomise"]), 1);
+        assert_eq!(feature_mask(&["dagger", "shape"]), 0b110);
+        assert_eq!(feature_mask(&["dagger-extra-sizes"]), 1 << 6);
+        assert_eq!(feature_mask(&SPEC_FEATURES), (1 << SPEC_FEATURES.len()) - 1);
+        // A name this version does not know sets nothing; no name, no bit.
+        assert_eq!(
+            feature_mask(&["from-the-future", "randomised-eval"]),
+            1 << 5
+        );
+        assert_eq!(feature_mask::<&str>(&[]), 0);
     }
 
     #[test]

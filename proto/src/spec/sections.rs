@@ -2,7 +2,7 @@
 //! its defaults and a validation that names the field and its allowed range.
 
 use super::SpecError;
-use pushgen_core::{Randomisation, StateSpace};
+use pushgen_core::{CuboidSize, Randomisation, StateSpace};
 use serde::{Deserialize, Serialize};
 
 /// The discretised MDP of the expert (see `pushgen_core::state_space` and `pushgen_sim::mdp`).
@@ -467,7 +467,7 @@ pub const MAX_DAGGER_ROUNDS: u32 = 20;
 /// training size, labels every state it visits with the expert's action (its own pushes are
 /// what the world carries out), adds the pairs as shards and trains `steps` more steps on
 /// every shard so far, starting from round `r - 1`'s checkpoint.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DaggerSpec {
     /// Rounds, in [1, [`MAX_DAGGER_ROUNDS`]].
@@ -483,6 +483,16 @@ pub struct DaggerSpec {
     /// the `[train]` section's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learning_rate: Option<f64>,
+    /// Sizes the learned policy is also rolled out on, besides the training sizes (none a
+    /// training or novel size, at most [`super::MAX_SIZES`]): each gets an MDP expert of its
+    /// own to label the states. Left out (empty, and then not written), the training sizes
+    /// only, as before the field existed.
+    #[serde(
+        with = "super::sizes_cm",
+        default,
+        skip_serializing_if = "Vec::is_empty"
+    )]
+    pub extra_sizes: Vec<CuboidSize>,
 }
 
 impl Default for DaggerSpec {
@@ -493,6 +503,7 @@ impl Default for DaggerSpec {
             sequences_per_job: 25,
             steps: 1_000,
             learning_rate: None,
+            extra_sizes: Vec::new(),
         }
     }
 }

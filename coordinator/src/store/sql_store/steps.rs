@@ -345,13 +345,16 @@ where
         Ok(())
     }
 
-    /// Claims up to `want` jobs of `stage` for `owners` (the request index of each row to
-    /// come) and builds their leases with inputs and published artifacts.
+    /// Claims up to `want` jobs of `stage` whose spec features `spec_features` covers, for
+    /// `owners` (the request index of each row to come), and builds their leases with inputs
+    /// and published artifacts.
+    #[allow(clippy::too_many_arguments)]
     pub(super) async fn claim(
         conn: &mut DB::Connection,
         requests: &[LeaseRequest],
         owners: &[usize],
         stage: &str,
+        spec_features: u64,
         expires_ms: i64,
         now: i64,
     ) -> StoreResult<Vec<(usize, Lease)>> {
@@ -368,6 +371,7 @@ where
             .bind(now)
             .bind(stage)
             .bind(owners.len() as i64)
+            .bind(spec_features as i64)
             .fetch_all(&mut *conn)
             .await?;
         // RETURNING gives no order: the worker of row k (in id order) is owners[k].

@@ -1193,6 +1193,16 @@ mod tests {
             )),
             extra
         );
+        // And that round trained twice as long.
+        let mut extra_6k = extra.clone();
+        extra_6k.name = "paper-12k-dagger-extra-6k".into();
+        extra_6k.dagger.as_mut().unwrap().steps = 6000;
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-12k-dagger-extra-6k.toml"
+            )),
+            extra_6k
+        );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
         ellipsoid.shape = Shape::Ellipsoid;

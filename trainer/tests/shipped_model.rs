@@ -1,6 +1,7 @@
 //! The checkpoints shipped in `models/paper/` (paper-faithful), `models/paper-randomised/`
-//! (trained on domain-randomised rollouts) and `models/paper-dagger/` (the paper's training
-//! plus a DAgger round, pushgen's best): each one's files are the bytes its provenance
+//! (trained on domain-randomised rollouts), `models/paper-dagger/` (the paper's training plus
+//! a DAgger round), `models/paper-robust-expert/` and `models/paper-12k-dagger-extra/` (a
+//! DAgger round on sizes beyond the training sizes too, pushgen's best): each one's files are the bytes its provenance
 //! names (the campaign's spec, dataset and checkpoint sha256s), it loads, and evaluated here
 //! it reproduces the Table I rows recorded beside it within their Wilson intervals.
 
@@ -18,6 +19,7 @@ const MODELS: &[&str] = &[
     "paper-randomised",
     "paper-dagger",
     "paper-robust-expert",
+    "paper-12k-dagger-extra",
 ];
 
 fn model_dir(model: &str) -> PathBuf {

@@ -1,6 +1,7 @@
 //! pushgen's shared vocabulary, with no physics, no async and no I/O: what every crate must
 //! agree on, from the simulator to the gRPC contract and the coordinator.
 //!
+//! - [`cost`]: how the MDP expert is charged for a push (per push or per travel);
 //! - [`geometry`]: planar vectors, cuboid sizes (metres in code, `6x14` cm at the edges), the
 //!   orientation convention and the goal region;
 //! - [`state_space`]: the MDP's discretisation (cells and orientation bins) and its index
@@ -15,6 +16,7 @@
 //! It exists so that `pushgen-proto` and the coordinator build without rapier3d or libtorch;
 //! `pushgen-sim` re-exports these types where its own API uses them.
 
+pub mod cost;
 pub mod geometry;
 pub mod keys;
 pub mod protocol;
@@ -22,6 +24,7 @@ pub mod randomisation;
 pub mod seeds;
 pub mod state_space;
 
+pub use cost::PushCost;
 pub use geometry::{CuboidSize, GeometryError, Shape, Vec2, in_goal_region, normalize_ori_deg};
 pub use protocol::EvalProtocol;
 pub use randomisation::{Randomisation, RandomisationError};

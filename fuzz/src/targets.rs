@@ -106,6 +106,8 @@ const SPEC_TOKENS: &[&str] = &[
     "[dagger]\n",
     "rounds = ",
     "extra_sizes = ",
+    "cost = ",
+    "\"per-travel\"",
     "sensor_noise = ",
     "table_friction = ",
     "fingertip_friction = ",

@@ -57,6 +57,6 @@ pub use pushgen_core::CuboidSize;
 pub use server::TlsFiles;
 pub use spec::{
     CLASSIFICATION_VARIANT, CampaignSpec, DaggerSpec, EvalSpec, Head, LrSchedule, MdpSpec,
-    PAPER_VARIANT, PRESETS, Randomisation, RolloutSpec, SPEC_FEATURES, Shape, SpecError,
+    PAPER_VARIANT, PRESETS, PushCost, Randomisation, RolloutSpec, SPEC_FEATURES, Shape, SpecError,
     SpecReadError, TrainSpec, feature_mask, features_used,
 };

@@ -119,7 +119,7 @@ fn travel_cost_prefers_the_shorter_of_two_ways_to_the_goal() {
     let per_travel = value_iteration(&t, &far_sighted_per_travel).unwrap();
     assert_eq!(SolveParams::default().cost, PushCost::PerPush);
     assert_eq!(per_travel.policy[4], 3);
-    let c1 = PushCost::PerTravel.reward(PushAction::Left1);
+    let c1 = PushCost::PerTravel.reward(PushAction::Left1.nominal_length());
     assert!((c1 + 1.0 / 3.0).abs() < 1e-12);
     let v3 = c1 + 10.0;
     let v4 = c1 + 0.99 * v3;

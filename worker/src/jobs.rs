@@ -20,8 +20,7 @@ use pushgen_proto::{JobParams, v1};
 use pushgen_sim::baseline::BaselinePolicy;
 use pushgen_sim::evaluation::{EvalSummary, TrialWorlds, evaluate_in};
 use pushgen_sim::mdp::{
-    ExpertPolicy, Solution, SolveParams, TransitionTable, estimate_transitions, merge_chunks,
-    value_iteration,
+    ExpertPolicy, Solution, TransitionTable, estimate_transitions, merge_chunks, value_iteration,
 };
 use pushgen_sim::rollout::{Randomisation, Rollout, RolloutPlan};
 use pushgen_sim::{Body, CuboidParams, CuboidSize, DepthCamera, PhysicsParams, PushWorld};
@@ -148,9 +147,10 @@ async fn solve(ctx: &JobContext, size: CuboidSize) -> Result<JobOutcome, JobErro
     }
     chunks.sort_by_key(|c| c.states.start);
     let started = std::time::Instant::now();
+    let solve = seeds::solve_params(&ctx.spec);
     let solution = blocking(move || {
         let table = merge_chunks(chunks).map_err(sim_error)?;
-        value_iteration(&table, &SolveParams::default()).map_err(sim_error)
+        value_iteration(&table, &solve).map_err(sim_error)
     })
     .await?;
     let seconds = started.elapsed().as_secs_f64();

@@ -5,7 +5,7 @@
 //! [`CampaignSpec::rollout_protocol`] and [`CampaignSpec::evaluation_protocol`].
 
 use pushgen_proto::{CampaignSpec, derive_seed};
-use pushgen_sim::mdp::TransitionParams;
+use pushgen_sim::mdp::{SolveParams, TransitionParams};
 use pushgen_sim::{Body, CuboidParams, CuboidSize, PhysicsParams};
 
 /// The transition parameters of `size` in `spec` (every `transitions` chunk of the size), for
@@ -18,6 +18,15 @@ pub fn transition_params(spec: &CampaignSpec, size: CuboidSize) -> TransitionPar
         samples: spec.mdp.samples_per_state_action as usize,
         seed: derive_seed(spec.seed, &format!("transitions/{size}")),
         randomisation: spec.mdp.randomise.unwrap_or_default(),
+    }
+}
+
+/// How the `solve` job of every size runs value iteration: the spec's `[mdp] cost`, the
+/// simulator's discount and stopping rule.
+pub fn solve_params(spec: &CampaignSpec) -> SolveParams {
+    SolveParams {
+        cost: spec.mdp.cost,
+        ..SolveParams::default()
     }
 }
 
@@ -47,5 +56,17 @@ mod tests {
             transition_params(&reseeded, size).seed,
             9_687_531_487_394_353_260
         );
+    }
+
+    /// The solve job charges what the spec's `[mdp] cost` names, with the simulator's
+    /// discount and stopping rule.
+    #[test]
+    fn solve_params_take_the_cost_from_the_spec() {
+        let mut spec = CampaignSpec::smoke();
+        assert_eq!(solve_params(&spec), SolveParams::default());
+        spec.mdp.cost = pushgen_proto::PushCost::PerTravel;
+        let travel = solve_params(&spec);
+        assert_eq!(travel.cost, pushgen_sim::mdp::PushCost::PerTravel);
+        assert_eq!(travel.discount, SolveParams::default().discount);
     }
 }

@@ -46,7 +46,7 @@ pub use sections::{
 use crate::job::JobParams;
 use crate::v1;
 use pushgen_core::CuboidSize;
-pub use pushgen_core::{Randomisation, Shape};
+pub use pushgen_core::{PushCost, Randomisation, Shape};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -80,7 +80,7 @@ impl SpecError {
 ///
 /// The order is part of the job store's format: a feature's index is its bit in the stores'
 /// `spec_features` masks (`feature_mask`), so a new feature is appended, never inserted.
-pub const SPEC_FEATURES: [&str; 7] = [
+pub const SPEC_FEATURES: [&str; 8] = [
     "randomise",
     "shape",
     "dagger",
@@ -88,6 +88,7 @@ pub const SPEC_FEATURES: [&str; 7] = [
     "robust-expert",
     "randomised-eval",
     "dagger-extra-sizes",
+    "per-travel-cost",
 ];
 
 /// The mask of `names` over [`SPEC_FEATURES`]: bit `i` set where `SPEC_FEATURES[i]` is
@@ -131,6 +132,13 @@ pub fn features_used(p: &v1::CampaignSpec) -> Vec<&'static str> {
     }
     if p.dagger.as_ref().is_some_and(|d| !d.extra_sizes.is_empty()) {
         used.push("dagger-extra-sizes");
+    }
+    // An older worker would solve every size's MDP with the paper's cost.
+    if p.mdp
+        .as_ref()
+        .is_some_and(|m| !m.cost.is_empty() && m.cost != PushCost::PerPush.name())
+    {
+        used.push("per-travel-cost");
     }
     used
 }
@@ -242,6 +250,7 @@ impl CampaignSpec {
                 samples_per_state_action: 2,
                 states_per_job: 1728,
                 randomise: None,
+                cost: PushCost::PerPush,
             },
             rollouts: RolloutSpec {
                 sequences_per_size: 8,
@@ -508,12 +517,22 @@ impl CampaignSpec {
         })
     }
 
-    /// The name reports give the expert's column when its transition table was sampled under
-    /// randomised physics (`[mdp.randomise]`): `"robust to table friction x0.7-1.3, ..."`;
-    /// `None` for the paper's expert of a uniform object.
+    /// The name reports give the expert's column when it is not the paper's: its transition
+    /// table sampled under randomised physics (`[mdp.randomise]`: `"robust to table friction
+    /// x0.7-1.3, ..."`) and/or solved with another cost (`[mdp] cost`: `"charged -1 per 3 cm
+    /// of commanded travel"`); `None` for the paper's expert of a uniform object.
     pub fn expert_variant(&self) -> Option<String> {
-        let r = self.mdp.randomise.filter(|r| !r.is_none())?;
-        Some(format!("robust to {}", r.describe_physics()))
+        let mut parts = vec![];
+        if let Some(r) = self.mdp.randomise.filter(|r| !r.is_none()) {
+            parts.push(format!("robust to {}", r.describe_physics()));
+        }
+        if self.mdp.cost == PushCost::PerTravel {
+            parts.push(format!(
+                "charged -1 per {} cm of commanded travel",
+                pushgen_core::cost::TRAVEL_COST_UNIT_M * 100.0
+            ));
+        }
+        (!parts.is_empty()).then(|| parts.join(", "))
     }
 
     /// The features of [`SPEC_FEATURES`] this spec uses (see [`features_used`]).
@@ -588,6 +607,12 @@ impl CampaignSpec {
                 samples_per_state_action: self.mdp.samples_per_state_action,
                 states_per_job: self.mdp.states_per_job,
                 randomise: self.mdp.randomise.map(|r| randomisation_to_proto(&r)),
+                // The paper's cost goes as the empty string, as a spec from before the field.
+                cost: if self.mdp.cost.is_paper() {
+                    String::new()
+                } else {
+                    self.mdp.cost.name().to_string()
+                },
             }),
             rollouts: Some(v1::RolloutSettings {
                 sequences_per_size: self.rollouts.sequences_per_size,
@@ -665,6 +690,12 @@ impl CampaignSpec {
                 samples_per_state_action: mdp.samples_per_state_action,
                 states_per_job: mdp.states_per_job,
                 randomise: mdp.randomise.as_ref().map(randomisation_from_proto),
+                cost: PushCost::from_name(&mdp.cost).ok_or_else(|| {
+                    SpecError::new(
+                        "mdp.cost",
+                        format!("{:?} is not a cost: per-push or per-travel", mdp.cost),
+                    )
+                })?,
             },
             rollouts: RolloutSpec {
                 sequences_per_size: ro.sequences_per_size,
@@ -1203,6 +1234,17 @@ mod tests {
             )),
             extra_6k
         );
+        // The same with an expert charged for travel, on a 0.5 cm grid.
+        let mut travel = extra.clone();
+        travel.name = "paper-12k-dagger-extra-travel".into();
+        travel.mdp.resolution_m = 0.005;
+        travel.mdp.cost = PushCost::PerTravel;
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-12k-dagger-extra-travel.toml"
+            )),
+            travel
+        );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
         ellipsoid.shape = Shape::Ellipsoid;
@@ -1528,6 +1570,58 @@ mod tests {
         let mut nominal = paper.clone();
         nominal.eval.randomise = Some(Randomisation::NONE);
         assert!(nominal.features().is_empty());
+    }
+
+    /// `[mdp] cost = "per-travel"`: through TOML and the wire, a feature of its own (an older
+    /// worker would solve with the paper's cost), named in the expert's and the learned
+    /// policy's variants; the paper's cost is not written, and an unknown cost is refused.
+    #[test]
+    fn a_per_travel_cost_goes_through_toml_and_the_wire_and_names_its_variants() {
+        let paper = CampaignSpec::paper();
+        assert!(!paper.to_toml().contains("cost"));
+        assert_eq!(paper.to_proto().mdp.unwrap().cost, "");
+        let text = paper
+            .to_toml()
+            .replace("[mdp]\n", "[mdp]\ncost = \"per-travel\"\n");
+        let travel = CampaignSpec::from_toml(&text).unwrap();
+        assert_eq!(travel.mdp.cost, PushCost::PerTravel);
+        assert_eq!(CampaignSpec::from_toml(&travel.to_toml()).unwrap(), travel);
+        assert_eq!(
+            CampaignSpec::from_proto(&travel.to_proto()).unwrap(),
+            travel
+        );
+        assert_eq!(travel.features(), ["per-travel-cost"]);
+        assert!(paper.features().is_empty());
+        let expert = travel.expert_variant().unwrap();
+        assert_eq!(expert, "charged -1 per 3 cm of commanded travel");
+        assert_eq!(
+            travel.learned_variant().unwrap(),
+            format!("{PAPER_VARIANT}, labelled by an expert {expert}")
+        );
+        let mut both = travel.clone();
+        both.mdp.randomise = Some(Randomisation {
+            centre_of_mass_shift: 0.5,
+            ..Randomisation::NONE
+        });
+        assert_eq!(CampaignSpec::from_toml(&both.to_toml()).unwrap(), both);
+        assert!(
+            both.expert_variant()
+                .unwrap()
+                .ends_with("of the half-sides, charged -1 per 3 cm of commanded travel"),
+            "{:?}",
+            both.expert_variant()
+        );
+        // TOML names the line and the costs there are.
+        let e = CampaignSpec::from_toml(&text.replace("per-travel", "per-metre")).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("expected `per-push` or `per-travel`"),
+            "{e}"
+        );
+        let mut wire = travel.to_proto();
+        wire.mdp.as_mut().unwrap().cost = "per-metre".into();
+        let e = CampaignSpec::from_proto(&wire).unwrap_err();
+        assert!(e.to_string().contains("mdp.cost"), "{e}");
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! its defaults and a validation that names the field and its allowed range.
 
 use super::SpecError;
-use pushgen_core::{CuboidSize, Randomisation, StateSpace};
+use pushgen_core::{CuboidSize, PushCost, Randomisation, StateSpace};
 use serde::{Deserialize, Serialize};
 
 /// The discretised MDP of the expert (see `pushgen_core::state_space` and `pushgen_sim::mdp`).
@@ -19,6 +19,12 @@ pub struct MdpSpec {
     pub samples_per_state_action: u32,
     /// States per `transitions` job, >= 1.
     pub states_per_job: u32,
+    /// What value iteration charges a push: `"per-push"` (the paper's -1 a push, the default)
+    /// or `"per-travel"` (-1 per 3 cm of commanded travel, an expert that travels less). A
+    /// plain value, so it comes before the `randomise` table. Left at the paper's, the TOML
+    /// does not name it (earlier specs keep their bytes).
+    #[serde(default, skip_serializing_if = "PushCost::is_paper")]
+    pub cost: PushCost,
     /// A robust expert (`[mdp.randomise]`, the ranges of `[rollouts.randomise]` without
     /// `sensor_noise`): each transition sample is pushed under physics drawn from these
     /// ranges, so the expert plans for the whole range rather than the uniform object. Left
@@ -39,6 +45,7 @@ impl Default for MdpSpec {
             samples_per_state_action: 4,
             states_per_job: 16_384,
             randomise: None,
+            cost: PushCost::PerPush,
         }
     }
 }

@@ -37,6 +37,7 @@ pub mod transitions;
 
 pub use expert::{ExpertDecision, ExpertPolicy};
 pub use format::FORMAT_VERSION;
+pub use pushgen_core::cost::{PUSH_REWARD, PushCost, TRAVEL_COST_UNIT_M};
 pub use pushgen_core::state_space::{InvalidParameter, StateSpace};
 pub use solve::{Solution, value_iteration};
 pub use transitions::{TransitionTable, estimate_transitions, merge_chunks};
@@ -50,9 +51,6 @@ use serde::{Deserialize, Serialize};
 pub const ACTIONS: usize = PushAction::ALL.len();
 /// Reward for a push that reaches the goal region.
 pub const GOAL_REWARD: f64 = 10.0;
-/// Reward (cost) of a push under [`PushCost::PerPush`], and of 3 cm of travel under
-/// [`PushCost::PerTravel`].
-pub const PUSH_REWARD: f64 = -1.0;
 /// Default discount factor of value iteration.
 pub const DISCOUNT: f64 = 0.95;
 /// Default stopping tolerance: value iteration stops when the largest change of a value in one
@@ -60,28 +58,6 @@ pub const DISCOUNT: f64 = 0.95;
 pub const TOLERANCE: f64 = 1e-6;
 /// Default limit of sweeps.
 pub const MAX_SWEEPS: usize = 2000;
-/// Travel that [`PushCost::PerTravel`] charges [`PUSH_REWARD`] for, m.
-pub const TRAVEL_COST_UNIT_M: f64 = 0.03;
-
-/// How value iteration charges a push.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum PushCost {
-    /// The paper's reward: -1 for every push, whatever its length.
-    PerPush,
-    /// -1 per [`TRAVEL_COST_UNIT_M`] of the action's commanded fingertip travel.
-    PerTravel,
-}
-
-impl PushCost {
-    /// The reward of taking `action`.
-    pub fn reward(self, action: PushAction) -> f64 {
-        match self {
-            PushCost::PerPush => PUSH_REWARD,
-            PushCost::PerTravel => PUSH_REWARD * action.nominal_length() / TRAVEL_COST_UNIT_M,
-        }
-    }
-}
 
 /// How an MDP is solved.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -139,7 +115,7 @@ impl SolveParams {
     pub fn blocked_value(&self) -> f64 {
         let dearest = PushAction::ALL
             .iter()
-            .map(|a| self.cost.reward(*a))
+            .map(|a| self.cost.reward(a.nominal_length()))
             .fold(0.0, f64::min);
         dearest / (1.0 - self.discount)
     }

@@ -50,7 +50,7 @@ pub fn value_iteration(table: &TransitionTable, solve: &SolveParams) -> Result<S
     let mut next_v = vec![0.0f64; n];
     let mut sweeps = 0;
     let mut residual = f64::INFINITY;
-    let push_reward = PushAction::ALL.map(|a| solve.cost.reward(a));
+    let push_reward = PushAction::ALL.map(|a| solve.cost.reward(a.nominal_length()));
     let blocked = solve.blocked_value();
     let q_of = |s: usize, a: usize, v: &[f64]| -> Option<f64> {
         let mut total = 0u32;

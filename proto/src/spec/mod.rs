@@ -1245,6 +1245,14 @@ mod tests {
             )),
             travel
         );
+        // The preset on a 0.5 cm grid with the paper's cost: its control.
+        let mut fine = CampaignSpec::paper();
+        fine.name = "paper-12k-fine".into();
+        fine.mdp.resolution_m = 0.005;
+        assert_eq!(
+            read(include_str!("../../../docs/specs/paper-12k-fine.toml")),
+            fine
+        );
         let mut ellipsoid = CampaignSpec::quick();
         ellipsoid.name = "quick-ellipsoid".into();
         ellipsoid.shape = Shape::Ellipsoid;

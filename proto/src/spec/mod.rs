@@ -1245,6 +1245,16 @@ mod tests {
             )),
             travel
         );
+        // The DAgger round on 16 sizes with the 0.5 cm grid and the paper's cost.
+        let mut extra_fine = extra.clone();
+        extra_fine.name = "paper-12k-dagger-extra-fine".into();
+        extra_fine.mdp.resolution_m = 0.005;
+        assert_eq!(
+            read(include_str!(
+                "../../../docs/specs/paper-12k-dagger-extra-fine.toml"
+            )),
+            extra_fine
+        );
         // The preset on a 0.5 cm grid with the paper's cost: its control.
         let mut fine = CampaignSpec::paper();
         fine.name = "paper-12k-fine".into();
